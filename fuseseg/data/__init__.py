@@ -1,0 +1,46 @@
+"""fuseseg data: KITTI object / raw loaders, SqueezeSeg ``.npy`` frames, synthetic scenes, one sample type.
+
+Every dataset returns a :class:`~fuseseg.data.sample.Sample` (a dict of tensors, documented key by key in
+:mod:`fuseseg.data.sample`); :func:`collate` batches them for ``torch.utils.data.DataLoader``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from fuseseg.data.sample import CLASS_NAMES, IGNORE_INDEX, MODEL_INPUT_KEYS, NUM_CLASSES, Sample, collate
+
+__all__ = [
+    "CLASS_NAMES",
+    "IGNORE_INDEX",
+    "MODEL_INPUT_KEYS",
+    "NUM_CLASSES",
+    "KittiObjectDataset",
+    "KittiRawDataset",
+    "Sample",
+    "SqueezeSegNpyDataset",
+    "SyntheticScenes",
+    "collate",
+]
+
+# The datasets import the geometry library and OpenCV; resolving them on first use keeps
+# ``import fuseseg.data`` light and lets the synthetic package land independently.
+_LAZY = {
+    "KittiObjectDataset": "fuseseg.data.kitti_object",
+    "KittiRawDataset": "fuseseg.data.kitti_raw",
+    "SqueezeSegNpyDataset": "fuseseg.data.squeezeseg_npy",
+    "SyntheticScenes": "fuseseg.data.synthetic",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'fuseseg.data' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

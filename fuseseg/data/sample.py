@@ -1,0 +1,377 @@
+"""The one sample type every fuseseg data source returns, and ``collate`` that batches it.
+
+A sample is a plain ``dict`` (typed as :class:`Sample`) so that it survives ``DataLoader`` workers, pinning
+and ``.to(device)`` loops without a custom class. Every data source (KITTI object, KITTI raw, SqueezeSeg
+``.npy``, the synthetic scenes) returns exactly these keys:
+
+=================  =========  ===============  ==========================================================
+key                dtype      shape            meaning
+=================  =========  ===============  ==========================================================
+``range_image``    float32    (5, 64, W)       x, y, z, range, intensity per pixel; zero where empty
+``mask``           bool       (64, W)          pixel holds a LiDAR return
+``labels``         int64      (64, W)          class id per pixel (:data:`CLASS_NAMES`); :data:`IGNORE_INDEX`
+                                               where ``mask`` is false
+``index``          int64      (64, W)          index into ``points`` of the point shown in the pixel; -1 empty
+``image``          float32    (3, H, W)        RGB in [0, 1] (KITTI: the left colour camera, 375 x 1242)
+``corr_range_xy``  float32    (M, 2)           range-image positions (col + 0.5, row + 0.5) of the
+                                               correspondences (corner convention of ``fuseseg_geo``)
+``corr_image_xy``  float32    (M, 2)           their RGB-image positions (u + 0.5, v + 0.5), same convention
+``corr_mask``      bool       (M,)             true for a real correspondence (all true in one sample;
+                                               false only for ``collate``'s padding)
+``points``         float32    (N, 4)           the sweep as loaded: x, y, z, intensity (LiDAR frame)
+``point_labels``   int64      (N,)             class id per point; :data:`IGNORE_INDEX` for non-finite points
+``point_pixel``    int64      (N, 2)           (row, col) of the pixel each point falls in, -1 if none
+                                               (outside the field of view, non-finite): ``RangeImage.pixel``
+``calibration``    float64    (3, 4)           LiDAR -> image projection ``P2 @ R0_rect @ Tr_velo_to_cam``;
+                                               all zeros when the source has no camera
+``name``           str        -                the frame's name (``000000``, ``2011_09_26_0001_0000000010``)
+=================  =========  ===============  ==========================================================
+
+Correspondences: only range pixels whose point projects into the image (camera depth > 0 and inside the
+image) are kept, in row-major order of the range image, so ``M`` is the number of such pixels (about 19k on
+KITTI). A source without a camera (SqueezeSeg ``.npy``) has ``M = 0``, an all-zero image and an all-zero
+calibration; fusion models then receive no correspondence and must fall back to zero RGB features.
+
+Predictions go back to the sweep with ``point_pixel``: ``pred_points = pred[point_pixel[:, 0],
+point_pixel[:, 1]]`` where ``point_pixel[:, 0] >= 0`` (this is what ``RangeImage.pixels_to_points`` does).
+
+``collate`` stacks the fixed-size entries, pads the variable-length ones and adds masks:
+
+=================  =========  ===============  ==========================================================
+batch key          dtype      shape            padding
+=================  =========  ===============  ==========================================================
+``range_image``    float32    (B, 5, 64, W)    -
+``mask``           bool       (B, 64, W)       -
+``labels``         int64      (B, 64, W)       -
+``index``          int64      (B, 64, W)       -
+``image``          float32    (B, 3, H, W)     zeros at the bottom / right when image sizes differ
+``image_size``     int64      (B, 2)           (H, W) of each unpadded image
+``corr_range_xy``  float32    (B, M, 2)        zeros
+``corr_image_xy``  float32    (B, M, 2)        zeros
+``corr_mask``      bool       (B, M)           false
+``points``         float32    (B, N, 4)        zeros
+``point_labels``   int64      (B, N)           :data:`IGNORE_INDEX`
+``point_pixel``    int64      (B, N, 2)        -1
+``points_mask``    bool       (B, N)           false
+``calibration``    float64    (B, 3, 4)        -
+``name``           list[str]  B                -
+=================  =========  ===============  ==========================================================
+
+Padding images at the bottom and right keeps every ``corr_image_xy`` valid in the padded frame. A collated
+batch feeds the models directly::
+
+    logits = model(**{k: batch[k] for k in MODEL_INPUT_KEYS})
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, TypedDict
+
+import torch
+from torch import Tensor
+
+if TYPE_CHECKING:  # the geometry types are only needed for annotations; importing them is deferred
+    from fuseseg_geo import LidarCameraCalibration, RangeProjector
+
+__all__ = [
+    "CLASS_NAMES",
+    "IGNORE_INDEX",
+    "MODEL_INPUT_KEYS",
+    "NUM_CLASSES",
+    "Batch",
+    "Sample",
+    "build_sample",
+    "collate",
+    "empty_correspondences",
+    "validate_sample",
+]
+
+CLASS_NAMES: tuple[str, ...] = ("background", "car", "pedestrian", "cyclist")
+"""Class ids 0..3 as in SqueezeSeg (0 is "unknown / background")."""
+
+NUM_CLASSES: int = len(CLASS_NAMES)
+
+IGNORE_INDEX: int = -1
+"""Label of empty pixels, non-finite points and padding. Use it as ``CrossEntropyLoss(ignore_index=...)``;
+-1 (not 255) so that a label used as an index by mistake fails loudly instead of reading a wrong class."""
+
+MODEL_INPUT_KEYS: tuple[str, ...] = (
+    "range_image",
+    "mask",
+    "image",
+    "corr_range_xy",
+    "corr_image_xy",
+    "corr_mask",
+)
+"""The batch entries that are the keyword arguments of every fuseseg model's ``forward``."""
+
+_FIXED_KEYS = ("range_image", "mask", "labels", "index", "calibration")
+_PADDED: dict[str, tuple[str, int | float | bool]] = {
+    # key: (length group, padding value)
+    "corr_range_xy": ("corr", 0.0),
+    "corr_image_xy": ("corr", 0.0),
+    "corr_mask": ("corr", False),
+    "points": ("points", 0.0),
+    "point_labels": ("points", IGNORE_INDEX),
+    "point_pixel": ("points", -1),
+}
+SAMPLE_KEYS: tuple[str, ...] = (*_FIXED_KEYS, "image", *_PADDED, "name")
+
+
+class Sample(TypedDict):
+    """One frame; see the module docstring for the meaning, dtype and shape of every key."""
+
+    range_image: Tensor
+    mask: Tensor
+    labels: Tensor
+    index: Tensor
+    image: Tensor
+    corr_range_xy: Tensor
+    corr_image_xy: Tensor
+    corr_mask: Tensor
+    points: Tensor
+    point_labels: Tensor
+    point_pixel: Tensor
+    calibration: Tensor
+    name: str
+
+
+class Batch(TypedDict):
+    """A collated list of samples; see the module docstring for the shapes and the padding."""
+
+    range_image: Tensor
+    mask: Tensor
+    labels: Tensor
+    index: Tensor
+    image: Tensor
+    image_size: Tensor
+    corr_range_xy: Tensor
+    corr_image_xy: Tensor
+    corr_mask: Tensor
+    points: Tensor
+    point_labels: Tensor
+    point_pixel: Tensor
+    points_mask: Tensor
+    calibration: Tensor
+    name: list[str]
+
+
+_DTYPES: dict[str, torch.dtype] = {
+    "range_image": torch.float32,
+    "mask": torch.bool,
+    "labels": torch.int64,
+    "index": torch.int64,
+    "image": torch.float32,
+    "corr_range_xy": torch.float32,
+    "corr_image_xy": torch.float32,
+    "corr_mask": torch.bool,
+    "points": torch.float32,
+    "point_labels": torch.int64,
+    "point_pixel": torch.int64,
+    "calibration": torch.float64,
+}
+
+
+def validate_sample(sample: Sample) -> None:
+    """Check that ``sample`` has every key with the documented dtype and consistent shapes.
+
+    Args:
+        sample: a sample from any fuseseg data source.
+
+    Raises:
+        KeyError: a key is missing.
+        TypeError: an entry has the wrong type or dtype.
+        ValueError: shapes disagree with each other or with the schema, or labels are out of range.
+    """
+    missing = [k for k in SAMPLE_KEYS if k not in sample]
+    if missing:
+        raise KeyError(f"sample lacks the keys {missing}; expected all of {list(SAMPLE_KEYS)}")
+    if not isinstance(sample["name"], str):
+        raise TypeError(f"sample['name'] must be a str, got {type(sample['name']).__name__}")
+    for key, dtype in _DTYPES.items():
+        value = sample[key]  # type: ignore[literal-required]
+        if not isinstance(value, Tensor):
+            raise TypeError(f"sample[{key!r}] must be a torch.Tensor, got {type(value).__name__}")
+        if value.dtype != dtype:
+            raise TypeError(f"sample[{key!r}] must have dtype {dtype}, got {value.dtype}")
+    ri = sample["range_image"]
+    if ri.ndim != 3 or ri.shape[0] != 5:
+        raise ValueError(f"Invalid shape for range_image, expected 5xHxW. Got {tuple(ri.shape)}")
+    image = sample["image"]
+    if image.ndim != 3 or image.shape[0] != 3:
+        raise ValueError(f"Invalid shape for image, expected 3xHxW. Got {tuple(image.shape)}")
+    hw = tuple(ri.shape[1:])
+    m, n = sample["corr_mask"].shape[0], sample["points"].shape[0]
+    expected = {
+        "mask": hw,
+        "labels": hw,
+        "index": hw,
+        "corr_mask": (m,),
+        "corr_range_xy": (m, 2),
+        "corr_image_xy": (m, 2),
+        "points": (n, 4),
+        "point_labels": (n,),
+        "point_pixel": (n, 2),
+        "calibration": (3, 4),
+    }
+    entries: dict = dict(sample)
+    for key, shape in expected.items():
+        if tuple(entries[key].shape) != shape:
+            raise ValueError(f"Invalid shape for {key}, expected {shape}. Got {tuple(entries[key].shape)}")
+    labels = sample["labels"]
+    valid_labels = labels[sample["mask"]]
+    if valid_labels.numel() and (int(valid_labels.min()) < 0 or int(valid_labels.max()) >= NUM_CLASSES):
+        found = valid_labels.unique().tolist()
+        raise ValueError(f"labels of valid pixels must lie in [0, {NUM_CLASSES}), got {found}")
+    if bool((labels[~sample["mask"]] != IGNORE_INDEX).any()):
+        raise ValueError(f"labels of empty pixels must be IGNORE_INDEX ({IGNORE_INDEX})")
+
+
+def collate(samples: Sequence[Sample]) -> Batch:
+    """Batch samples: stack fixed-size entries, pad variable-length ones to a common length with masks.
+
+    Args:
+        samples: B >= 1 samples with equal range-image sizes (images may differ in size).
+
+    Returns:
+        the batch described in the module docstring.
+
+    Raises:
+        ValueError: ``samples`` is empty, or the range images differ in size.
+        KeyError: a sample lacks a key.
+
+    Example:
+        >>> from torch.utils.data import DataLoader
+        >>> loader = DataLoader(dataset, batch_size=4, collate_fn=collate)  # doctest: +SKIP
+    """
+    if len(samples) == 0:
+        raise ValueError("collate needs at least one sample, got an empty list")
+    for i, s in enumerate(samples):
+        missing = [k for k in SAMPLE_KEYS if k not in s]
+        if missing:
+            raise KeyError(f"sample {i} ({s.get('name', '?')}) lacks the keys {missing}")
+    shapes = {tuple(s["range_image"].shape) for s in samples}
+    if len(shapes) != 1:
+        raise ValueError(f"range images of one batch must have one shape, got {sorted(shapes)}")
+
+    batch: dict[str, object] = {k: torch.stack([s[k] for s in samples]) for k in _FIXED_KEYS}  # type: ignore[literal-required]
+
+    sizes = torch.tensor([tuple(s["image"].shape[1:]) for s in samples], dtype=torch.int64)
+    height, width = int(sizes[:, 0].max()), int(sizes[:, 1].max())
+    images = samples[0]["image"].new_zeros((len(samples), 3, height, width))
+    for i, s in enumerate(samples):
+        images[i, :, : s["image"].shape[1], : s["image"].shape[2]] = s["image"]
+    batch["image"], batch["image_size"] = images, sizes
+
+    lengths = {
+        "corr": max(int(s["corr_mask"].shape[0]) for s in samples),
+        "points": max(int(s["points"].shape[0]) for s in samples),
+    }
+    for key, (group, fill) in _PADDED.items():
+        batch[key] = _pad([s[key] for s in samples], lengths[group], fill)  # type: ignore[literal-required]
+    batch["points_mask"] = _pad(
+        [torch.ones(s["points"].shape[0], dtype=torch.bool) for s in samples], lengths["points"], False
+    )
+    batch["name"] = [s["name"] for s in samples]
+    return batch  # type: ignore[return-value]
+
+
+def _pad(tensors: list[Tensor], length: int, fill: int | float | bool) -> Tensor:
+    """Stack (L_i, ...) tensors into (B, length, ...) filled with ``fill`` past each L_i."""
+    first = tensors[0]
+    out = first.new_full((len(tensors), length, *first.shape[1:]), fill)
+    for i, t in enumerate(tensors):
+        out[i, : t.shape[0]] = t
+    return out
+
+
+def empty_correspondences() -> tuple[Tensor, Tensor, Tensor]:
+    """``(corr_range_xy (0, 2), corr_image_xy (0, 2), corr_mask (0,))`` for a source without a camera."""
+    return torch.zeros(0, 2), torch.zeros(0, 2), torch.zeros(0, dtype=torch.bool)
+
+
+def build_sample(
+    points: Tensor,
+    point_labels: Tensor,
+    image: Tensor,
+    calibration: LidarCameraCalibration,
+    *,
+    projector: RangeProjector,
+    name: str,
+    beam_ids: Tensor | None = None,
+) -> Sample:
+    """Project a labelled sweep and pair it with its image: the one path every camera source shares.
+
+    Non-finite points (NaN or inf in any of the four values) are kept in ``points`` so that indices still
+    match the file, but they are left out of the projection: their ``point_pixel`` is -1 and their label
+    :data:`IGNORE_INDEX`. An empty sweep (N = 0, or no finite point) gives an all-empty range image and M = 0.
+
+    Args:
+        points: (N, 4) float32 x, y, z, intensity in the LiDAR frame, in the sensor's scan order.
+        point_labels: (N,) int64 class ids.
+        image: (3, H, W) float32 RGB in [0, 1].
+        calibration: the LiDAR-camera calibration of ``image``.
+        projector: the range projector (64 x W, beam mode for FuseSeg).
+        name: the frame's name.
+        beam_ids: (N,) int64 beam ids if known (synthetic data); else recovered from the scan order.
+
+    Returns:
+        a :class:`Sample`.
+    """
+    if points.ndim != 2 or points.shape[1] != 4:
+        raise ValueError(f"Invalid shape for points of {name}, expected Nx4. Got {tuple(points.shape)}")
+    if point_labels.shape != points.shape[:1]:
+        raise ValueError(
+            f"Invalid shape for point_labels of {name}, expected ({points.shape[0]},). "
+            f"Got {tuple(point_labels.shape)}"
+        )
+    if image.ndim != 3 or image.shape[0] != 3:
+        raise ValueError(f"Invalid shape for image of {name}, expected 3xHxW. Got {tuple(image.shape)}")
+    points = points.to(torch.float32)
+    n = points.shape[0]
+    height, width = projector.height, projector.width
+    finite = torch.isfinite(points).all(dim=1)
+    kept = torch.nonzero(finite).squeeze(1)  # (K,) indices into the sweep
+
+    labels_out = point_labels.to(torch.int64).clone()
+    labels_out[~finite] = IGNORE_INDEX
+    point_pixel = torch.full((n, 2), -1, dtype=torch.int64)
+    if kept.numel() == 0:
+        # The projector cannot recover beams from nothing: an empty sweep is an all-empty frame.
+        data = torch.zeros(5, height, width)
+        mask = torch.zeros(height, width, dtype=torch.bool)
+        index = torch.full((height, width), -1, dtype=torch.int64)
+        corr = empty_correspondences()
+    else:
+        sub_beams = None if beam_ids is None else beam_ids[kept]
+        ri = projector(points[kept], beam_ids=sub_beams)
+        data, mask = ri.data.to(torch.float32), ri.mask
+        # Indices of the projected subset -> indices of the full sweep.
+        index = torch.where(mask, kept[ri.index.clamp(min=0)], torch.full_like(ri.index, -1))
+        point_pixel[kept] = ri.pixel
+        found = calibration.correspondences(ri, image_size=(int(image.shape[1]), int(image.shape[2])))
+        valid = found.valid
+        corr = (
+            found.range_xy[valid].to(torch.float32),
+            found.image_xy[valid].to(torch.float32),
+            torch.ones(int(valid.sum()), dtype=torch.bool),
+        )
+
+    labels = torch.full((height, width), IGNORE_INDEX, dtype=torch.int64)
+    labels[mask] = labels_out[index[mask]]
+    return Sample(
+        range_image=data,
+        mask=mask,
+        labels=labels,
+        index=index,
+        image=image.to(torch.float32),
+        corr_range_xy=corr[0],
+        corr_image_xy=corr[1],
+        corr_mask=corr[2],
+        points=points,
+        point_labels=labels_out,
+        point_pixel=point_pixel,
+        calibration=calibration.projection.to(torch.float64),
+        name=name,
+    )
