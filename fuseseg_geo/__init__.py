@@ -1,0 +1,37 @@
+"""fuseseg_geo: differentiable LiDAR-camera geometry for range-image fusion models.
+
+The data flow, one concept per module::
+
+    sweep (N, 4) --RangeProjector--> RangeImage (data, mask, index, pixel)
+    RangeImage + LidarCameraCalibration --> Correspondences (range_xy, image_xy, valid, depth)
+    Correspondences --SplineWarp.fit--> PolyharmonicSpline (FPS control points, once per batch)
+    features (B, C, h, w) --SplineWarp(features, field, sizes)--> features in the other frame
+"""
+
+__version__ = "0.1.0"
+
+from fuseseg_geo.beams import beam_ids_from_scan_order, median_beam_elevations
+from fuseseg_geo.calibration import Correspondences, LidarCameraCalibration, read_calibration_file
+from fuseseg_geo.range_image import RangeImage, RangeProjector
+from fuseseg_geo.sampling import farthest_point_sampling
+from fuseseg_geo.sensors import SensorSpec
+from fuseseg_geo.spline import PolyharmonicSpline, polyharmonic_kernel
+from fuseseg_geo.warp import SplineWarp, feature_pixel_centres, frame_to_grid
+
+__all__ = [
+    "Correspondences",
+    "LidarCameraCalibration",
+    "PolyharmonicSpline",
+    "RangeImage",
+    "RangeProjector",
+    "SensorSpec",
+    "SplineWarp",
+    "__version__",
+    "beam_ids_from_scan_order",
+    "farthest_point_sampling",
+    "feature_pixel_centres",
+    "frame_to_grid",
+    "median_beam_elevations",
+    "polyharmonic_kernel",
+    "read_calibration_file",
+]

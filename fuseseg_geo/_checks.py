@@ -1,0 +1,85 @@
+"""Argument validation shared by the public entries of :mod:`fuseseg_geo`.
+
+Every public function checks its tensors here so that a wrong input fails at the boundary with a message that
+names the argument, what was expected and what was given, instead of deep inside torch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = [
+    "as_tensor",
+    "check_finite",
+    "check_floating",
+    "check_mask",
+    "check_same_device",
+    "check_shape",
+]
+
+
+def as_tensor(value: Tensor | np.ndarray, name: str, dtype: torch.dtype | None = None) -> Tensor:
+    """Return ``value`` as a tensor (numpy arrays are accepted at the edges of the library)."""
+    if isinstance(value, Tensor):
+        return value if dtype is None else value.to(dtype)
+    if isinstance(value, np.ndarray):
+        tensor = torch.from_numpy(np.ascontiguousarray(value))
+        return tensor if dtype is None else tensor.to(dtype)
+    raise TypeError(f"{name} must be a torch.Tensor or numpy.ndarray, got {type(value).__name__}")
+
+
+def check_shape(tensor: Tensor, name: str, shape: Sequence[int | str | None]) -> None:
+    """Check ``tensor`` against a pattern such as ``("B", "N", 2)``.
+
+    Integers must match exactly, strings name a free dimension (equal strings must agree), ``None`` is free.
+    """
+    if not isinstance(tensor, Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(tensor).__name__}")
+    expected = "x".join(str(s) if s is not None else "*" for s in shape)
+    if tensor.ndim != len(shape):
+        raise ValueError(f"Invalid shape for {name}, expected {expected}. Got {tuple(tensor.shape)}")
+    bound: dict[str, int] = {}
+    for dim, want in zip(tensor.shape, shape):
+        if isinstance(want, int) and dim != want:
+            raise ValueError(f"Invalid shape for {name}, expected {expected}. Got {tuple(tensor.shape)}")
+        if isinstance(want, str) and bound.setdefault(want, dim) != dim:
+            raise ValueError(f"Invalid shape for {name}, expected {expected}. Got {tuple(tensor.shape)}")
+
+
+def check_floating(tensor: Tensor, name: str) -> None:
+    if not tensor.is_floating_point():
+        raise TypeError(f"{name} must be a floating point tensor, got dtype {tensor.dtype}")
+
+
+def check_finite(tensor: Tensor, name: str, mask: Tensor | None = None) -> None:
+    """Raise if ``tensor`` holds NaN or inf (only where ``mask`` is true, if given)."""
+    bad = ~torch.isfinite(tensor)
+    if mask is not None:
+        bad = bad & mask.reshape(mask.shape + (1,) * (bad.ndim - mask.ndim))
+    if bool(bad.any()):
+        raise ValueError(f"{name} holds {int(bad.sum())} non-finite values (NaN or inf); mask them out instead")
+
+
+def check_mask(mask: Tensor | None, name: str, shape: tuple[int, ...], device: torch.device) -> Tensor:
+    """Return a bool mask of ``shape`` (all true when ``mask`` is None)."""
+    if mask is None:
+        return torch.ones(shape, dtype=torch.bool, device=device)
+    if not isinstance(mask, Tensor):
+        raise TypeError(f"{name} must be a bool torch.Tensor, got {type(mask).__name__}")
+    if mask.dtype != torch.bool:
+        raise TypeError(f"{name} must have dtype torch.bool, got {mask.dtype}")
+    if tuple(mask.shape) != tuple(shape):
+        raise ValueError(f"Invalid shape for {name}, expected {tuple(shape)}. Got {tuple(mask.shape)}")
+    if mask.device != device:
+        raise ValueError(f"{name} is on {mask.device}, expected {device}")
+    return mask
+
+
+def check_same_device(tensors: dict[str, Tensor]) -> None:
+    devices = {name: t.device for name, t in tensors.items()}
+    if len(set(devices.values())) > 1:
+        raise ValueError(f"Tensors must share one device, got {devices}")

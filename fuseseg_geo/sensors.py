@@ -1,0 +1,203 @@
+"""Spinning LiDAR sensors as per-beam tables of inclination and height.
+
+Convention:
+    Beam ``b`` (0 = top beam) leaves the sensor at height ``heights_m[b]`` above the sensor origin with the
+    inclination ``inclinations_deg[b]``, so a return at horizontal distance ``rho = hypot(x, y)`` has
+    ``z = h_b + rho * tan(incl_b)``. The height matters: the HDL-64E's lasers sit 0.12-0.21 m above the origin, so
+    ``atan2(z, rho)`` alone spreads 1-2.4 degrees within one beam near the sensor and mixes neighbouring beams.
+    A point belongs to the beam minimising ``|incl_b - atan2(z - h_b, rho)|``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = ["SensorSpec"]
+
+# Fitted on the two bundled KITTI object frames (000000, 000001) with `SensorSpec.fit` on the scan-order beam ids
+# (least squares per beam with one outlier-rejection pass). Agrees with RangeDet's published KITTI table within
+# 1.2 mm and 0.012 deg; assigns 99.9996% of the bundled points to their scan-order beam.
+_KITTI_HDL64E_INCLINATIONS = (
+    1.9367, 1.5739, 1.3048, 0.8716, 0.5788, 0.1806, -0.0888, -0.4518, -0.8031, -1.2012, -1.4939, -1.8332,
+    -2.2075, -2.5466, -2.8738, -3.2359, -3.5393, -3.9358, -4.2155, -4.5881, -4.9138, -5.2507, -5.6106, -5.9583,
+    -6.3289, -6.6757, -6.9990, -7.2872, -7.6787, -8.0580, -8.3104, -8.7115, -9.0259, -9.5732, -10.0625,
+    -10.4708, -10.9570, -11.5992, -12.1150, -12.5620, -13.0408, -13.4846, -14.0485, -14.5976, -15.1888,
+    -15.6570, -16.1767, -16.5541, -17.1877, -17.7296, -18.3231, -18.7976, -19.3203, -19.7363, -20.2226,
+    -20.7886, -21.3179, -21.9351, -22.4378, -22.8562, -23.3225, -23.9715, -24.5062, -24.9991,
+)  # fmt: skip
+_KITTI_HDL64E_HEIGHTS = (
+    0.2091, 0.2086, 0.2083, 0.2077, 0.2073, 0.2068, 0.2065, 0.2060, 0.2056, 0.2051, 0.2048, 0.2044, 0.2039,
+    0.2036, 0.2032, 0.2028, 0.2025, 0.2021, 0.2018, 0.2015, 0.2011, 0.2008, 0.2005, 0.2001, 0.1998, 0.1995,
+    0.1992, 0.1990, 0.1986, 0.1984, 0.1981, 0.1978, 0.1258, 0.1254, 0.1251, 0.1248, 0.1244, 0.1240, 0.1236,
+    0.1232, 0.1229, 0.1226, 0.1223, 0.1219, 0.1215, 0.1213, 0.1209, 0.1207, 0.1204, 0.1199, 0.1196, 0.1194,
+    0.1191, 0.1188, 0.1186, 0.1183, 0.1179, 0.1176, 0.1174, 0.1171, 0.1169, 0.1166, 0.1163, 0.1160,
+)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class SensorSpec:
+    """A spinning LiDAR as a table of beams, top to bottom.
+
+    Args:
+        name: human-readable sensor name.
+        inclinations_deg: ``(num_beams,)`` beam inclinations in degrees, strictly decreasing (top beam first).
+        heights_m: ``(num_beams,)`` height of each beam's origin above the sensor origin, in metres.
+
+    Example:
+        >>> spec = SensorSpec.hdl64e()
+        >>> spec.num_beams, round(spec.inclinations_deg[0], 2), round(spec.inclinations_deg[-1], 2)
+        (64, 1.94, -25.0)
+    """
+
+    name: str
+    inclinations_deg: tuple[float, ...]
+    heights_m: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        incl = np.asarray(self.inclinations_deg, dtype=np.float64)
+        heights = np.asarray(self.heights_m, dtype=np.float64)
+        if incl.ndim != 1 or incl.size == 0:
+            raise ValueError(f"inclinations_deg must be a non-empty 1-D sequence, got shape {incl.shape}")
+        if heights.shape != incl.shape:
+            raise ValueError(f"heights_m must have one entry per beam ({incl.size}), got shape {heights.shape}")
+        if not (np.isfinite(incl).all() and np.isfinite(heights).all()):
+            raise ValueError(f"SensorSpec {self.name!r}: inclinations and heights must be finite")
+        if incl.size > 1 and not np.all(np.diff(incl) < 0):
+            raise ValueError(f"SensorSpec {self.name!r}: inclinations_deg must be strictly decreasing (top beam first)")
+        object.__setattr__(self, "inclinations_deg", tuple(float(v) for v in incl))
+        object.__setattr__(self, "heights_m", tuple(float(v) for v in heights))
+
+    @property
+    def num_beams(self) -> int:
+        return len(self.inclinations_deg)
+
+    # ----------------------------------------------------------------------------------------------- presets
+    @classmethod
+    def hdl64e(cls) -> SensorSpec:
+        """Velodyne HDL-64E as mounted in KITTI, fitted on the bundled KITTI frames (see module source)."""
+        return cls("Velodyne HDL-64E (KITTI)", _KITTI_HDL64E_INCLINATIONS, _KITTI_HDL64E_HEIGHTS)
+
+    @classmethod
+    def vlp16(cls) -> SensorSpec:
+        """Velodyne VLP-16 (Puck), from the VLP-16 User Manual (63-9243 Rev. E), table 9-1.
+
+        Vertical angles -15..+15 deg in 2 deg steps; vertical corrections from -11.2 mm (+15 deg) to +11.2 mm
+        (-15 deg).
+        """
+        incl = tuple(float(a) for a in range(15, -16, -2))
+        # The manual's vertical correction is -0.7467 mm per degree of inclination (e.g. +15 deg: -11.2 mm).
+        heights = tuple(round(-a * 0.7467, 1) / 1000.0 for a in incl)
+        return cls("Velodyne VLP-16", incl, heights)
+
+    @classmethod
+    def vlp32c(cls) -> SensorSpec:
+        """Velodyne VLP-32C (Ultra Puck), from the VLP-32C User Manual (63-9325 Rev. B), table 9-2.
+
+        The VLP-32C's manual lists no vertical offsets (its beams share one optical origin): heights are zero.
+        """
+        incl = (
+            15.0, 10.333, 7.0, 4.667, 3.333, 2.333, 1.667, 1.333, 1.0, 0.667, 0.333, 0.0, -0.333, -0.667, -1.0,
+            -1.333, -1.667, -2.0, -2.333, -2.667, -3.0, -3.333, -3.667, -4.0, -4.667, -5.333, -6.148, -7.254,
+            -8.843, -11.31, -15.639, -25.0,
+        )  # fmt: skip
+        return cls("Velodyne VLP-32C", incl, (0.0,) * len(incl))
+
+    @classmethod
+    def os1_64(cls) -> SensorSpec:
+        """Ouster OS1-64 (Gen 1), nominal beam altitude angles from the Ouster software user manual.
+
+        The nominal table spans +16.611 to -16.611 deg in uniform steps; Ouster's beams share one origin on the
+        sensor axis (the 15.806 mm ``lidar_origin_to_beam_origin`` is radial, not vertical): heights are zero.
+        Real units carry their own calibrated ``beam_altitude_angles``: fit or pass those for best results.
+        """
+        incl = tuple(float(v) for v in np.linspace(16.611, -16.611, 64))
+        return cls("Ouster OS1-64", incl, (0.0,) * 64)
+
+    # --------------------------------------------------------------------------------------------- fitting
+    @classmethod
+    def fit(
+        cls,
+        points: Tensor | np.ndarray,
+        beam_ids: Tensor | np.ndarray,
+        name: str = "fitted",
+        num_beams: int | None = None,
+    ) -> SensorSpec:
+        r"""Fit a beam table from a sweep whose beam ids are known (e.g. from the scan order).
+
+        Per beam, least squares of ``z = h_b + rho * tan(incl_b)``, then one refit on the points whose residual
+        is below three median absolute residuals (+2 cm), which removes the few returns that the scan-order rule
+        attributes to a neighbouring beam at its start or end.
+
+        Args:
+            points: :math:`(N, C)`, :math:`C \ge 3`, columns x, y, z.
+            beam_ids: :math:`(N,)` integer beam ids in ``[0, num_beams)``.
+            name: the name of the fitted sensor.
+            num_beams: number of beams; defaults to ``max(beam_ids) + 1``.
+
+        Raises:
+            ValueError: a beam has fewer than 2 finite points, or the fitted inclinations are not decreasing.
+        """
+        xyz = _numpy_xyz(points, "points")
+        ids = beam_ids.detach().cpu().numpy() if isinstance(beam_ids, Tensor) else np.asarray(beam_ids)
+        if ids.shape != (xyz.shape[0],):
+            raise ValueError(f"Invalid shape for beam_ids, expected ({xyz.shape[0]},). Got {ids.shape}")
+        num_beams = int(ids.max()) + 1 if num_beams is None and ids.size else (num_beams or 0)
+        rho = np.hypot(xyz[:, 0], xyz[:, 1])
+        finite = np.isfinite(xyz).all(1) & (rho > 0)
+        incl, heights = [], []
+        for b in range(num_beams):
+            sel = finite & (ids == b)
+            if sel.sum() < 2:
+                raise ValueError(f"beam {b} has {int(sel.sum())} finite points; at least 2 are needed to fit it")
+            design = np.stack([np.ones(sel.sum()), rho[sel]], 1)
+            coef = np.linalg.lstsq(design, xyz[sel, 2], rcond=None)[0]
+            resid = np.abs(xyz[sel, 2] - design @ coef)
+            keep = resid < 3 * np.median(resid) + 0.02
+            if keep.sum() >= 2:
+                coef = np.linalg.lstsq(design[keep], xyz[sel, 2][keep], rcond=None)[0]
+            heights.append(float(coef[0]))
+            incl.append(float(np.degrees(np.arctan(coef[1]))))
+        return cls(name, tuple(incl), tuple(heights))
+
+    def assign_beams(self, points: Tensor | np.ndarray) -> Tensor | np.ndarray:
+        r"""Beam id of every point from the table (for points that carry no scan order).
+
+        Args:
+            points: :math:`(N, C)`, :math:`C \ge 3`, columns x, y, z.
+
+        Returns:
+            :math:`(N,)` int64, the beam minimising ``|incl_b - atan2(z - h_b, rho)|``; -1 for non-finite points.
+            Same kind (tensor / array) and device as ``points``.
+        """
+        is_tensor = isinstance(points, Tensor)
+        xyz = _torch_xyz(points, "points")
+        incl = torch.tensor(self.inclinations_deg, dtype=torch.float64, device=xyz.device).deg2rad()
+        heights = torch.tensor(self.heights_m, dtype=torch.float64, device=xyz.device)
+        rho = torch.hypot(xyz[:, 0], xyz[:, 1])
+        ids = torch.empty(xyz.shape[0], dtype=torch.int64, device=xyz.device)
+        chunk = 1 << 16  # bounds the (chunk, num_beams) temporary
+        for start in range(0, xyz.shape[0], chunk):
+            z, r = xyz[start : start + chunk, 2:3], rho[start : start + chunk, None]
+            elevation = torch.atan2(z - heights, r)
+            ids[start : start + chunk] = (elevation - incl).abs().argmin(1)
+        ids[~torch.isfinite(xyz).all(1)] = -1
+        return ids if is_tensor else ids.numpy()
+
+
+def _numpy_xyz(points: Tensor | np.ndarray, name: str) -> np.ndarray:
+    array = points.detach().cpu().numpy() if isinstance(points, Tensor) else np.asarray(points)
+    if array.ndim != 2 or array.shape[1] < 3:
+        raise ValueError(f"Invalid shape for {name}, expected Nx3 or wider (x, y, z, ...). Got {array.shape}")
+    return array[:, :3].astype(np.float64)
+
+
+def _torch_xyz(points: Tensor | np.ndarray | Sequence[Sequence[float]], name: str) -> Tensor:
+    tensor = points if isinstance(points, Tensor) else torch.as_tensor(np.asarray(points))
+    if tensor.ndim != 2 or tensor.shape[1] < 3:
+        raise ValueError(f"Invalid shape for {name}, expected Nx3 or wider (x, y, z, ...). Got {tuple(tensor.shape)}")
+    return tensor[:, :3].to(torch.float64)

@@ -1,0 +1,308 @@
+r"""Batched polyharmonic spline interpolation in the plane.
+
+.. math::
+
+    f(x) = \sum_i w_i \, \phi(\lVert x - c_i \rVert) + a_0 + a_1 x_1 + a_2 x_2, \qquad
+    \phi(r) = r^k \;(k \text{ odd}), \quad \phi(r) = r^k \log r \;(k \text{ even}),
+
+with the side conditions :math:`\sum_i w_i = 0, \sum_i w_i c_i = 0`. Order 1 (:math:`\phi(r) = r`) is the
+FuseSeg warp (FACTS "The feature warp"), order 2 the thin-plate spline of kornia / TF Addons.
+
+Where this departs from kornia's ``get_tps_transform`` / ``warp_points_tps`` (kornia 0.9), and why:
+
+- any order, not only the thin-plate kernel, and a ``mask`` of valid centres, so that samples with different
+  numbers of correspondences batch together (a masked centre gets an identity row and a zero weight);
+- centres and queries are normalised per sample (masked mean, largest radius) before the solve. The interpolant
+  is invariant to it (the :math:`r^k \log s` term a rescaling adds is a polynomial the side conditions absorb),
+  but in pixel units the order-2 system has a condition number around 1e6;
+- the solve runs in float64 with ``lu_factor`` / ``lu_solve``: torch 2.13's batched ``linalg.solve`` (which
+  kornia calls) hangs on 2 threads past ~150 x 150 (pytorch issues 142815 / 141358);
+- evaluation runs in query tiles of ``(B, T, N)`` instead of kornia's ``(B, Q, N, 2)`` difference tensor:
+  memory stays flat and it is faster;
+- regularisation adds :math:`\sigma \lambda I` with the sign :math:`\sigma` that makes :math:`\sigma \phi`
+  conditionally positive definite, so it smooths for every order (TF Addons adds :math:`+\lambda I`, which
+  sharpens order 1, :math:`\phi = r` being conditionally *negative* definite, and turns singular at some
+  :math:`\lambda`). :math:`\lambda` acts in the normalised frame.
+
+Degenerate but legal input (documented behaviour, tested):
+
+- duplicate valid centres: the first occurrence is kept, later ones are masked out;
+- fewer than 3 valid centres, or all valid centres collinear: the affine part is not determined; such a sample's
+  spline is marked ``valid = False`` and evaluates to zero everywhere.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from fuseseg_geo._checks import check_finite, check_floating, check_mask, check_same_device, check_shape
+
+__all__ = ["PolyharmonicSpline", "polyharmonic_kernel"]
+
+QUERY_TILE_ELEMENTS = 1 << 20  # kernel entries per evaluation tile (B * T * N): flat memory, ~2.5x faster than
+# one (B, Q, N) block at N = 384 here
+_COLLINEAR_TOL = 1e-10  # on det / trace^2 of the normalised centres' covariance (1/4 for an isotropic cloud)
+
+
+def _regularization_sign(order: int) -> float:
+    """Sign that makes ``sign * phi`` conditionally positive definite (``phi = r^k`` or ``r^k log r``)."""
+    power = (order + 1) // 2 if order % 2 else order // 2 + 1
+    return -1.0 if power % 2 else 1.0
+
+
+def polyharmonic_kernel(squared_distance: Tensor, order: int) -> Tensor:
+    r""":math:`\phi(r)` from :math:`r^2`, zero (with a zero gradient) at :math:`r = 0`.
+
+    Negative inputs (round-off of a matrix-product distance) count as zero.
+
+    Args:
+        squared_distance: :math:`(*)` squared distances.
+        order: the order :math:`k \ge 1`.
+    """
+    # The clamp keeps sqrt / log finite at r = 0, and its zero gradient there is the right subgradient.
+    tiny = torch.finfo(squared_distance.dtype).tiny
+    clamped = squared_distance.clamp_min(tiny)
+    if order % 2:
+        return clamped.sqrt() if order == 1 else clamped.pow(order / 2)
+    return 0.5 * clamped.pow(order // 2) * clamped.log()  # r^k log r = 0.5 r^k log r^2
+
+
+def _polyharmonic_kernel_(squared_distance: Tensor, order: int) -> Tensor:
+    """In-place :func:`polyharmonic_kernel`, for evaluation without autograd (saves two full passes)."""
+    squared_distance.clamp_min_(torch.finfo(squared_distance.dtype).tiny)
+    if order % 2:
+        return squared_distance.sqrt_() if order == 1 else squared_distance.pow_(order / 2)
+    log = squared_distance.log()
+    return squared_distance.pow_(order // 2).mul_(log).mul_(0.5)
+
+
+def _pairwise_squared(a: Tensor, b: Tensor) -> Tensor:
+    """``(B, P, Q)`` squared distances from explicit differences (no |a|^2 + |b|^2 - 2ab cancellation)."""
+    dx = a[:, :, None, 0] - b[:, None, :, 0]
+    dy = a[:, :, None, 1] - b[:, None, :, 1]
+    return dx * dx + dy * dy
+
+
+class PolyharmonicSpline:
+    r"""A fitted polyharmonic spline :math:`\mathbb{R}^2 \to \mathbb{R}^D` per batch sample.
+
+    Build one with :meth:`fit`; the constructor takes the fitted state as plain tensors so that a fit made outside
+    an exported graph can be fed into it (ONNX has no linear solve).
+
+    Args:
+        centers: :math:`(B, N, 2)` centres in the caller's frame.
+        weights: :math:`(B, N, D)` kernel weights (zero for masked centres).
+        affine: :math:`(B, 3, D)` coefficients of ``[1, x, y]`` in the normalised frame.
+        offset: :math:`(B, 1, 2)` normalisation offset, ``x_normalised = (x - offset) / scale``.
+        scale: :math:`(B, 1, 1)` normalisation scale.
+        order: the order :math:`k`.
+        valid: :math:`(B,)` bool, false for samples whose fit was degenerate (they evaluate to zero).
+    """
+
+    def __init__(
+        self,
+        centers: Tensor,
+        weights: Tensor,
+        affine: Tensor,
+        offset: Tensor,
+        scale: Tensor,
+        order: int = 1,
+        valid: Tensor | None = None,
+    ) -> None:
+        self.centers = centers
+        self.weights = weights
+        self.affine = affine
+        self.offset = offset
+        self.scale = scale
+        self.order = int(order)
+        self.valid = (
+            valid if valid is not None else torch.ones(centers.shape[0], dtype=torch.bool, device=centers.device)
+        )
+
+    @property
+    def num_centers(self) -> int:
+        return int(self.centers.shape[1])
+
+    def __repr__(self) -> str:
+        batch, num, _ = self.centers.shape
+        return f"PolyharmonicSpline(order={self.order}, batch={batch}, centers={num}, dims={self.weights.shape[-1]})"
+
+    @classmethod
+    def fit(
+        cls,
+        centers: Tensor,
+        values: Tensor,
+        order: int = 1,
+        regularization: float = 0.0,
+        mask: Tensor | None = None,
+    ) -> PolyharmonicSpline:
+        r"""Fit the spline that interpolates ``values`` at ``centers``.
+
+        Args:
+            centers: :math:`(B, N, 2)` float centres.
+            values: :math:`(B, N, D)` values at the centres, same dtype and device.
+            order: kernel order :math:`k \ge 1`; 1 is FuseSeg's :math:`\phi(r) = r`, 2 the thin-plate spline.
+            regularization: :math:`\lambda \ge 0`; 0 interpolates exactly, larger values smooth.
+            mask: :math:`(B, N)` bool, false for centres to ignore (padding). A masked centre does not change
+                the result: the fit equals the fit on the valid subset.
+
+        Returns:
+            the fitted :class:`PolyharmonicSpline`, differentiable with respect to ``centers`` and ``values``.
+
+        Example:
+            >>> c = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]])
+            >>> v = torch.tensor([[[0.0], [1.0], [1.0], [3.0]]])
+            >>> spline = PolyharmonicSpline.fit(c, v)
+            >>> torch.allclose(spline(c), v, atol=1e-5)
+            True
+        """
+        check_shape(centers, "centers", ("B", "N", 2))
+        check_floating(centers, "centers")
+        if not isinstance(values, Tensor) or values.ndim != 3 or values.shape[:2] != centers.shape[:2]:
+            got = tuple(values.shape) if isinstance(values, Tensor) else type(values).__name__
+            raise ValueError(f"Invalid shape for values, expected {tuple(centers.shape[:2])}xD. Got {got}")
+        if values.dtype != centers.dtype:
+            raise TypeError(f"values must have the dtype of centers ({centers.dtype}), got {values.dtype}")
+        check_same_device({"centers": centers, "values": values})
+        if not isinstance(order, int) or isinstance(order, bool) or order < 1:
+            raise ValueError(f"order must be an int >= 1, got {order!r}")
+        if not (float(regularization) >= 0.0):
+            raise ValueError(f"regularization must be >= 0, got {regularization!r}")
+        batch, num, dims = values.shape
+        valid = check_mask(mask, "mask", (batch, num), centers.device)
+        check_finite(centers, "centers", valid)
+        check_finite(values, "values", valid)
+
+        work = torch.float64  # see the module docstring: the solve is cheap and float32 costs accuracy here
+        zero = torch.zeros((), dtype=centers.dtype, device=centers.device)
+        c = torch.where(valid[..., None], centers, zero).to(work)
+        v = torch.where(valid[..., None], values, zero).to(work)
+        track = torch.is_grad_enabled() and (centers.requires_grad or values.requires_grad)
+
+        # Later duplicates of a valid centre are dropped: identical rows would make the system singular.
+        with torch.no_grad():
+            squared = _pairwise_squared(c, c)
+            pair = valid[:, :, None] & valid[:, None, :]
+            earlier = torch.ones(num, num, dtype=torch.bool, device=c.device).tril_(-1)
+            valid = valid & ~((squared == 0) & earlier & pair).any(-1)
+            pair = valid[:, :, None] & valid[:, None, :]
+
+            count = valid.sum(1).clamp_min(1).to(work)  # (B,)
+            weight = valid.to(work)[..., None]
+            offset = (c * weight).sum(1, keepdim=True) / count[:, None, None]  # (B, 1, 2)
+            radius = ((c - offset).norm(dim=-1) * valid).amax(1).reshape(batch, 1, 1)
+            # The interpolant does not depend on offset and scale: they stay out of the autograd graph.
+            scale = torch.where(radius > 0, radius, torch.ones_like(radius))
+            centred = (c - offset) / scale * weight
+            cov = centred.transpose(1, 2) @ centred / count[:, None, None]
+            trace = cov.diagonal(dim1=1, dim2=2).sum(-1)
+            sample_ok = (valid.sum(1) >= 3) & (torch.linalg.det(cov) > _COLLINEAR_TOL * trace.square())
+        normalised = (c - offset) / scale
+
+        # The saddle-point system [[K + sigma lambda I, P], [P^T, 0]] is built in one buffer: on CPU each fresh
+        # (B, N, N) float64 temporary costs more than the LU factorisation itself.
+        diagonal = torch.where(valid, _regularization_sign(order) * float(regularization), 1.0).to(work)
+        system = torch.zeros(batch, num + 3, num + 3, dtype=work, device=c.device)
+        if track:
+            kernel = polyharmonic_kernel(_pairwise_squared(normalised, normalised), order)
+            system[:, :num, :num] = torch.where(pair, kernel, 0.0) + torch.diag_embed(diagonal)
+        else:
+            kernel = _polyharmonic_kernel_(squared.div_(scale.square()), order).masked_fill_(~pair, 0.0)
+            kernel.diagonal(dim1=1, dim2=2).copy_(diagonal)  # phi(0) = 0, so this adds sigma * lambda
+            system[:, :num, :num] = kernel
+        system[:, :num, num] = weight[..., 0]
+        system[:, :num, num + 1 :] = normalised * weight
+        system[:, num:, :num] = system[:, :num, num:].transpose(1, 2)
+        rhs = torch.cat([v * weight, torch.zeros(batch, 3, dims, dtype=work, device=c.device)], 1)
+        if not bool(sample_ok.all()):  # a degenerate sample solves the identity system for zeros
+            bad = ~sample_ok
+            system[bad] = torch.eye(num + 3, dtype=work, device=c.device)
+            rhs[bad] = 0.0
+
+        lu, pivots = torch.linalg.lu_factor(system)
+        solution = torch.linalg.lu_solve(lu, pivots, rhs)
+        out_dtype = centers.dtype
+        return cls(
+            centers=centers,
+            weights=solution[:, :num].to(out_dtype),
+            affine=solution[:, num:].to(out_dtype),
+            offset=offset.to(out_dtype),
+            scale=scale.to(out_dtype),
+            order=order,
+            valid=sample_ok,
+        )
+
+    def __call__(self, queries: Tensor) -> Tensor:
+        r"""Evaluate at ``queries``.
+
+        Args:
+            queries: :math:`(B, Q, 2)` points, dtype and device of the centres.
+
+        Returns:
+            :math:`(B, Q, D)` values; zero for samples with ``valid == False``.
+        """
+        check_shape(queries, "queries", (self.centers.shape[0], "Q", 2))
+        if queries.dtype != self.weights.dtype:
+            raise TypeError(f"queries must have dtype {self.weights.dtype}, got {queries.dtype}")
+        # Masked centres carry zero weight, but their coordinates may be NaN padding: neutralise them.
+        centers = torch.nan_to_num((self.centers - self.offset) / self.scale, nan=0.0, posinf=0.0, neginf=0.0)
+        normalised = (queries - self.offset) / self.scale
+        track = torch.is_grad_enabled() and any(
+            t.requires_grad for t in (queries, self.centers, self.weights, self.affine)
+        )
+        if track or centers.dtype == torch.float64:
+            radial = self._radial_reference(normalised, centers)
+        else:
+            radial = self._radial_fast(normalised, centers)
+        affine = self.affine
+        if track:
+            return (
+                radial + affine[:, 0:1] + normalised[..., 0:1] * affine[:, 1:2] + normalised[..., 1:2] * affine[:, 2:3]
+            )
+        # In place on the radial part: every fresh (B, Q, D) temporary costs page faults on CPU.
+        return (
+            radial.add_(affine[:, 0:1])
+            .addcmul_(normalised[..., 0:1], affine[:, 1:2])
+            .addcmul_(normalised[..., 1:2], affine[:, 2:3])
+        )
+
+    def _tile(self, batch: int, num_queries: int) -> int:
+        return max(1, min(num_queries, QUERY_TILE_ELEMENTS // max(1, batch * self.num_centers)))
+
+    def _radial_reference(self, normalised: Tensor, centers: Tensor) -> Tensor:
+        """Kernel part from explicit differences, differentiable: the float64 and autograd path."""
+        batch, num_queries = normalised.shape[:2]
+        tile = self._tile(batch, num_queries)
+        blocks = [
+            polyharmonic_kernel(_pairwise_squared(normalised[:, start : start + tile], centers), self.order)
+            @ self.weights
+            for start in range(0, num_queries, tile)
+        ]
+        if not blocks:
+            return normalised.new_zeros(batch, 0, self.weights.shape[-1])
+        return torch.cat(blocks, 1) if len(blocks) > 1 else blocks[0]
+
+    def _radial_fast(self, normalised: Tensor, centers: Tensor) -> Tensor:
+        """Kernel part without autograd, in reused tile buffers; ``(B, Q, D)`` (a transposed view)."""
+        batch, num_queries = normalised.shape[:2]
+        # Squared distances as one product of augmented coordinates, [q, |q|^2, 1] . [-2c, 1, |c|^2]: ~4x faster
+        # than explicit differences. In the normalised frame (|q|, |c| ~ 1) its float32 round-off is ~1e-7 in
+        # r^2, which moves order-1 warps of the real KITTI frames by < 0.01 px (tests/geo/test_spline.py).
+        centers_aug = torch.cat(
+            [-2.0 * centers, torch.ones_like(centers[..., :1]), centers.square().sum(-1, keepdim=True)], -1
+        ).transpose(1, 2)
+        query_aug = normalised.new_empty(batch, num_queries, 4)
+        query_aug[..., :2] = normalised
+        torch.sum(normalised.square(), -1, out=query_aug[..., 2])
+        query_aug[..., 3] = 1.0
+        tile = self._tile(batch, num_queries)
+        buffer = normalised.new_empty(batch, min(tile, num_queries), self.num_centers)
+        weights_t = self.weights.transpose(1, 2)  # (B, D, N): the wide (D, T) product beats (T, D) for D = 2
+        radial = normalised.new_empty(batch, self.weights.shape[-1], num_queries)
+        for start in range(0, num_queries, tile):
+            stop = min(start + tile, num_queries)
+            squared = torch.bmm(query_aug[:, start:stop], centers_aug, out=buffer[:, : stop - start])
+            kernel = _polyharmonic_kernel_(squared, self.order)
+            torch.bmm(weights_t, kernel.transpose(1, 2), out=radial[:, :, start:stop])
+        return radial.transpose(1, 2)
