@@ -1,0 +1,241 @@
+"""FuseSeg: SqueezeSeg fused with warped MobileNetV2 features (``../shared/FACTS.md``, sections "The feature warp"
+and "FuseSeg (RGB branch and fusion)").
+
+The RGB branch (:class:`~fuseseg.models.mobilenetv2.MobileNetV2`) runs on the camera image; the outputs of its
+layers 7, 14 and 19 (``features[6]``, ``features[13]``, ``features[18]``: 32, 96 and 1280 channels) are warped into
+the range view at the resolutions of Fire2, Fire4 and Fire7 (64 x W/4, 64 x W/8, 64 x W/16) and concatenated with
+those layers' outputs, so Fire3, Fire5 and Fire8 take 128 + 32, 256 + 96 and 384 + 1280 channels. The warp is one
+:class:`fuseseg_geo.SplineWarp` fit per batch (control points by farthest point sampling on the range-image
+positions of the correspondences, a polyharmonic spline range frame -> image frame), reused for the three levels.
+
+Convention:
+    Positions use :mod:`fuseseg_geo`'s corner convention: ``corr_range_xy = (col + 0.5, row + 0.5)`` in the
+    64 x W range frame, ``corr_image_xy`` in the Hi x Wi image frame (``uv + 0.5`` of the raw KITTI projection).
+    The warp's target frame is the range frame, its source frame the image frame.
+
+Squeeze before warp (on by default): bilinear sampling is linear per channel and zero outside the image, so the
+RGB slice ``W_rgb`` of the consuming Fire's 1x1 squeeze commutes with it:
+``squeeze([f_range; warp(f_rgb)]) = W_range f_range + warp(W_rgb f_rgb) + b``. Applying ``W_rgb`` first on the
+12 x 39 map samples 64 channels instead of 1280 at Fire7 (and 16 instead of 32, 32 instead of 96 at Fire2, Fire4).
+The parameters are the same either way; ``squeeze_before_warp=False`` runs the plain concatenation.
+
+FuseSeg R-RGB (``rgb_input="range_view"``, FACTS "Baselines"): the RGB *image* is warped into the range view
+(64 x W, the same fitted spline), then the RGB branch runs on that. Its parameters are FuseSeg's. Stride mapping:
+the range view keeps all 64 rows, so the RGB branch strides like the range branch, on the width only, and its stem
+does not stride: ``strides = (1, (1, 2), (1, 2), (1, 2), (1, 2))``. Then ``features[6]``, ``[13]``, ``[18]`` come out
+at exactly 64 x W/4, W/8, W/16, the resolutions of Fire2, Fire4, Fire7, and are concatenated as they are (a
+bilinear resize is applied only if another ``fused_layers`` choice makes the sizes differ).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from os import PathLike
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from fuseseg.models._checks import check_inputs, unpack_batch
+from fuseseg.models.fire import Fire
+from fuseseg.models.mobilenetv2 import LAYER_CHANNELS, MobileNetV2
+from fuseseg.models.squeezeseg import FUSABLE_LAYERS, SqueezeSeg
+from fuseseg_geo import PolyharmonicSpline, SplineWarp
+
+__all__ = ["PAPER_FUSED_LAYERS", "RANGE_VIEW_STRIDES", "FuseSeg"]
+
+#: The paper's fusion: range-branch layer -> MobileNetV2 ``features`` index whose output is concatenated after it.
+PAPER_FUSED_LAYERS: dict[str, int] = {"fire2": 6, "fire4": 13, "fire7": 18}
+#: MobileNetV2 strides of FuseSeg R-RGB (see the module docstring).
+RANGE_VIEW_STRIDES: tuple[tuple[int, int], ...] = ((1, 1), (1, 2), (1, 2), (1, 2), (1, 2))
+
+
+class FuseSeg(nn.Module):
+    """FuseSeg (Krispel et al., WACV 2020) and its R-RGB baseline.
+
+    Args:
+        num_classes: number of classes (FACTS: 4).
+        num_control_points: control points of the spline warp (FACTS: 48 is the paper's choice).
+        order: order of the polyharmonic spline (FACTS: first order).
+        regularization: smoothing of the spline fit (0: exact interpolation at the control points).
+        fused_layers: the range-branch layers after which RGB features are concatenated, either names of the
+            paper's layers (``"fire2"``, ``"fire4"``, ``"fire7"``, taking ``features[6]``, ``[13]``, ``[18]``) or a
+            mapping from a layer of :data:`~fuseseg.models.squeezeseg.FUSABLE_LAYERS` to a ``features`` index.
+        rgb_weights: path to a torchvision ``mobilenet_v2`` ImageNet state dict for the RGB branch (``None``:
+            random initialisation, with a warning).
+        squeeze_before_warp: apply the RGB slice of the consuming squeeze before the warp (same result, faster).
+        rgb_input: ``"image"`` (FuseSeg) or ``"range_view"`` (FuseSeg R-RGB).
+        crf: apply the recurrent CRF.
+        crf_iterations: mean-field iterations (FACTS: 3).
+        dropout: drop probability before conv14 (FACTS: keep 0.5).
+
+    Shape:
+        - range_image: ``(B, 5, 64, W)`` raw x, y, z, range, intensity, ``W`` a multiple of 16
+        - mask: ``(B, 64, W)`` bool
+        - image: ``(B, 3, Hi, Wi)`` RGB in [0, 1], ``Hi, Wi >= 32`` for ``rgb_input="image"``
+        - corr_range_xy, corr_image_xy: ``(B, M, 2)``; corr_mask: ``(B, M)`` bool (padding false)
+        - Output: ``(B, num_classes, 64, W)`` logits
+
+    Example:
+        >>> import warnings
+        >>> with warnings.catch_warnings():
+        ...     warnings.simplefilter("ignore")
+        ...     model = FuseSeg(num_control_points=4).eval()
+        >>> xy = torch.rand(1, 50, 2) * torch.tensor([64.0, 64.0])
+        >>> model(torch.rand(1, 5, 64, 64), None, torch.rand(1, 3, 64, 64), xy, xy).shape
+        torch.Size([1, 4, 64, 64])
+    """
+
+    def __init__(
+        self,
+        num_classes: int = 4,
+        *,
+        num_control_points: int = 48,
+        order: int = 1,
+        regularization: float = 0.0,
+        fused_layers: Sequence[str] | Mapping[str, int] = tuple(PAPER_FUSED_LAYERS),
+        rgb_weights: str | PathLike[str] | None = None,
+        squeeze_before_warp: bool = True,
+        rgb_input: Literal["image", "range_view"] = "image",
+        crf: bool = True,
+        crf_iterations: int = 3,
+        dropout: float = 0.5,
+    ) -> None:
+        super().__init__()
+        if isinstance(fused_layers, Mapping):
+            fusion = {str(k): int(v) for k, v in fused_layers.items()}
+        else:
+            unknown = [name for name in fused_layers if name not in PAPER_FUSED_LAYERS]
+            if unknown:
+                raise ValueError(
+                    f"fused_layers {unknown} have no default RGB layer: use names among {sorted(PAPER_FUSED_LAYERS)} "
+                    f"or a mapping such as {{'fire6': 13}}"
+                )
+            fusion = {name: PAPER_FUSED_LAYERS[name] for name in fused_layers}
+        if not fusion:
+            raise ValueError("fused_layers is empty: FuseSeg fuses at least one layer (use SqueezeSeg for none)")
+        bad = [k for k in fusion if k not in FUSABLE_LAYERS]
+        if bad:
+            raise ValueError(f"Cannot fuse after {bad}: expected layers among {sorted(FUSABLE_LAYERS)}")
+        if any(not 0 <= i < len(LAYER_CHANNELS) for i in fusion.values()):
+            raise ValueError(f"MobileNetV2 features indices must lie in 0..{len(LAYER_CHANNELS) - 1}. Got {fusion}")
+        if rgb_input not in ("image", "range_view"):
+            raise ValueError(f"rgb_input must be 'image' or 'range_view'. Got {rgb_input!r}")
+        self.num_classes = num_classes
+        self.fused_layers = fusion
+        self.rgb_input = rgb_input
+        self.squeeze_before_warp = squeeze_before_warp
+        self.range_branch = SqueezeSeg(
+            num_classes,
+            crf=crf,
+            crf_iterations=crf_iterations,
+            dropout=dropout,
+            fusion_channels={k: LAYER_CHANNELS[i] for k, i in fusion.items()},
+        )
+        self._rgb_layers = tuple(sorted(set(fusion.values())))
+        self.rgb_branch = MobileNetV2(
+            weights=rgb_weights,
+            return_layers=self._rgb_layers,
+            include_classifier=False,
+            strides=(2, 2, 2, 2, 2) if rgb_input == "image" else RANGE_VIEW_STRIDES,
+        )
+        self.warp = SplineWarp(num_control_points=num_control_points, order=order, regularization=regularization)
+        self.num_control_points = num_control_points
+        self.order = order
+
+    def fit(self, corr_range_xy: Tensor, corr_image_xy: Tensor, corr_mask: Tensor | None = None) -> PolyharmonicSpline:
+        """Fit the warp range frame -> image frame once for the batch (FACTS "The feature warp").
+
+        Args:
+            corr_range_xy: ``(B, M, 2)`` range-frame positions (target).
+            corr_image_xy: ``(B, M, 2)`` image-frame positions (source).
+            corr_mask: ``(B, M)`` bool.
+
+        Returns:
+            The fitted spline; pass it as ``field=`` to :meth:`forward` or to :meth:`forward_fitted`.
+        """
+        return self.warp.fit(corr_range_xy, corr_image_xy, corr_mask)
+
+    def _rgb_features(self, image: Tensor, field: PolyharmonicSpline, range_size: tuple[int, int]) -> list[Tensor]:
+        if self.rgb_input == "range_view":
+            # R-RGB: the image itself is warped into the full-resolution range view, then the branch runs there.
+            image = self.warp(image, field, range_size, range_size, tuple(image.shape[-2:]))
+        return self.rgb_branch(image)
+
+    def forward_fitted(self, range_image: Tensor, mask: Tensor, image: Tensor, field: PolyharmonicSpline) -> Tensor:
+        """The network with the warp already fitted (the part that exports: see :mod:`fuseseg.models.export`).
+
+        Args:
+            range_image: ``(B, 5, 64, W)`` raw.
+            mask: ``(B, 64, W)`` bool.
+            image: ``(B, 3, Hi, Wi)`` RGB in [0, 1].
+            field: the spline of :meth:`fit` for this batch.
+
+        Returns:
+            ``(B, num_classes, 64, W)`` logits.
+        """
+        range_size = (int(range_image.shape[-2]), int(range_image.shape[-1]))
+        image_size = (int(image.shape[-2]), int(image.shape[-1]))
+        feats = dict(zip(self._rgb_layers, self._rgb_features(image, field, range_size)))
+
+        def fuse(layer: str, x: Tensor, fire: Fire) -> Tensor:
+            rgb = feats[self.fused_layers[layer]]  # (B, C_rgb, h, w)
+            size = (int(x.shape[-2]), int(x.shape[-1]))
+            c_range = x.shape[1]
+            if self.rgb_input == "range_view":
+                if tuple(rgb.shape[-2:]) != size:
+                    rgb = F.interpolate(rgb, size=size, mode="bilinear", align_corners=False)
+                return fire.squeeze(torch.cat([x, rgb], dim=1))
+            if self.squeeze_before_warp:
+                weight = fire.squeeze.weight  # (S, c_range + C_rgb, 1, 1)
+                small = F.conv2d(rgb, weight[:, c_range:])  # no bias: it is added once, after the warp
+                warped = self.warp(small, field, size, range_size, image_size)  # (B, S, 64, W')
+                return F.conv2d(x, weight[:, :c_range], fire.squeeze.bias) + warped
+            warped = self.warp(rgb, field, size, range_size, image_size)  # (B, C_rgb, 64, W')
+            return fire.squeeze(torch.cat([x, warped], dim=1))
+
+        return self.range_branch.segment(self.range_branch.normalize(range_image), mask, fuse)
+
+    def forward(
+        self,
+        range_image: Tensor | Mapping[str, Tensor],
+        mask: Tensor | None = None,
+        image: Tensor | None = None,
+        corr_range_xy: Tensor | None = None,
+        corr_image_xy: Tensor | None = None,
+        corr_mask: Tensor | None = None,
+        *,
+        field: PolyharmonicSpline | None = None,
+    ) -> Tensor:
+        """Segment a range image with the RGB image fused in.
+
+        Args:
+            range_image: ``(B, 5, 64, W)`` raw x, y, z, range, intensity, or a batch mapping holding the arguments.
+            mask: ``(B, 64, W)`` bool validity mask (``None``: all valid).
+            image: ``(B, 3, Hi, Wi)`` RGB in [0, 1].
+            corr_range_xy: ``(B, M, 2)`` range-frame positions of the correspondences.
+            corr_image_xy: ``(B, M, 2)`` image-frame positions.
+            corr_mask: ``(B, M)`` bool (``None``: all valid).
+            field: a spline fitted beforehand by :meth:`fit` (then the correspondences are not needed).
+
+        Returns:
+            ``(B, num_classes, 64, W)`` logits.
+        """
+        args = unpack_batch(range_image, mask, image, corr_range_xy, corr_image_xy, corr_mask)
+        sh, sw = self.rgb_branch.total_stride if self.rgb_input == "image" else (1, 1)
+        inp = check_inputs(
+            *args,
+            needs_image=True,
+            needs_correspondences=field is None,
+            min_image_size=max(sh, sw),
+        )
+        assert inp.image is not None  # for the type checker: needs_image guarantees it
+        if field is None:
+            assert inp.corr_range_xy is not None and inp.corr_image_xy is not None
+            field = self.fit(inp.corr_range_xy, inp.corr_image_xy, inp.corr_mask)
+        elif not isinstance(field, PolyharmonicSpline):
+            raise TypeError(
+                f"field must be a fuseseg_geo.PolyharmonicSpline (from FuseSeg.fit), got {type(field).__name__}"
+            )
+        return self.forward_fitted(inp.range_image, inp.mask, inp.image, field)

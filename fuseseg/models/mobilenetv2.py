@@ -1,0 +1,312 @@
+"""MobileNetV2 (Sandler et al. 2018), FuseSeg's RGB branch (``../shared/FACTS.md``, "FuseSeg (RGB branch and fusion)").
+
+Written here without a torchvision dependency but with torchvision's exact module tree, so that torchvision's
+ImageNet checkpoints (``mobilenet_v2-b0353104.pth``, ``mobilenet_v2-7ebf99e0.pth``: plain state dicts with keys
+``features.0.0.weight`` ... ``classifier.1.bias``) load with ``strict=True``, and a state dict saved here loads into
+torchvision. ``features`` holds 19 layers::
+
+    0      Conv-BN-ReLU6 3x3 /2, 32          (stride 2)
+    1      InvertedResidual t=1, 16
+    2-3    InvertedResidual t=6, 24 (/2)     (stride 4)
+    4-6    InvertedResidual t=6, 32 (/2)     (stride 8)   <- features[6], FuseSeg's "7th layer"
+    7-10   InvertedResidual t=6, 64 (/2)     (stride 16)
+    11-13  InvertedResidual t=6, 96          (stride 16)  <- features[13], the "14th layer"
+    14-16  InvertedResidual t=6, 160 (/2)    (stride 32)
+    17     InvertedResidual t=6, 320
+    18     Conv-BN-ReLU6 1x1, 1280           (stride 32)  <- features[18], the "19th layer"
+
+FuseSeg uses the outputs of layers 7, 14 and 19 ("the last layer before each stride change, and the last layer"):
+``features[6]``, ``features[13]`` and ``features[18]``. A 375 x 1242 KITTI image gives 32 x 47 x 156,
+96 x 24 x 78 and 1280 x 12 x 39 (each stride-2 layer maps a size n to ceil(n / 2)).
+
+Convention:
+    The input is RGB in [0, 1]; the ImageNet normalisation (mean 0.485, 0.456, 0.406, std 0.229, 0.224, 0.225)
+    happens inside, in non-persistent buffers so that the state dict stays torchvision's.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Mapping, Sequence
+from os import PathLike
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+__all__ = [
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "LAYER_CHANNELS",
+    "Conv2dNormActivation",
+    "InvertedResidual",
+    "MobileNetV2",
+    "RandomInitWarning",
+    "WeightsMismatchError",
+]
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+# (expansion t, output channels c, repeats n, first stride s) of torchvision's inverted_residual_setting.
+_SETTING = ((1, 16, 1, 1), (6, 24, 2, 2), (6, 32, 3, 2), (6, 64, 4, 2), (6, 96, 3, 1), (6, 160, 3, 2), (6, 320, 1, 1))
+# Indices of the five layers with stride 2 in torchvision's tree.
+_STRIDED_LAYERS = (0, 2, 4, 7, 14)
+
+#: Output channels of every ``features[i]``.
+LAYER_CHANNELS: tuple[int, ...] = (32, *(c for _, c, n, _ in _SETTING for _ in range(n)), 1280)
+
+
+class RandomInitWarning(UserWarning):
+    """A MobileNetV2 was built without ImageNet weights (random initialisation, as torchvision's)."""
+
+
+class WeightsMismatchError(ValueError):
+    """A weights file does not hold a torchvision ``mobilenet_v2`` state dict."""
+
+
+class Conv2dNormActivation(nn.Sequential):
+    """Conv (no bias) - BatchNorm - ReLU6, torchvision's ``Conv2dNormActivation`` (children ``0``, ``1``, ``2``)."""
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int = 3,
+        stride: int | tuple[int, int] = 1,
+        groups: int = 1,
+    ) -> None:
+        padding = (kernel_size - 1) // 2
+        super().__init__(
+            nn.Conv2d(in_channels, out_channels, kernel_size, stride, padding, groups=groups, bias=False),
+            nn.BatchNorm2d(out_channels),
+            nn.ReLU6(inplace=True),
+        )
+        self.out_channels = out_channels
+
+
+class InvertedResidual(nn.Module):
+    """torchvision's ``InvertedResidual``: 1x1 expand (if t != 1), 3x3 depthwise, linear 1x1 projection.
+
+    The residual connection is used where the stride is 1 and the channel count stays.
+    """
+
+    def __init__(self, inp: int, oup: int, stride: int | tuple[int, int], expand_ratio: int) -> None:
+        super().__init__()
+        hidden = round(inp * expand_ratio)  # torchvision: int(round(inp * expand_ratio))
+        strides = (stride, stride) if isinstance(stride, int) else tuple(stride)
+        self.stride = strides
+        self.use_res_connect = strides == (1, 1) and inp == oup
+        layers: list[nn.Module] = []
+        if expand_ratio != 1:
+            layers.append(Conv2dNormActivation(inp, hidden, kernel_size=1))
+        layers += [
+            Conv2dNormActivation(hidden, hidden, stride=strides, groups=hidden),
+            nn.Conv2d(hidden, oup, 1, 1, 0, bias=False),
+            nn.BatchNorm2d(oup),
+        ]
+        self.conv = nn.Sequential(*layers)
+        self.out_channels = oup
+
+    def forward(self, x: Tensor) -> Tensor:
+        if self.use_res_connect:
+            return x + self.conv(x)
+        return self.conv(x)
+
+
+class MobileNetV2(nn.Module):
+    """MobileNetV2 returning intermediate feature maps, with torchvision's state dict layout.
+
+    Args:
+        weights: path to a torchvision ``mobilenet_v2`` state dict (ImageNet checkpoint or one saved from this
+            class). ``None`` initialises randomly exactly as torchvision does and warns (:class:`RandomInitWarning`);
+            nothing is ever downloaded.
+        return_layers: indices ``i`` of the ``features[i]`` outputs to return (FuseSeg: 6, 13, 18).
+        include_classifier: keep torchvision's ``classifier`` (dropout 0.2, linear 1280 -> ``num_classes``) so that
+            the state dict is torchvision's in full. FuseSeg drops it: its 1.28 M parameters are unused there
+            (the classifier keys of a weights file are then ignored).
+        num_classes: outputs of the classifier (ImageNet: 1000).
+        strides: stride of each of the five stride-2 layers (``features[0, 2, 4, 7, 14]``), as ints or
+            ``(height, width)`` pairs. Strides change no parameter: FuseSeg R-RGB uses ``(1, 2)``-style strides.
+
+    Shape:
+        - Input: ``(B, 3, H, W)`` RGB in [0, 1], ``H, W >= 32`` with the default strides
+        - Output: list of ``(B, LAYER_CHANNELS[i], H_i, W_i)``, one per ``return_layers`` entry
+
+    Example:
+        >>> import warnings
+        >>> with warnings.catch_warnings():
+        ...     warnings.simplefilter("ignore")
+        ...     net = MobileNetV2().eval()
+        >>> [tuple(f.shape) for f in net(torch.rand(1, 3, 64, 96))]
+        [(1, 32, 8, 12), (1, 96, 4, 6), (1, 1280, 2, 3)]
+    """
+
+    def __init__(
+        self,
+        *,
+        weights: str | PathLike[str] | None = None,
+        return_layers: Sequence[int] = (6, 13, 18),
+        include_classifier: bool = True,
+        num_classes: int = 1000,
+        strides: Sequence[int | tuple[int, int]] = (2, 2, 2, 2, 2),
+    ) -> None:
+        super().__init__()
+        layers_idx = tuple(int(i) for i in return_layers)
+        if not layers_idx or any(not 0 <= i < len(LAYER_CHANNELS) for i in layers_idx):
+            raise ValueError(
+                f"return_layers must be indices in 0..{len(LAYER_CHANNELS) - 1}. Got {tuple(return_layers)}"
+            )
+        if len(strides) != len(_STRIDED_LAYERS):
+            raise ValueError(f"strides needs one entry per stride-2 layer {_STRIDED_LAYERS}. Got {tuple(strides)}")
+        self.return_layers = layers_idx
+        self.strides = tuple((s, s) if isinstance(s, int) else tuple(s) for s in strides)
+        stride_of = dict(zip(_STRIDED_LAYERS, self.strides))
+        self.register_buffer("image_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("image_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+        features: list[nn.Module] = [Conv2dNormActivation(3, 32, stride=stride_of[0])]
+        inp = 32
+        for t, c, n, _ in _SETTING:
+            for _ in range(n):
+                features.append(InvertedResidual(inp, c, stride_of.get(len(features), (1, 1)), expand_ratio=t))
+                inp = c
+        features.append(Conv2dNormActivation(inp, 1280, kernel_size=1))
+        self.features = nn.Sequential(*features)
+        self.classifier = nn.Sequential(nn.Dropout(p=0.2), nn.Linear(1280, num_classes)) if include_classifier else None
+        self.reset_parameters()
+        if weights is None:
+            warnings.warn(
+                "MobileNetV2 is randomly initialised (no weights given); pass weights=<path to torchvision's "
+                "mobilenet_v2 ImageNet state dict> for the pretrained RGB branch FuseSeg uses",
+                RandomInitWarning,
+                stacklevel=2,
+            )
+        else:
+            self.load_weights(weights)
+
+    @property
+    def out_channels(self) -> tuple[int, ...]:
+        """Channels of each returned feature map."""
+        return tuple(LAYER_CHANNELS[i] for i in self.return_layers)
+
+    @property
+    def total_stride(self) -> tuple[int, int]:
+        """``(height, width)`` stride of ``features[18]``: the smallest image size that keeps every stride real."""
+        sh = sw = 1
+        for h, w in self.strides:
+            sh, sw = sh * h, sw * w
+        return sh, sw
+
+    @torch.no_grad()
+    def reset_parameters(self) -> None:
+        """torchvision's initialisation: He (fan out) convolutions, unit BatchNorm, N(0, 0.01) linear."""
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out")
+                if m.bias is not None:
+                    nn.init.zeros_(m.bias)
+            elif isinstance(m, nn.BatchNorm2d):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+            elif isinstance(m, nn.Linear):
+                nn.init.normal_(m.weight, 0, 0.01)
+                nn.init.zeros_(m.bias)
+
+    def load_weights(self, path: str | PathLike[str]) -> None:
+        """Load a torchvision-layout state dict from ``path`` (strictly; classifier keys ignored without one).
+
+        Raises:
+            FileNotFoundError: ``path`` does not exist.
+            WeightsMismatchError: the file holds another architecture; the message names the missing,
+                unexpected and mis-shaped keys.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"MobileNetV2 weights file not found: {path}")
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        if isinstance(state, Mapping) and "state_dict" in state and isinstance(state["state_dict"], Mapping):
+            state = state["state_dict"]  # a training checkpoint that wraps the state dict
+        if not isinstance(state, Mapping):
+            raise WeightsMismatchError(f"{path} does not hold a state dict (got {type(state).__name__})")
+        state = dict(state)
+        if self.classifier is None:
+            state = {k: v for k, v in state.items() if not k.startswith("classifier.")}
+        self.check_state_dict(state, source=str(path))
+        self.load_state_dict(state, strict=True)
+
+    def check_state_dict(self, state: Mapping[str, Tensor], source: str = "state dict") -> None:
+        """Raise :class:`WeightsMismatchError` naming every key that differs from this model's layout."""
+        own = self.state_dict()
+        missing = [k for k in own if k not in state]
+        unexpected = [k for k in state if k not in own]
+        shapes = [
+            f"{k}: {tuple(state[k].shape)} (expected {tuple(own[k].shape)})"
+            for k in own
+            if k in state and tuple(state[k].shape) != tuple(own[k].shape)
+        ]
+        if missing or unexpected or shapes:
+
+            def head(keys: list[str]) -> str:
+                return ", ".join(keys[:8]) + (f", ... ({len(keys)} in all)" if len(keys) > 8 else "")
+
+            parts = []
+            if missing:
+                parts.append(f"missing keys: {head(missing)}")
+            if unexpected:
+                parts.append(f"unexpected keys: {head(unexpected)}")
+            if shapes:
+                parts.append(f"shape mismatches: {head(shapes)}")
+            raise WeightsMismatchError(
+                f"{source} is not a torchvision mobilenet_v2 state dict (expected {len(own)} entries such as "
+                f"features.0.0.weight (32, 3, 3, 3)): " + "; ".join(parts)
+            )
+
+    def normalize(self, image: Tensor) -> Tensor:
+        """``(B, 3, H, W)`` RGB in [0, 1] -> ImageNet-normalised."""
+        return (image - self.image_mean.to(image.dtype)) / self.image_std.to(image.dtype)
+
+    def check_image(self, image: Tensor, name: str = "image") -> None:
+        """Raise if ``image`` is not ``(B, 3, H, W)`` floating point, at least one total stride in size."""
+        if not isinstance(image, Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor, got {type(image).__name__}")
+        if image.ndim != 4 or image.shape[1] != 3:
+            raise ValueError(f"Invalid shape for {name}, expected Bx3xHxW (RGB). Got {tuple(image.shape)}")
+        if not image.is_floating_point():
+            raise TypeError(f"{name} must be a floating point tensor in [0, 1], got dtype {image.dtype}")
+        sh, sw = self.total_stride
+        if image.shape[-2] < sh or image.shape[-1] < sw:
+            raise ValueError(
+                f"{name} is too small for MobileNetV2's strides: expected height >= {sh} and width >= {sw} "
+                f"(the total stride). Got {tuple(image.shape[-2:])}"
+            )
+
+    def forward(self, image: Tensor) -> list[Tensor]:
+        """Feature maps of ``features[i]`` for ``i`` in ``return_layers``.
+
+        Args:
+            image: ``(B, 3, H, W)`` RGB in [0, 1].
+
+        Returns:
+            ``[(B, LAYER_CHANNELS[i], H_i, W_i), ...]`` in the order of ``return_layers``.
+        """
+        self.check_image(image)
+        x = self.normalize(image)
+        wanted = set(self.return_layers)
+        found: dict[int, Tensor] = {}
+        for i, layer in enumerate(self.features):
+            x = layer(x)
+            if i in wanted:
+                found[i] = x
+                if len(found) == len(wanted):
+                    break  # later layers would be computed for nothing
+        return [found[i] for i in self.return_layers]
+
+    def classify(self, image: Tensor) -> Tensor:
+        """torchvision's ``forward``: ImageNet logits ``(B, num_classes)`` (needs ``include_classifier``)."""
+        if self.classifier is None:
+            raise RuntimeError("This MobileNetV2 was built with include_classifier=False")
+        self.check_image(image)
+        x = self.features(self.normalize(image))
+        x = torch.flatten(nn.functional.adaptive_avg_pool2d(x, (1, 1)), 1)
+        return self.classifier(x)

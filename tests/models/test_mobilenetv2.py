@@ -1,0 +1,148 @@
+"""MobileNetV2: torchvision's state dict layout, strict loading, initialisation, feature maps, bad weights."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from fuseseg.models import MobileNetV2, RandomInitWarning, SqueezeSeg, WeightsMismatchError
+from fuseseg.models.fuseseg import RANGE_VIEW_STRIDES
+
+LAYOUT = Path(__file__).parent / "data" / "torchvision_mobilenet_v2_state_dict.json"
+
+
+def count(params) -> int:
+    return sum(p.numel() for p in params)
+
+
+@pytest.fixture(scope="module")
+def randomised_state(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A torchvision-layout state dict with non-trivial BatchNorm statistics, saved as torch.save does."""
+    torch.manual_seed(1)
+    net = MobileNetV2()
+    with torch.no_grad():
+        for name, tensor in net.state_dict().items():
+            if name.endswith(("running_mean", "running_var", "bn.weight")) or ".1.weight" in name:
+                tensor.copy_(torch.rand_like(tensor) + 0.5)
+            elif name.endswith("num_batches_tracked"):
+                tensor.fill_(123)
+    path = tmp_path_factory.mktemp("weights") / "mobilenet_v2-test.pth"
+    torch.save(net.state_dict(), path)
+    return path
+
+
+class TestMobileNetV2:
+    def test_state_dict_is_torchvision_layout(self) -> None:
+        layout = json.loads(LAYOUT.read_text())
+        got = [[name, list(t.shape)] for name, t in MobileNetV2().state_dict().items()]
+        assert got == layout  # names, order and shapes
+        assert len(layout) == 314
+
+    def test_parameter_counts(self) -> None:
+        net = MobileNetV2()
+        assert count(net.parameters()) == 3_504_872
+        assert count(net.features.parameters()) == 2_223_872
+        print(f"\nMobileNetV2 parameters: {count(net.parameters()):,} (features {count(net.features.parameters()):,})")
+        assert count(MobileNetV2(include_classifier=False).parameters()) == 2_223_872
+
+    def test_warns_when_randomly_initialised(self) -> None:
+        with pytest.warns(RandomInitWarning, match="randomly initialised"):
+            MobileNetV2()
+
+    def test_round_trip_is_bit_exact(self, randomised_state: Path) -> None:
+        saved = torch.load(randomised_state, weights_only=True)
+        net = MobileNetV2(weights=randomised_state).eval()
+        loaded = net.state_dict()
+        assert list(loaded) == list(saved)
+        assert all(torch.equal(loaded[k], saved[k]) for k in saved)
+        again = MobileNetV2()
+        again.load_state_dict(saved, strict=True)  # what torchvision's load_state_dict(strict=True) does too
+        x = torch.rand(1, 3, 64, 64)
+        with torch.no_grad():
+            assert all(torch.equal(a, b) for a, b in zip(net(x), again.eval()(x)))
+
+    def test_load_without_classifier(self, randomised_state: Path) -> None:
+        net = MobileNetV2(weights=randomised_state, include_classifier=False)
+        saved = torch.load(randomised_state, weights_only=True)
+        assert all(torch.equal(v, saved[k]) for k, v in net.state_dict().items())
+
+    def test_weights_of_another_architecture(self, tmp_path: Path) -> None:
+        path = tmp_path / "squeezeseg.pth"
+        torch.save(SqueezeSeg().state_dict(), path)
+        with pytest.raises(
+            WeightsMismatchError, match=r"missing keys: features\.0\.0\.weight.*unexpected keys: input_mean"
+        ):
+            MobileNetV2(weights=path)
+        other = MobileNetV2(num_classes=10).state_dict()
+        torch.save(other, path)
+        with pytest.raises(WeightsMismatchError, match=r"shape mismatches: classifier\.1\.weight: \(10, 1280\)"):
+            MobileNetV2(weights=path)
+        with pytest.raises(FileNotFoundError, match="not found"):
+            MobileNetV2(weights=tmp_path / "missing.pth")
+
+    @torch.no_grad()
+    def test_initialisation_as_torchvision(self) -> None:
+        net = MobileNetV2()
+        bn = net.features[1].conv[2]
+        assert torch.equal(bn.weight, torch.ones_like(bn.weight)) and torch.equal(bn.bias, torch.zeros_like(bn.bias))
+        conv = net.features[18][0].weight  # (1280, 320, 1, 1): He fan-out std sqrt(2 / 1280)
+        assert math.isclose(float(conv.std()), math.sqrt(2 / 1280), rel_tol=0.02)
+        linear = net.classifier[1]
+        assert math.isclose(float(linear.weight.std()), 0.01, rel_tol=0.02) and not linear.bias.any()
+
+    def test_tree(self) -> None:
+        net = MobileNetV2()
+        assert len(net.features) == 19
+        assert [i for i, m in enumerate(net.features[1:18], 1) if m.use_res_connect] == [
+            3,
+            5,
+            6,
+            8,
+            9,
+            10,
+            12,
+            13,
+            15,
+            16,
+        ]
+        assert net.out_channels == (32, 96, 1280)
+
+    def test_kitti_feature_maps(self) -> None:
+        net = MobileNetV2().eval()
+        with torch.no_grad():
+            feats = net(torch.rand(1, 3, 375, 1242))
+        assert [tuple(f.shape) for f in feats] == [(1, 32, 47, 156), (1, 96, 24, 78), (1, 1280, 12, 39)]
+
+    def test_range_view_strides(self) -> None:
+        net = MobileNetV2(strides=RANGE_VIEW_STRIDES).eval()
+        with torch.no_grad():
+            feats = net(torch.rand(1, 3, 64, 128))
+        assert [tuple(f.shape) for f in feats] == [(1, 32, 64, 32), (1, 96, 64, 16), (1, 1280, 64, 8)]
+
+    def test_imagenet_normalisation_inside(self) -> None:
+        net = MobileNetV2()
+        mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+        assert torch.equal(net.normalize(mean), torch.zeros(1, 3, 1, 1))
+        assert "image_mean" not in net.state_dict()
+
+    def test_classify(self) -> None:
+        with torch.no_grad():
+            assert MobileNetV2().eval().classify(torch.rand(1, 3, 64, 64)).shape == (1, 1000)
+
+    def test_device(self, device: torch.device) -> None:
+        net = MobileNetV2().to(device).eval()
+        with torch.no_grad():
+            assert net(torch.rand(1, 3, 64, 64, device=device))[0].device.type == device.type
+
+    def test_exceptions(self) -> None:
+        net = MobileNetV2()
+        with pytest.raises(ValueError, match="too small for MobileNetV2's strides"):
+            net(torch.rand(1, 3, 31, 100))
+        with pytest.raises(ValueError, match="Bx3xHxW"):
+            net(torch.rand(1, 4, 64, 64))
+        with pytest.raises(ValueError, match="return_layers"):
+            MobileNetV2(return_layers=(19,))
