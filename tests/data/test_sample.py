@@ -2,41 +2,19 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import pytest
 import torch
 
 from fuseseg.data import IGNORE_INDEX, MODEL_INPUT_KEYS, collate
 from fuseseg.data.sample import SAMPLE_KEYS, Sample, validate_sample
 
-
-def fake_sample(
-    n: int, m: int, width: int = 16, image_hw: tuple[int, int] = (6, 10), name: str = "f"
-) -> Sample:
-    g = torch.Generator().manual_seed(n * 31 + m)
-    mask = torch.rand(64, width, generator=g) > 0.3
-    labels = torch.randint(0, 4, (64, width), generator=g)
-    labels[~mask] = IGNORE_INDEX
-    index = torch.full((64, width), -1, dtype=torch.int64)
-    index[mask] = torch.arange(int(mask.sum())) % max(n, 1)
-    return Sample(
-        range_image=torch.randn(5, 64, width, generator=g),
-        mask=mask,
-        labels=labels,
-        index=index,
-        image=torch.rand(3, *image_hw, generator=g),
-        corr_range_xy=torch.rand(m, 2, generator=g),
-        corr_image_xy=torch.rand(m, 2, generator=g),
-        corr_mask=torch.ones(m, dtype=torch.bool),
-        points=torch.randn(n, 4, generator=g),
-        point_labels=torch.randint(0, 4, (n,), generator=g),
-        point_pixel=torch.randint(0, 16, (n, 2), generator=g),
-        calibration=torch.randn(3, 4, dtype=torch.float64, generator=g),
-        name=name,
-    )
+FakeSample = Callable[..., Sample]
 
 
 class TestCollate:
-    def test_shapes_and_dtypes(self) -> None:
+    def test_shapes_and_dtypes(self, fake_sample: FakeSample) -> None:
         batch = collate([fake_sample(7, 3, name="a"), fake_sample(4, 5, name="b")])
         assert batch["range_image"].shape == (2, 5, 64, 16)
         assert batch["mask"].shape == (2, 64, 16) and batch["mask"].dtype == torch.bool
@@ -49,7 +27,7 @@ class TestCollate:
         assert batch["image_size"].tolist() == [[6, 10], [6, 10]]
         assert batch["name"] == ["a", "b"]
 
-    def test_padding_values(self) -> None:
+    def test_padding_values(self, fake_sample: FakeSample) -> None:
         a, b = fake_sample(7, 3), fake_sample(4, 5)
         batch = collate([a, b])
         assert batch["corr_mask"].tolist() == [[True] * 3 + [False] * 2, [True] * 5]
@@ -60,7 +38,7 @@ class TestCollate:
         assert torch.all(batch["point_pixel"][1, 4:] == -1)
         assert torch.equal(batch["points"][1, :4], b["points"])
 
-    def test_images_of_different_size_are_padded_bottom_right(self) -> None:
+    def test_images_of_different_size_are_padded_bottom_right(self, fake_sample: FakeSample) -> None:
         a, b = fake_sample(3, 2, image_hw=(6, 10)), fake_sample(3, 2, image_hw=(5, 12))
         batch = collate([a, b])
         assert batch["image"].shape == (2, 3, 6, 12)
@@ -68,21 +46,21 @@ class TestCollate:
         assert torch.equal(batch["image"][0, :, :6, :10], a["image"])
         assert torch.all(batch["image"][0, :, :, 10:] == 0) and torch.all(batch["image"][1, :, 5:] == 0)
 
-    def test_model_keys_present(self) -> None:
+    def test_model_keys_present(self, fake_sample: FakeSample) -> None:
         batch = collate([fake_sample(3, 2)])
         kwargs = {k: batch[k] for k in MODEL_INPUT_KEYS}
         assert set(kwargs) == {"range_image", "mask", "image", "corr_range_xy", "corr_image_xy", "corr_mask"}
 
-    def test_zero_correspondences(self) -> None:
+    def test_zero_correspondences(self, fake_sample: FakeSample) -> None:
         batch = collate([fake_sample(3, 0), fake_sample(2, 0)])
         assert batch["corr_mask"].shape == (2, 0) and batch["corr_range_xy"].shape == (2, 0, 2)
 
-    def test_works_with_dataloader(self) -> None:
+    def test_works_with_dataloader(self, fake_sample: FakeSample) -> None:
         samples = [fake_sample(i + 1, i) for i in range(5)]
         loader = torch.utils.data.DataLoader(samples, batch_size=2, collate_fn=collate)
         assert [b["range_image"].shape[0] for b in loader] == [2, 2, 1]
 
-    def test_errors(self) -> None:
+    def test_errors(self, fake_sample: FakeSample) -> None:
         with pytest.raises(ValueError, match="at least one sample"):
             collate([])
         with pytest.raises(ValueError, match="one shape"):
@@ -94,17 +72,17 @@ class TestCollate:
 
 
 class TestValidateSample:
-    def test_accepts_fake(self) -> None:
+    def test_accepts_fake(self, fake_sample: FakeSample) -> None:
         validate_sample(fake_sample(5, 4))
 
     @pytest.mark.parametrize("key", SAMPLE_KEYS)
-    def test_missing_key(self, key: str) -> None:
+    def test_missing_key(self, key: str, fake_sample: FakeSample) -> None:
         s = dict(fake_sample(5, 4))
         del s[key]
         with pytest.raises(KeyError, match=key):
             validate_sample(s)  # type: ignore[arg-type]
 
-    def test_wrong_dtype_and_shape(self) -> None:
+    def test_wrong_dtype_and_shape(self, fake_sample: FakeSample) -> None:
         s = fake_sample(5, 4)
         s["labels"] = s["labels"].to(torch.int32)
         with pytest.raises(TypeError, match="labels"):
@@ -114,7 +92,7 @@ class TestValidateSample:
         with pytest.raises(ValueError, match="corr_image_xy"):
             validate_sample(s)
 
-    def test_label_of_empty_pixel(self) -> None:
+    def test_label_of_empty_pixel(self, fake_sample: FakeSample) -> None:
         s = fake_sample(5, 4)
         s["labels"][~s["mask"]] = 0
         with pytest.raises(ValueError, match="IGNORE_INDEX"):
