@@ -152,7 +152,7 @@ class TestSqueezeSeg:
             model(x, mask[..., :32])
         with pytest.raises(ValueError, match="batch size 2, expected 1"):
             model(x, mask.expand(2, -1, -1))
-        with pytest.raises(TypeError, match="mask must have dtype torch.bool"):
+        with pytest.raises(TypeError, match=r"mask must have dtype torch\.bool"):
             model(x, mask.float())
         with pytest.raises(TypeError, match="floating point"):
             model(x.long(), mask)
@@ -175,7 +175,7 @@ def rgb_inputs(width: int = 64, image_hw: tuple[int, int] = (48, 80)):
 
 class TestPointColors:
     def test_values(self) -> None:
-        x, mask, image, range_xy, image_xy, corr_mask = rgb_inputs()
+        _, mask, image, range_xy, image_xy, corr_mask = rgb_inputs()
         out = point_colors(image, range_xy, image_xy, corr_mask, (64, 64))
         assert out.shape == (1, 3, 64, 64)
         expected = torch.zeros(1, 3, 64, 64)
@@ -211,5 +211,5 @@ class TestPointColors:
             model(x, mask, image)
         with pytest.raises(ValueError, match="correspondences per sample"):
             model(x, mask, image, range_xy, image_xy[:, :-1], corr_mask)
-        with pytest.raises(TypeError, match="dtype torch.float64, expected torch.float32"):
+        with pytest.raises(TypeError, match=r"dtype torch\.float64, expected torch\.float32"):
             model(x, mask, image.double(), range_xy, image_xy, corr_mask)
