@@ -9,24 +9,51 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from fuseseg.data.sample import CLASS_NAMES, IGNORE_INDEX, MODEL_INPUT_KEYS, NUM_CLASSES, Sample, collate
+from fuseseg.data.sample import (
+    CLASS_NAMES,
+    IGNORE_INDEX,
+    MODEL_INPUT_KEYS,
+    NUM_CLASSES,
+    Batch,
+    Sample,
+    build_sample,
+    collate,
+    validate_sample,
+)
 
 __all__ = [
     "CLASS_NAMES",
     "IGNORE_INDEX",
+    "KITTI_CLASS_MAP",
     "MODEL_INPUT_KEYS",
     "NUM_CLASSES",
+    "Batch",
+    "Boxes3D",
+    "ColorJitter",
     "KittiObjectDataset",
     "KittiRawDataset",
+    "PairedAugmentation",
+    "RandomHorizontalFlip",
     "Sample",
     "SqueezeSegNpyDataset",
     "SyntheticScenes",
+    "build_sample",
     "collate",
+    "hflip_sample",
+    "split_names",
+    "validate_sample",
 ]
 
 # The datasets import the geometry library and OpenCV; resolving them on first use keeps
 # ``import fuseseg.data`` light and lets the synthetic package land independently.
 _LAZY = {
+    "KITTI_CLASS_MAP": "fuseseg.data.boxes",
+    "Boxes3D": "fuseseg.data.boxes",
+    "ColorJitter": "fuseseg.data.transforms",
+    "PairedAugmentation": "fuseseg.data.transforms",
+    "RandomHorizontalFlip": "fuseseg.data.transforms",
+    "hflip_sample": "fuseseg.data.transforms",
+    "split_names": "fuseseg.data.splits",
     "KittiObjectDataset": "fuseseg.data.kitti_object",
     "KittiRawDataset": "fuseseg.data.kitti_raw",
     "SqueezeSegNpyDataset": "fuseseg.data.squeezeseg_npy",

@@ -57,7 +57,9 @@ batch key          dtype      shape            padding
 ``name``           list[str]  B                -
 =================  =========  ===============  ==========================================================
 
-Padding images at the bottom and right keeps every ``corr_image_xy`` valid in the padded frame. A collated
+``M`` and ``N`` are the largest lengths in the batch, except that ``M`` is at least 1 (one all-false
+correspondence) so that a batch of camera-less frames still has a non-empty correspondence axis. Padding images
+at the bottom and right keeps every ``corr_image_xy`` valid in the padded frame. A collated
 batch feeds the models directly::
 
     logits = model(**{k: batch[k] for k in MODEL_INPUT_KEYS})
@@ -265,7 +267,9 @@ def collate(samples: Sequence[Sample]) -> Batch:
     batch["image"], batch["image_size"] = images, sizes
 
     lengths = {
-        "corr": max(int(s["corr_mask"].shape[0]) for s in samples),
+        # At least one (all-false) correspondence: a batch of camera-less frames (SqueezeSeg .npy) still
+        # gives the spline fit a non-empty axis to index (SplineWarp.fit fails on M = 0).
+        "corr": max(1, *(int(s["corr_mask"].shape[0]) for s in samples)),
         "points": max(int(s["points"].shape[0]) for s in samples),
     }
     for key, (group, fill) in _PADDED.items():
@@ -323,8 +327,7 @@ def build_sample(
         raise ValueError(f"Invalid shape for points of {name}, expected Nx4. Got {tuple(points.shape)}")
     if point_labels.shape != points.shape[:1]:
         raise ValueError(
-            f"Invalid shape for point_labels of {name}, expected ({points.shape[0]},). "
-            f"Got {tuple(point_labels.shape)}"
+            f"Invalid shape for point_labels of {name}, expected ({points.shape[0]},). Got {tuple(point_labels.shape)}"
         )
     if image.ndim != 3 or image.shape[0] != 3:
         raise ValueError(f"Invalid shape for image of {name}, expected 3xHxW. Got {tuple(image.shape)}")

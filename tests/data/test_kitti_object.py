@@ -293,3 +293,17 @@ class TestBadInput:
         path.write_text("\n".join(line for line in path.read_text().splitlines() if not line.startswith("P2")))
         with pytest.raises(ValueError, match=r"calib.000000\.txt.*P2"):
             KittiObjectDataset(kitti_copy, ["000000"])[0]
+
+
+def test_a_real_model_runs_on_a_mixed_batch(frames: list[Sample]) -> None:
+    """A KITTI frame and a camera-less SqueezeSeg frame in one batch feed FuseSeg (the models issue's contract)."""
+    models = pytest.importorskip("fuseseg.models")
+    from fuseseg.data import MODEL_INPUT_KEYS, SqueezeSegNpyDataset
+    from fuseseg_geo import samples
+
+    batch = collate([frames[1], SqueezeSegNpyDataset(samples.squeezeseg_npy_dir())[0]])
+    with pytest.warns(UserWarning, match="randomly initialised"):
+        model = models.build_model("fuseseg").eval()
+    with torch.no_grad():
+        logits = model(**{k: batch[k] for k in MODEL_INPUT_KEYS})
+    assert logits.shape == (2, 4, 64, 512) and bool(torch.isfinite(logits).all())

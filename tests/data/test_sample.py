@@ -53,7 +53,8 @@ class TestCollate:
 
     def test_zero_correspondences(self, fake_sample: FakeSample) -> None:
         batch = collate([fake_sample(3, 0), fake_sample(2, 0)])
-        assert batch["corr_mask"].shape == (2, 0) and batch["corr_range_xy"].shape == (2, 0, 2)
+        # padded to one all-false entry, so that the spline fit has an axis to index
+        assert batch["corr_mask"].tolist() == [[False], [False]] and batch["corr_range_xy"].shape == (2, 1, 2)
 
     def test_works_with_dataloader(self, fake_sample: FakeSample) -> None:
         samples = [fake_sample(i + 1, i) for i in range(5)]
