@@ -56,9 +56,7 @@ KITTI_CLASS_MAP: Mapping[str, int] = {
 """KITTI object types -> class ids of :data:`fuseseg.data.CLASS_NAMES` (SqueezeSeg's mapping)."""
 
 # Box frame (x along l, y along w, z up) -> KITTI camera-object frame (x along l, y down, z along w).
-_BOX_TO_CAMERA_OBJECT = torch.tensor(
-    [[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]], dtype=torch.float64
-)
+_BOX_TO_CAMERA_OBJECT = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]], dtype=torch.float64)
 
 
 @dataclass(frozen=True)
@@ -103,9 +101,7 @@ def parse_kitti_labels(text: str, source: str = "<string>") -> list[ObjectLabel]
         try:
             values = [float(v) for v in fields[1:15]]
         except ValueError:
-            raise ValueError(
-                f"{source}, line {number}: expected numbers after the type, got {line!r}"
-            ) from None
+            raise ValueError(f"{source}, line {number}: expected numbers after the type, got {line!r}") from None
         labels.append(
             ObjectLabel(
                 type=fields[0],
@@ -157,9 +153,7 @@ def map_classes(types: Sequence[str], class_map: Mapping[str, int] | None = None
         )
     ids = torch.tensor([int(class_map[t]) for t in types], dtype=torch.int64)
     if ids.numel() and (int(ids.min()) < 0 or int(ids.max()) >= len(CLASS_NAMES)):
-        raise ValueError(
-            f"class_map must map to ids in [0, {len(CLASS_NAMES)}), got {sorted(set(ids.tolist()))}"
-        )
+        raise ValueError(f"class_map must map to ids in [0, {len(CLASS_NAMES)}), got {sorted(set(ids.tolist()))}")
     return ids
 
 
@@ -212,9 +206,7 @@ class Boxes3D:
                 (see :func:`fuseseg.data.kitti_object.lidar_to_rect`).
         """
         if tuple(lidar_to_rect.shape) != (4, 4):
-            raise ValueError(
-                f"Invalid shape for lidar_to_rect, expected (4, 4). Got {tuple(lidar_to_rect.shape)}"
-            )
+            raise ValueError(f"Invalid shape for lidar_to_rect, expected (4, 4). Got {tuple(lidar_to_rect.shape)}")
         boxed = [lab for lab in labels if lab.has_box]
         if not boxed:
             return cls.empty()

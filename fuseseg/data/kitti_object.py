@@ -135,7 +135,10 @@ class KittiObjectDataset(Dataset[Sample]):
             point_labels = label_points(points, boxes, self.class_map, source=str(paths["label_2"]))
         else:
             point_labels = torch.full((points.shape[0],), IGNORE_INDEX, dtype=torch.int64)
-        sample = build_sample(points, point_labels, image, calibration, projector=self.projector, name=frame)
+        try:
+            sample = build_sample(points, point_labels, image, calibration, projector=self.projector, name=frame)
+        except ValueError as error:  # e.g. a sweep not in scan order: say which file
+            raise ValueError(f"{paths['velodyne']}: {error}") from error
         return self.transform(sample) if self.transform is not None else sample
 
 

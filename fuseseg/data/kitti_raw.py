@@ -84,16 +84,12 @@ class KittiRawDataset(Dataset[Sample]):
         skip_missing: bool = False,
     ) -> None:
         if (names is None) == (split is None):
-            raise ValueError(
-                "give exactly one of names (frame names) or split ('train', 'val', 'all' or a file)"
-            )
+            raise ValueError("give exactly one of names (frame names) or split ('train', 'val', 'all' or a file)")
         if camera not in (2, 3):
             raise ValueError(f"camera must be 2 or 3 (the colour cameras), got {camera!r}")
         self.root = Path(root)
         if not self.root.is_dir():
-            raise FileNotFoundError(
-                f"KITTI raw root not found: {self.root} (expected <date>/<date>_drive_*_sync)"
-            )
+            raise FileNotFoundError(f"KITTI raw root not found: {self.root} (expected <date>/<date>_drive_*_sync)")
         if names is None:
             assert split is not None
             names = split_names(split) if str(split) in ("train", "val", "all") else read_split_file(split)
@@ -143,9 +139,7 @@ class KittiRawDataset(Dataset[Sample]):
     def _calibration(self, paths: dict[str, Path]) -> tuple[LidarCameraCalibration, tuple[int, int] | None]:
         key = paths["cam_to_cam"]
         if key not in self._calibrations:
-            calib = LidarCameraCalibration.from_kitti_raw(
-                paths["cam_to_cam"], paths["velo_to_cam"], self.camera
-            )
+            calib = LidarCameraCalibration.from_kitti_raw(paths["cam_to_cam"], paths["velo_to_cam"], self.camera)
             # S_rect_0c is the rectified image size (W, H); old calibration files may lack it.
             stated = read_calibration_file(paths["cam_to_cam"]).get(f"S_rect_{self.camera:02d}")
             size = (int(stated[1]), int(stated[0])) if stated is not None and stated.size == 2 else None
@@ -170,7 +164,8 @@ class KittiRawDataset(Dataset[Sample]):
         image = read_image(paths["image"])
         check_image_size(image, calibration.p_rect, paths["image"], expected_size=stated_size)
         point_labels = label_points(points, self.boxes(index), self.class_map, source=str(paths["tracklets"]))
-        sample = build_sample(
-            points, point_labels, image, calibration, projector=self.projector, name=frame.name
-        )
+        try:
+            sample = build_sample(points, point_labels, image, calibration, projector=self.projector, name=frame.name)
+        except ValueError as error:  # e.g. a sweep not in scan order: say which file
+            raise ValueError(f"{paths['velodyne']}: {error}") from error
         return self.transform(sample) if self.transform is not None else sample

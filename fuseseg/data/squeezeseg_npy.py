@@ -56,8 +56,7 @@ def read_squeezeseg_npy(path: str | Path, image_size: tuple[int, int] = (375, 12
         raise ValueError(f"{path}: cannot be read as a .npy array ({error})") from None
     if array.ndim != 3 or array.shape[2] != 6:
         raise ValueError(
-            f"{path}: expected an array of shape (64, 512, 6) (x, y, z, intensity, range, label), "
-            f"got {array.shape}"
+            f"{path}: expected an array of shape (64, 512, 6) (x, y, z, intensity, range, label), got {array.shape}"
         )
     grid = torch.from_numpy(np.ascontiguousarray(array, dtype=np.float32))  # (H, W, 6)
     finite = torch.isfinite(grid).all(dim=-1)
@@ -123,9 +122,7 @@ class SqueezeSegNpyDataset(Dataset[Sample]):
         if isinstance(source, (str, Path)):
             folder = Path(source)
             if not folder.is_dir():
-                raise FileNotFoundError(
-                    f"SqueezeSeg folder not found: {folder} (expected a folder of .npy files)"
-                )
+                raise FileNotFoundError(f"SqueezeSeg folder not found: {folder} (expected a folder of .npy files)")
             if names is None:
                 self.files = sorted(folder.glob("*.npy"))
                 if not self.files:
@@ -134,9 +131,7 @@ class SqueezeSegNpyDataset(Dataset[Sample]):
                 self.files = [folder / f"{name}.npy" for name in names]
         else:
             if names is not None:
-                raise ValueError(
-                    "names selects frames of a folder; pass either a folder and names or a file list"
-                )
+                raise ValueError("names selects frames of a folder; pass either a folder and names or a file list")
             self.files = [Path(p) for p in source]
         missing = [str(p) for p in self.files if not p.is_file()]
         if missing:

@@ -55,9 +55,7 @@ def hflip_sample(sample: Sample) -> Sample:
     range_xy[:, 0] = range_width - range_xy[:, 0]
     image_xy[:, 0] = image_width - image_xy[:, 0]
     # Mirroring reverses the order within each row; restore the row-major order of the correspondences.
-    order = torch.argsort(
-        torch.floor(range_xy[:, 1]) * range_width + torch.floor(range_xy[:, 0]), stable=True
-    )
+    order = torch.argsort(torch.floor(range_xy[:, 1]) * range_width + torch.floor(range_xy[:, 0]), stable=True)
 
     points = sample["points"].clone()
     points[:, 1] = -points[:, 1]
@@ -98,9 +96,7 @@ class _Seeded:
             return None
         key = f"{type(self).__name__}:{self.seed}:{self.epoch}:{sample['name']}".encode()
         # blake2b, not hash(): Python salts str hashes per process, which would differ between workers.
-        return torch.Generator().manual_seed(
-            int.from_bytes(hashlib.blake2b(key, digest_size=8).digest(), "big")
-        )
+        return torch.Generator().manual_seed(int.from_bytes(hashlib.blake2b(key, digest_size=8).digest(), "big"))
 
 
 class RandomHorizontalFlip(_Seeded):
@@ -155,9 +151,7 @@ class ColorJitter(_Seeded):
             if not 0.0 <= value < 1.0:
                 raise ValueError(f"{name} must lie in [0, 1), got {value}")
         super().__init__(seed, enabled)
-        self.jitter = KA.ColorJitter(
-            brightness=brightness, contrast=contrast, saturation=saturation, hue=0.0, p=p
-        )
+        self.jitter = KA.ColorJitter(brightness=brightness, contrast=contrast, saturation=saturation, hue=0.0, p=p)
 
     def __call__(self, sample: Sample) -> Sample:
         if not self.enabled:

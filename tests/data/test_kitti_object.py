@@ -246,6 +246,13 @@ class TestBadInput:
         same = s["mask"] & clean["mask"]
         assert torch.equal(s["points"][s["index"][same]], clean["points"][clean["index"][same]])
 
+    def test_sweep_not_in_scan_order(self, kitti_copy: Path) -> None:
+        path = kitti_copy / "training" / "velodyne" / "000000.bin"
+        points = np.fromfile(path, dtype=np.float32).reshape(-1, 4)
+        np.random.default_rng(0).permutation(points).tofile(path)  # as an ego-motion corrected or shuffled sweep
+        with pytest.raises(ValueError, match=r"000000\.bin: points do not look like a sweep in scan order"):
+            KittiObjectDataset(kitti_copy, ["000000"])[0]
+
     def test_empty_sweep(self, kitti_copy: Path) -> None:
         (kitti_copy / "training" / "velodyne" / "000000.bin").write_bytes(b"")
         s = KittiObjectDataset(kitti_copy, ["000000"])[0]

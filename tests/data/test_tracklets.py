@@ -116,12 +116,8 @@ class TestParse:
 
     def test_writer_round_trip(self, tmp_path) -> None:
         tracklets = [
-            Tracklet(
-                "Cyclist", (1.7, 0.6, 1.9), 7, torch.tensor([[1.0, 2.0, -1.5, 0.0, 0.0, 0.3]] * 3).double()
-            ),
-            Tracklet(
-                "Van", (2.1, 1.9, 5.0), 0, torch.tensor([[20.0, -3.0, -1.6, 0.0, 0.0, -math.pi]]).double()
-            ),
+            Tracklet("Cyclist", (1.7, 0.6, 1.9), 7, torch.tensor([[1.0, 2.0, -1.5, 0.0, 0.0, 0.3]] * 3).double()),
+            Tracklet("Van", (2.1, 1.9, 5.0), 0, torch.tensor([[20.0, -3.0, -1.6, 0.0, 0.0, -math.pi]]).double()),
         ]
         write_tracklets(tmp_path / "tracklet_labels.xml", tracklets)
         back = read_tracklets(tmp_path / "tracklet_labels.xml")
@@ -143,9 +139,7 @@ class TestErrors:
     def test_count_mismatch(self) -> None:
         with pytest.raises(ValueError, match="says 3 tracklets but 2"):
             parse_tracklets(
-                KITTI_XML.replace(
-                    "<count>2</count>\n\t<item_version>1", "<count>3</count>\n\t<item_version>1"
-                )
+                KITTI_XML.replace("<count>2</count>\n\t<item_version>1", "<count>3</count>\n\t<item_version>1")
             )
 
     def test_bad_number(self) -> None:
