@@ -11,6 +11,7 @@ point (see :func:`fuseseg.data.synthetic.render.camera_visibility`), which no re
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -118,7 +119,9 @@ class SyntheticScenes(Dataset):
         seed: non-negative integer; sample ``i`` depends on ``(seed, i)`` only.
         **options: overrides of :class:`SyntheticConfig` (flat, see :meth:`SyntheticConfig.from_options`), or
             ``config=SyntheticConfig(...)``; ``calibration=LidarCameraCalibration`` (default: the bundled KITTI
-            frame 000000's) and ``image_size=(H, W)`` (default 375 x 1242).
+            frame 000000's), ``image_size=(H, W)`` (default 375 x 1242), and as for ``KittiObjectDataset``
+            ``projector=RangeProjector`` (default 64 x ``range_width`` over ``fov_deg``) and ``transform``
+            (applied to every sample, e.g. ``PairedAugmentation``).
 
     Example:
         >>> data = SyntheticScenes(4, seed=0)
@@ -134,11 +137,15 @@ class SyntheticScenes(Dataset):
             raise ValueError(f"seed must be a non-negative int, got {seed!r}")
         self.calibration: LidarCameraCalibration = options.pop("calibration", None) or kitti_calibration()
         self.image_size: tuple[int, int] = tuple(options.pop("image_size", KITTI_IMAGE_SIZE))  # type: ignore[assignment]
+        self.transform: Callable[[Sample], Sample] | None = options.pop("transform", None)
+        projector: RangeProjector | None = options.pop("projector", None)
         config = options.pop("config", None)
         self.config = dataclasses.replace(config, **options) if config else SyntheticConfig.from_options(**options)
         self.num_samples, self.seed = num_samples, seed
         self.sensor = SensorSpec.hdl64e()
-        self.projector = RangeProjector(64, self.config.range_width, fov_deg=self.config.fov_deg, mode="beam")
+        self.projector = projector or RangeProjector(
+            64, self.config.range_width, fov_deg=self.config.fov_deg, mode="beam", sensor=self.sensor
+        )
         self.camera = Camera(self.calibration.projection.numpy(), self.image_size)
 
     def __len__(self) -> int:
@@ -159,7 +166,7 @@ class SyntheticScenes(Dataset):
         sweep = scan(scene, self.sensor.inclinations_deg, self.sensor.heights_m, np.random.default_rng(lidar_seq),
                      cfg.lidar)  # fmt: skip
         image = render(scene, self.camera, np.random.default_rng(camera_seq), cfg.render_scale, cfg.image_noise)
-        visible = camera_visibility(scene, self.camera, sweep.surface)
+        visible = camera_visibility(scene, self.camera, sweep.surface, sweep.points[:, :3])
         return SyntheticFrame(scene, sweep, image, visible, self.camera)
 
     def __getitem__(self, index: int) -> Sample:
@@ -176,4 +183,4 @@ class SyntheticScenes(Dataset):
             beam_ids=None,  # recovered from the scan order, exactly as for a KITTI .bin sweep
         )
         sample["point_camera_visible"] = torch.from_numpy(frame.visible)  # type: ignore[typeddict-unknown-key]
-        return sample
+        return self.transform(sample) if self.transform is not None else sample

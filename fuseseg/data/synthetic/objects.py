@@ -127,7 +127,8 @@ def pedestrian(rng: np.random.Generator, x: float, y: float, yaw: float, ground:
 def mannequin(rng: np.random.Generator, x: float, y: float, yaw: float, ground: float, instance: int) -> list[Part]:
     """A shop mannequin (background): a pedestrian's shape and reflectance, one pale plastic colour."""
     shapes = person_shapes(rng, x, y, yaw, ground)
-    plastic = Material(_pick(rng, _MANNEQUIN, 0.03), _body_reflectance(rng))
+    refl = _body_reflectance(rng)  # drawn in the same order as for pedestrians: same shape and reflectance
+    plastic = Material(_pick(rng, _MANNEQUIN, 0.03), refl)
     return _dress(shapes, dict.fromkeys(shapes, plastic), BACKGROUND, instance)
 
 

@@ -3,8 +3,9 @@
 The camera is exactly the one the calibration describes: with ``M = P2 @ R0_rect @ Tr_velo_to_cam`` (3 x 4),
 its centre in the LiDAR frame is ``C = -M[:, :3]^-1 M[:, 3]`` and the ray through pixel ``(u, v)`` is
 ``C + t * M[:, :3]^-1 (u, v, 1)``, where ``t`` is the camera depth. Rendering and the LiDAR therefore see the
-same scene through the same geometry that ``fuseseg_geo`` projects with; for the bundled KITTI calibration the
-camera sits 0.27 m ahead of and 0.08 m below the LiDAR, which is what makes some LiDAR points invisible to it.
+same scene through the same geometry that ``fuseseg_geo`` projects with. For the bundled KITTI calibration the
+camera sits 0.33 m ahead of, 0.04 m left of and 0.06 m below the LiDAR: this parallax hides some LiDAR points
+from the camera (400-1100 of the ~18k correspondences of a synthetic frame).
 
 Shading is Lambertian under a sun plus sky ambient with a distance haze, no shadows; colour comes from the
 materials' procedural textures.
@@ -160,29 +161,41 @@ def render(
     return np.clip(image, 0.0, 1.0)
 
 
-def camera_visibility(scene: Scene, camera: Camera, surface: np.ndarray, tolerance_m: float = 2e-3) -> np.ndarray:
-    """True camera visibility of surface points (the noise-free LiDAR returns).
+def camera_visibility(
+    scene: Scene,
+    camera: Camera,
+    surface: np.ndarray,
+    measured: np.ndarray | None = None,
+    tolerance_m: float = 2e-3,
+) -> np.ndarray:
+    """True camera visibility of LiDAR returns.
 
-    A point is visible when it projects into the image in front of the camera and the camera ray to it meets no
-    surface before it (i.e. the first surface the ray hits is the point's own, within ``tolerance_m``). The
-    LiDAR saw every point; the camera, 0.3 m away, may not (parallax at depth discontinuities).
+    A point is visible when it projects into the image in front of the camera and the camera ray to its true
+    surface point meets no surface before it (the first surface the ray hits is the point's own, within
+    ``tolerance_m``). The LiDAR saw every point; the camera, 0.3 m away, may not (parallax at depth
+    discontinuities).
 
     Args:
         scene: the scene.
         camera: the camera.
-        surface: ``(N, 3)`` float64 points on the scene's surfaces (``LidarSweep.surface``).
+        surface: ``(N, 3)`` float64 noise-free surface points (``LidarSweep.surface``): the occlusion test.
+        measured: ``(N, 3)`` the points as measured (with range noise), for the in-image test; defaults to
+            ``surface``. Passing the measured points makes the in-image test agree exactly with
+            ``LidarCameraCalibration.correspondences``, so among valid correspondences "not visible" means
+            "occluded" and nothing else.
         tolerance_m: how much nearer than the point a hit may be and still count as the point itself.
 
     Returns:
         ``(N,)`` bool.
     """
-    uv, depth = camera.project(surface)
+    uv, depth = camera.project(surface if measured is None else np.asarray(measured, dtype=np.float64))
     h, w = camera.size
-    inside = (depth > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < h - 0.5)
+    # The corner-convention test of fuseseg_geo: 0 <= uv + 0.5 < (W, H).
+    inside = (depth > 0) & (uv[:, 0] + 0.5 >= 0) & (uv[:, 0] + 0.5 < w) & (uv[:, 1] + 0.5 >= 0) & (uv[:, 1] + 0.5 < h)
     idx = np.flatnonzero(inside)
     origin = camera.center[None, :]
     directions = surface[idx] - origin  # t = 1 at the point
-    uv_in = uv[idx]
+    uv_in = camera.project(surface[idx])[0]  # culling follows the ray, which ends at the true point
     candidates: list[np.ndarray | None] = []
     for part in scene.parts:
         box = camera.footprint(part)
