@@ -14,7 +14,7 @@ Point labels come from the 3D boxes, moved into the LiDAR frame with the frame's
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import torch
@@ -22,12 +22,10 @@ from torch.utils.data import Dataset
 
 from fuseseg.data.boxes import KITTI_CLASS_MAP, Boxes3D, label_points, read_kitti_labels
 from fuseseg.data.kitti_io import check_image_size, read_image, read_velodyne
-from fuseseg.data.sample import IGNORE_INDEX, Sample, build_sample
+from fuseseg.data.sample import IGNORE_INDEX, Sample, Transform, build_sample
 from fuseseg_geo import LidarCameraCalibration, RangeProjector
 
 __all__ = ["KittiObjectDataset"]
-
-Transform = Callable[[Sample], Sample]
 
 
 class KittiObjectDataset(Dataset[Sample]):

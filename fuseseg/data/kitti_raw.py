@@ -23,21 +23,19 @@ with a warning instead (for a partial download), and raises only when nothing is
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from torch.utils.data import Dataset
 
 from fuseseg.data.boxes import KITTI_CLASS_MAP, Boxes3D, label_points
 from fuseseg.data.kitti_io import check_image_size, read_image, read_velodyne
-from fuseseg.data.sample import Sample, build_sample
+from fuseseg.data.sample import Sample, Transform, build_sample
 from fuseseg.data.splits import RawFrameId, parse_frame_name, read_split_file, split_names
 from fuseseg.data.tracklets import Tracklet, boxes_at_frame, read_tracklets
 from fuseseg_geo import LidarCameraCalibration, RangeProjector, read_calibration_file
 
 __all__ = ["KittiRawDataset", "raw_frame_paths"]
-
-Transform = Callable[[Sample], Sample]
 
 
 def raw_frame_paths(root: str | Path, frame: RawFrameId, camera: int = 2) -> dict[str, Path]:

@@ -67,7 +67,7 @@ batch feeds the models directly::
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, TypedDict
 
 import torch
@@ -83,6 +83,7 @@ __all__ = [
     "NUM_CLASSES",
     "Batch",
     "Sample",
+    "Transform",
     "build_sample",
     "collate",
     "empty_correspondences",
@@ -157,6 +158,10 @@ class Batch(TypedDict):
     points_mask: Tensor
     calibration: Tensor
     name: list[str]
+
+
+Transform = Callable[[Sample], Sample]
+"""A per-sample transform, as the data sets' ``transform=`` argument takes (see :mod:`fuseseg.data.transforms`)."""
 
 
 _DTYPES: dict[str, torch.dtype] = {

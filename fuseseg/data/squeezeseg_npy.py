@@ -18,18 +18,16 @@ The files hold no sweep, no image and no calibration, so the sample fills those 
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from fuseseg.data.sample import IGNORE_INDEX, NUM_CLASSES, Sample, empty_correspondences
+from fuseseg.data.sample import IGNORE_INDEX, NUM_CLASSES, Sample, Transform, empty_correspondences
 
 __all__ = ["SqueezeSegNpyDataset", "read_squeezeseg_npy"]
-
-Transform = Callable[[Sample], Sample]
 
 # .npy channel order -> range-image channel order (x, y, z, range, intensity)
 _TO_RANGE_IMAGE = [0, 1, 2, 4, 3]
