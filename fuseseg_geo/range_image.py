@@ -227,6 +227,8 @@ class RangeProjector:
         shown = index >= 0
         picked = index.clamp_min(0).reshape(-1)
         channels = torch.stack([xyz[:, 0], xyz[:, 1], xyz[:, 2], rng, pts[:, 3].to(torch.float64)], 0)
+        if channels.shape[1] == 0:  # an empty sweep: nothing to gather from
+            channels = channels.new_zeros(5, 1)
         data = channels[:, picked].reshape(5, self.height, self.width)
         data = torch.where(shown, data, torch.zeros((), dtype=data.dtype, device=data.device)).to(torch.float32)
         return RangeImage(data=data, mask=shown, index=index, pixel=pixel)

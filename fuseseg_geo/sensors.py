@@ -38,6 +38,14 @@ _KITTI_HDL64E_HEIGHTS = (
     0.1191, 0.1188, 0.1186, 0.1183, 0.1179, 0.1176, 0.1174, 0.1171, 0.1169, 0.1166, 0.1163, 0.1160,
 )  # fmt: skip
 
+_OS1_64_ALTITUDES = (
+    16.611, 16.084, 15.557, 15.029, 14.502, 13.975, 13.447, 12.920, 12.393, 11.865, 11.338, 10.811, 10.283, 9.756,
+    9.229, 8.701, 8.174, 7.646, 7.119, 6.592, 6.064, 5.537, 5.010, 4.482, 3.955, 3.428, 2.900, 2.373, 1.846, 1.318,
+    0.791, 0.264, -0.264, -0.791, -1.318, -1.846, -2.373, -2.900, -3.428, -3.955, -4.482, -5.010, -5.537, -6.064,
+    -6.592, -7.119, -7.646, -8.174, -8.701, -9.229, -9.756, -10.283, -10.811, -11.338, -11.865, -12.393, -12.920,
+    -13.447, -13.975, -14.502, -15.029, -15.557, -16.084, -16.611,
+)  # fmt: skip
+
 
 @dataclass(frozen=True)
 class SensorSpec:
@@ -84,21 +92,19 @@ class SensorSpec:
 
     @classmethod
     def vlp16(cls) -> SensorSpec:
-        """Velodyne VLP-16 (Puck), from the VLP-16 User Manual (63-9243 Rev. E), table 9-1.
+        """Velodyne VLP-16 (Puck): VLP-16 User Manual, table 9-1 (= velodyne driver ``VLP16db.yaml``).
 
-        Vertical angles -15..+15 deg in 2 deg steps; vertical corrections from -11.2 mm (+15 deg) to +11.2 mm
-        (-15 deg).
+        Vertical angles +15..-15 deg in 2 deg steps; the manual's vertical correction (mm) is the beam height.
         """
         incl = tuple(float(a) for a in range(15, -16, -2))
-        # The manual's vertical correction is -0.7467 mm per degree of inclination (e.g. +15 deg: -11.2 mm).
-        heights = tuple(round(-a * 0.7467, 1) / 1000.0 for a in incl)
-        return cls("Velodyne VLP-16", incl, heights)
+        offsets_mm = (-11.2, -9.7, -8.1, -6.6, -5.1, -3.7, -2.2, -0.7, 0.7, 2.2, 3.7, 5.1, 6.6, 8.1, 9.7, 11.2)
+        return cls("Velodyne VLP-16", incl, tuple(v / 1000.0 for v in offsets_mm))
 
     @classmethod
     def vlp32c(cls) -> SensorSpec:
-        """Velodyne VLP-32C (Ultra Puck), from the VLP-32C User Manual (63-9325 Rev. B), table 9-2.
+        """Velodyne VLP-32C (Ultra Puck): VLP-32C User Manual, table 9-6 (= VeloView ``VLP-32C.yaml``).
 
-        The VLP-32C's manual lists no vertical offsets (its beams share one optical origin): heights are zero.
+        The manual lists no vertical offsets (the driver's ``vert_offset_correction`` is 0): heights are zero.
         """
         incl = (
             15.0, 10.333, 7.0, 4.667, 3.333, 2.333, 1.667, 1.333, 1.0, 0.667, 0.333, 0.0, -0.333, -0.667, -1.0,
@@ -109,14 +115,13 @@ class SensorSpec:
 
     @classmethod
     def os1_64(cls) -> SensorSpec:
-        """Ouster OS1-64 (Gen 1), nominal beam altitude angles from the Ouster software user manual.
+        """Ouster OS1-64 (Gen 1): nominal ``beam_altitude_angles`` of ouster-sdk (``os1_util.cpp``).
 
-        The nominal table spans +16.611 to -16.611 deg in uniform steps; Ouster's beams share one origin on the
-        sensor axis (the 15.806 mm ``lidar_origin_to_beam_origin`` is radial, not vertical): heights are zero.
+        The nominal table spans +16.611 to -16.611 deg in uniform 0.527 deg steps; Ouster's beams share one
+        origin on the sensor axis (``lidar_origin_to_beam_origin`` is radial, not vertical): heights are zero.
         Real units carry their own calibrated ``beam_altitude_angles``: fit or pass those for best results.
         """
-        incl = tuple(float(v) for v in np.linspace(16.611, -16.611, 64))
-        return cls("Ouster OS1-64", incl, (0.0,) * 64)
+        return cls("Ouster OS1-64", _OS1_64_ALTITUDES, (0.0,) * len(_OS1_64_ALTITUDES))
 
     # --------------------------------------------------------------------------------------------- fitting
     @classmethod

@@ -1,8 +1,8 @@
-r"""Batched polyharmonic spline interpolation in the plane.
+r"""Batched polyharmonic spline interpolation (planar for warps; any dimension works).
 
 .. math::
 
-    f(x) = \sum_i w_i \, \phi(\lVert x - c_i \rVert) + a_0 + a_1 x_1 + a_2 x_2, \qquad
+    f(x) = \sum_i w_i \, \phi(\lVert x - c_i \rVert) + a_0 + \sum_j a_j x_j, \qquad
     \phi(r) = r^k \;(k \text{ odd}), \quad \phi(r) = r^k \log r \;(k \text{ even}),
 
 with the side conditions :math:`\sum_i w_i = 0, \sum_i w_i c_i = 0`. Order 1 (:math:`\phi(r) = r`) is the
@@ -27,8 +27,9 @@ Where this departs from kornia's ``get_tps_transform`` / ``warp_points_tps`` (ko
 Degenerate but legal input (documented behaviour, tested):
 
 - duplicate valid centres: the first occurrence is kept, later ones are masked out;
-- fewer than 3 valid centres, or all valid centres collinear: the affine part is not determined; such a sample's
-  spline is marked ``valid = False`` and evaluates to zero everywhere.
+- fewer than C + 1 valid centres, or valid centres that do not span the C-dimensional space (collinear in the
+  plane): the affine part is not determined; such a sample's spline is marked ``valid = False`` and evaluates to
+  zero everywhere.
 """
 
 from __future__ import annotations
@@ -42,7 +43,8 @@ __all__ = ["PolyharmonicSpline", "polyharmonic_kernel"]
 
 QUERY_TILE_ELEMENTS = 1 << 20  # kernel entries per evaluation tile (B * T * N): flat memory, ~2.5x faster than
 # one (B, Q, N) block at N = 384 here
-_COLLINEAR_TOL = 1e-10  # on det / trace^2 of the normalised centres' covariance (1/4 for an isotropic cloud)
+MATMUL_DISTANCE_MAX_CENTERS = 128  # see PolyharmonicSpline._radial_fast
+_FLATNESS_TOL = 1e-10  # on det(cov) / (trace(cov) / C)^C of the normalised valid centres
 
 
 def _regularization_sign(order: int) -> float:
@@ -79,22 +81,25 @@ def _polyharmonic_kernel_(squared_distance: Tensor, order: int) -> Tensor:
 
 def _pairwise_squared(a: Tensor, b: Tensor) -> Tensor:
     """``(B, P, Q)`` squared distances from explicit differences (no |a|^2 + |b|^2 - 2ab cancellation)."""
-    dx = a[:, :, None, 0] - b[:, None, :, 0]
-    dy = a[:, :, None, 1] - b[:, None, :, 1]
-    return dx * dx + dy * dy
+    out = None
+    for dim in range(a.shape[-1]):
+        diff = a[:, :, None, dim] - b[:, None, :, dim]
+        out = diff * diff if out is None else out + diff * diff
+    assert out is not None
+    return out
 
 
 class PolyharmonicSpline:
-    r"""A fitted polyharmonic spline :math:`\mathbb{R}^2 \to \mathbb{R}^D` per batch sample.
+    r"""A fitted polyharmonic spline :math:`\mathbb{R}^C \to \mathbb{R}^D` per batch sample (C = 2 for warps).
 
     Build one with :meth:`fit`; the constructor takes the fitted state as plain tensors so that a fit made outside
     an exported graph can be fed into it (ONNX has no linear solve).
 
     Args:
-        centers: :math:`(B, N, 2)` centres in the caller's frame.
+        centers: :math:`(B, N, C)` centres in the caller's frame.
         weights: :math:`(B, N, D)` kernel weights (zero for masked centres).
-        affine: :math:`(B, 3, D)` coefficients of ``[1, x, y]`` in the normalised frame.
-        offset: :math:`(B, 1, 2)` normalisation offset, ``x_normalised = (x - offset) / scale``.
+        affine: :math:`(B, C + 1, D)` coefficients of ``[1, x_1, ..., x_C]`` in the normalised frame.
+        offset: :math:`(B, 1, C)` normalisation offset, ``x_normalised = (x - offset) / scale``.
         scale: :math:`(B, 1, 1)` normalisation scale.
         order: the order :math:`k`.
         valid: :math:`(B,)` bool, false for samples whose fit was degenerate (they evaluate to zero).
@@ -136,16 +141,19 @@ class PolyharmonicSpline:
         order: int = 1,
         regularization: float = 0.0,
         mask: Tensor | None = None,
+        normalize: bool = True,
     ) -> PolyharmonicSpline:
         r"""Fit the spline that interpolates ``values`` at ``centers``.
 
         Args:
-            centers: :math:`(B, N, 2)` float centres.
+            centers: :math:`(B, N, C)` float centres, :math:`(B, N, 2)` for warps.
             values: :math:`(B, N, D)` values at the centres, same dtype and device.
             order: kernel order :math:`k \ge 1`; 1 is FuseSeg's :math:`\phi(r) = r`, 2 the thin-plate spline.
             regularization: :math:`\lambda \ge 0`; 0 interpolates exactly, larger values smooth.
             mask: :math:`(B, N)` bool, false for centres to ignore (padding). A masked centre does not change
                 the result: the fit equals the fit on the valid subset.
+            normalize: solve in the normalised frame (see the module docstring). The interpolant does not
+                change; ``regularization`` acts in the normalised frame when true, in the caller's when false.
 
         Returns:
             the fitted :class:`PolyharmonicSpline`, differentiable with respect to ``centers`` and ``values``.
@@ -157,7 +165,7 @@ class PolyharmonicSpline:
             >>> torch.allclose(spline(c), v, atol=1e-5)
             True
         """
-        check_shape(centers, "centers", ("B", "N", 2))
+        check_shape(centers, "centers", ("B", "N", None))
         check_floating(centers, "centers")
         if not isinstance(values, Tensor) or values.ndim != 3 or values.shape[:2] != centers.shape[:2]:
             got = tuple(values.shape) if isinstance(values, Tensor) else type(values).__name__
@@ -170,6 +178,7 @@ class PolyharmonicSpline:
         if not (float(regularization) >= 0.0):
             raise ValueError(f"regularization must be >= 0, got {regularization!r}")
         batch, num, dims = values.shape
+        space = centers.shape[-1]
         valid = check_mask(mask, "mask", (batch, num), centers.device)
         check_finite(centers, "centers", valid)
         check_finite(values, "values", valid)
@@ -190,20 +199,24 @@ class PolyharmonicSpline:
 
             count = valid.sum(1).clamp_min(1).to(work)  # (B,)
             weight = valid.to(work)[..., None]
-            offset = (c * weight).sum(1, keepdim=True) / count[:, None, None]  # (B, 1, 2)
+            offset = (c * weight).sum(1, keepdim=True) / count[:, None, None]  # (B, 1, C)
             radius = ((c - offset).norm(dim=-1) * valid).amax(1).reshape(batch, 1, 1)
             # The interpolant does not depend on offset and scale: they stay out of the autograd graph.
             scale = torch.where(radius > 0, radius, torch.ones_like(radius))
+            if not normalize:
+                offset, scale = torch.zeros_like(offset), torch.ones_like(scale)
             centred = (c - offset) / scale * weight
             cov = centred.transpose(1, 2) @ centred / count[:, None, None]
-            trace = cov.diagonal(dim1=1, dim2=2).sum(-1)
-            sample_ok = (valid.sum(1) >= 3) & (torch.linalg.det(cov) > _COLLINEAR_TOL * trace.square())
+            # Scale-free flatness test: det / (trace / C)^C is 1 for an isotropic cloud, 0 for a flat one.
+            trace = cov.diagonal(dim1=1, dim2=2).sum(-1) / space
+            spans = torch.linalg.det(cov) > _FLATNESS_TOL * trace.pow(space)
+            sample_ok = (valid.sum(1) >= space + 1) & spans
         normalised = (c - offset) / scale
 
         # The saddle-point system [[K + sigma lambda I, P], [P^T, 0]] is built in one buffer: on CPU each fresh
         # (B, N, N) float64 temporary costs more than the LU factorisation itself.
         diagonal = torch.where(valid, _regularization_sign(order) * float(regularization), 1.0).to(work)
-        system = torch.zeros(batch, num + 3, num + 3, dtype=work, device=c.device)
+        system = torch.zeros(batch, num + space + 1, num + space + 1, dtype=work, device=c.device)
         if track:
             kernel = polyharmonic_kernel(_pairwise_squared(normalised, normalised), order)
             system[:, :num, :num] = torch.where(pair, kernel, 0.0) + torch.diag_embed(diagonal)
@@ -214,10 +227,10 @@ class PolyharmonicSpline:
         system[:, :num, num] = weight[..., 0]
         system[:, :num, num + 1 :] = normalised * weight
         system[:, num:, :num] = system[:, :num, num:].transpose(1, 2)
-        rhs = torch.cat([v * weight, torch.zeros(batch, 3, dims, dtype=work, device=c.device)], 1)
+        rhs = torch.cat([v * weight, torch.zeros(batch, space + 1, dims, dtype=work, device=c.device)], 1)
         if not bool(sample_ok.all()):  # a degenerate sample solves the identity system for zeros
             bad = ~sample_ok
-            system[bad] = torch.eye(num + 3, dtype=work, device=c.device)
+            system[bad] = torch.eye(num + space + 1, dtype=work, device=c.device)
             rhs[bad] = 0.0
 
         lu, pivots = torch.linalg.lu_factor(system)
@@ -237,12 +250,12 @@ class PolyharmonicSpline:
         r"""Evaluate at ``queries``.
 
         Args:
-            queries: :math:`(B, Q, 2)` points, dtype and device of the centres.
+            queries: :math:`(B, Q, C)` points, dtype and device of the centres.
 
         Returns:
             :math:`(B, Q, D)` values; zero for samples with ``valid == False``.
         """
-        check_shape(queries, "queries", (self.centers.shape[0], "Q", 2))
+        check_shape(queries, "queries", (self.centers.shape[0], "Q", self.centers.shape[-1]))
         if queries.dtype != self.weights.dtype:
             raise TypeError(f"queries must have dtype {self.weights.dtype}, got {queries.dtype}")
         # Masked centres carry zero weight, but their coordinates may be NaN padding: neutralise them.
@@ -257,15 +270,13 @@ class PolyharmonicSpline:
             radial = self._radial_fast(normalised, centers)
         affine = self.affine
         if track:
-            return (
-                radial + affine[:, 0:1] + normalised[..., 0:1] * affine[:, 1:2] + normalised[..., 1:2] * affine[:, 2:3]
-            )
-        # In place on the radial part: every fresh (B, Q, D) temporary costs page faults on CPU.
-        return (
-            radial.add_(affine[:, 0:1])
-            .addcmul_(normalised[..., 0:1], affine[:, 1:2])
-            .addcmul_(normalised[..., 1:2], affine[:, 2:3])
-        )
+            return radial + affine[:, :1] + normalised @ affine[:, 1:]
+        # In place on the radial part, one coordinate at a time: every fresh (B, Q, D) temporary costs page faults
+        # on CPU, and a K = C matrix product is slow in CPU BLAS for C = 2.
+        radial.add_(affine[:, :1])
+        for dim in range(normalised.shape[-1]):
+            radial.addcmul_(normalised[..., dim : dim + 1], affine[:, dim + 1 : dim + 2])
+        return radial
 
     def _tile(self, batch: int, num_queries: int) -> int:
         return max(1, min(num_queries, QUERY_TILE_ELEMENTS // max(1, batch * self.num_centers)))
@@ -286,23 +297,39 @@ class PolyharmonicSpline:
     def _radial_fast(self, normalised: Tensor, centers: Tensor) -> Tensor:
         """Kernel part without autograd, in reused tile buffers; ``(B, Q, D)`` (a transposed view)."""
         batch, num_queries = normalised.shape[:2]
-        # Squared distances as one product of augmented coordinates, [q, |q|^2, 1] . [-2c, 1, |c|^2]: ~4x faster
-        # than explicit differences. In the normalised frame (|q|, |c| ~ 1) its float32 round-off is ~1e-7 in
-        # r^2, which moves order-1 warps of the real KITTI frames by < 0.01 px (tests/geo/test_spline.py).
-        centers_aug = torch.cat(
-            [-2.0 * centers, torch.ones_like(centers[..., :1]), centers.square().sum(-1, keepdim=True)], -1
-        ).transpose(1, 2)
-        query_aug = normalised.new_empty(batch, num_queries, 4)
-        query_aug[..., :2] = normalised
-        torch.sum(normalised.square(), -1, out=query_aug[..., 2])
-        query_aug[..., 3] = 1.0
         tile = self._tile(batch, num_queries)
         buffer = normalised.new_empty(batch, min(tile, num_queries), self.num_centers)
+        # Up to MATMUL_DISTANCE_MAX_CENTERS centres, squared distances come from one product of augmented
+        # coordinates, [q, |q|^2, 1] . [-2c, 1, |c|^2], 2.2x faster than explicit differences. Its float32
+        # round-off (~1e-7 in r^2 in the normalised frame) is amplified by the weights, which grow with N: on the
+        # real KITTI frames it moves order-1 warps by < 0.01 px at N = 48 but 0.022 px at N = 384, so larger N
+        # take explicit differences (0.004 px there; tests/geo/test_spline.py).
+        use_matmul = self.num_centers <= MATMUL_DISTANCE_MAX_CENTERS
+        space = centers.shape[-1]
+        if use_matmul:
+            centers_aug = torch.cat(
+                [-2.0 * centers, torch.ones_like(centers[..., :1]), centers.square().sum(-1, keepdim=True)], -1
+            ).transpose(1, 2)
+            query_aug = normalised.new_empty(batch, num_queries, space + 2)
+            query_aug[..., :space] = normalised
+            torch.sum(normalised.square(), -1, out=query_aug[..., space])
+            query_aug[..., space + 1] = 1.0
+        else:
+            centers_cols = [v.contiguous()[:, None, :] for v in centers.unbind(-1)]
+            queries_cols = [v.contiguous()[:, :, None] for v in normalised.unbind(-1)]
+            scratch = torch.empty_like(buffer)
         weights_t = self.weights.transpose(1, 2)  # (B, D, N): the wide (D, T) product beats (T, D) for D = 2
         radial = normalised.new_empty(batch, self.weights.shape[-1], num_queries)
         for start in range(0, num_queries, tile):
             stop = min(start + tile, num_queries)
-            squared = torch.bmm(query_aug[:, start:stop], centers_aug, out=buffer[:, : stop - start])
+            squared = buffer[:, : stop - start]
+            if use_matmul:
+                torch.bmm(query_aug[:, start:stop], centers_aug, out=squared)
+            else:
+                torch.sub(queries_cols[0][:, start:stop], centers_cols[0], out=squared).square_()
+                for query_col, center_col in zip(queries_cols[1:], centers_cols[1:]):
+                    diff = torch.sub(query_col[:, start:stop], center_col, out=scratch[:, : stop - start])
+                    squared.addcmul_(diff, diff)
             kernel = _polyharmonic_kernel_(squared, self.order)
             torch.bmm(weights_t, kernel.transpose(1, 2), out=radial[:, :, start:stop])
         return radial.transpose(1, 2)

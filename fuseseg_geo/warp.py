@@ -119,6 +119,10 @@ class SplineWarp(nn.Module):
         if source_xy.dtype != target_xy.dtype:
             raise TypeError(f"source_xy must have the dtype of target_xy ({target_xy.dtype}), got {source_xy.dtype}")
         check_same_device({"target_xy": target_xy, "source_xy": source_xy})
+        if target_xy.shape[1] == 0:  # no correspondences at all: one masked dummy, so the field is invalid
+            target_xy = target_xy.new_zeros(target_xy.shape[0], 1, 2)
+            source_xy = source_xy.new_zeros(source_xy.shape[0], 1, 2)
+            mask = torch.zeros(target_xy.shape[0], 1, dtype=torch.bool, device=target_xy.device)
         index, slot_valid = self.select_control_points(target_xy, mask)
         gather = index[..., None].expand(-1, -1, 2)
         return PolyharmonicSpline.fit(
@@ -151,8 +155,8 @@ class SplineWarp(nn.Module):
             source_frame_size: ``(H_s, W_s)`` of the source frame (FuseSeg: the camera image, ``(375, 1242)``).
 
         Returns:
-            ``(B, C, H', W')``: bilinear samples; zero where the position falls outside the source frame and for
-            samples whose field is not valid.
+            ``(B, C, H', W')``: bilinear samples (clamped to the border within the frame's half-pixel rim); zero
+            where the position falls outside the source frame and for samples whose field is not valid.
         """
         check_shape(source, "source", (field.centers.shape[0], None, None, None))
         check_floating(source, "source")
@@ -169,5 +173,6 @@ class SplineWarp(nn.Module):
         )
         inside = inside & field.valid[:, None]
         grid = frame_to_grid(positions, source_frame_size).to(source.dtype).reshape(batch, height, width, 2)
-        sampled = F.grid_sample(source, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        # "border" keeps the half-pixel rim of the frame at full strength; outside the frame the mask gives zeros.
+        sampled = F.grid_sample(source, grid, mode="bilinear", padding_mode="border", align_corners=False)
         return sampled * inside.reshape(batch, 1, height, width).to(sampled.dtype)

@@ -1,0 +1,191 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from fuseseg_geo import RangeProjector, beam_ids_from_scan_order
+
+FILL = {"000000": 0.895, "000001": 0.857}  # FACTS "LiDAR geometry": fill fraction of the 64 x 512 image
+
+
+def _point(azimuth_deg: float, distance: float = 10.0, z: float = -1.0, intensity: float = 0.5) -> list[float]:
+    a = math.radians(azimuth_deg)
+    return [distance * math.cos(a), distance * math.sin(a), z, intensity]
+
+
+class TestRealFrames:
+    def test_size_and_fill_fraction(self, frame):
+        image = frame.range_image
+        assert image.data.shape == (5, 64, 512) and image.data.dtype == torch.float32
+        assert image.mask.shape == (64, 512) and image.mask.dtype == torch.bool
+        assert image.mask.float().mean().item() == pytest.approx(FILL[frame.name], abs=0.01)
+
+    def test_channels_are_the_shown_points(self, frame):
+        image = frame.range_image
+        index = image.index[image.mask]
+        xyz = torch.from_numpy(frame.points[index.numpy(), :3])
+        torch.testing.assert_close(image.data[:3][:, image.mask].T, xyz)
+        torch.testing.assert_close(image.data[3][image.mask], xyz.norm(dim=1))
+        torch.testing.assert_close(image.data[4][image.mask], torch.from_numpy(frame.points[index.numpy(), 3]))
+        assert (image.data[:, ~image.mask] == 0).all() and (image.index[~image.mask] == -1).all()
+
+    def test_rows_are_beams_and_pixel_map_is_consistent(self, frame):
+        image = frame.range_image
+        beams = torch.from_numpy(beam_ids_from_scan_order(frame.points))
+        inside = image.pixel[:, 0] >= 0
+        assert (image.pixel[inside, 0] == beams[inside]).all()
+        shown = image.index[image.mask]
+        rows, cols = torch.nonzero(image.mask, as_tuple=True)
+        assert (image.pixel[shown] == torch.stack([rows, cols], 1)).all()
+        # every point of the front 90 degrees has a pixel
+        azimuth = np.degrees(np.arctan2(frame.points[:, 1], frame.points[:, 0]))
+        front = torch.from_numpy((azimuth > -44.99) & (azimuth < 44.99))
+        assert inside[front].all()
+
+    def test_labels_travel_both_ways(self, frame):
+        image = frame.range_image
+        point_labels = torch.randint(0, 4, (image.num_points,), generator=torch.Generator().manual_seed(0))
+        pixel_labels = image.points_to_pixels(point_labels, fill=-1)
+        assert (pixel_labels[image.mask] == point_labels[image.index[image.mask]]).all()
+        back = image.pixels_to_points(pixel_labels, fill=-7)
+        winners = image.index[image.mask]
+        assert (back[winners] == point_labels[winners]).all()  # the shown points get their own label back
+        inside = image.pixel[:, 0] >= 0
+        assert (back[~inside] == -7).all()
+        # a point that lost its pixel takes the winner's label
+        loser = torch.nonzero(
+            inside
+            & (
+                image.index[image.pixel[:, 0].clamp_min(0), image.pixel[:, 1].clamp_min(0)]
+                != torch.arange(image.num_points)
+            )
+        )[0, 0]
+        row, col = image.pixel[loser]
+        assert back[loser] == point_labels[image.index[row, col]]
+        multi = image.points_to_pixels(torch.stack([point_labels, -point_labels], 1))
+        assert multi.shape == (2, 64, 512)
+        assert image.pixels_to_points(multi).shape == (image.num_points, 2)
+
+    def test_shuffled_with_beam_ids_gives_the_same_image(self, frame):
+        beams = beam_ids_from_scan_order(frame.points)
+        order = np.random.default_rng(1).permutation(len(frame.points))
+        shuffled = RangeProjector()(frame.points[order], beam_ids=beams[order])
+        torch.testing.assert_close(shuffled.data, frame.range_image.data)
+        original_index = torch.from_numpy(order)[shuffled.index.clamp_min(0)]
+        assert (original_index[shuffled.mask] == frame.range_image.index[shuffled.mask]).all()
+
+    def test_shuffled_without_beam_ids_raises(self, frame):
+        order = np.random.default_rng(2).permutation(len(frame.points))
+        with pytest.raises(ValueError, match="scan order gives .* beams, expected 64"):
+            RangeProjector()(frame.points[order])
+
+    def test_table_beams_for_shuffled_points(self, frame):
+        order = np.random.default_rng(3).permutation(len(frame.points))
+        image = RangeProjector(beam_source="table")(frame.points[order])
+        agree = (image.mask == frame.range_image.mask).float().mean()
+        assert agree > 0.995
+
+    def test_spherical_mode_has_more_holes_and_collisions(self, frame):
+        beam = frame.range_image
+        spherical = RangeProjector(mode="spherical")(frame.points)
+        assert spherical.mask.float().mean() < beam.mask.float().mean() - 0.05
+        collisions = lambda img: int((img.pixel[:, 0] >= 0).sum()) - int(img.mask.sum())  # noqa: E731
+        assert collisions(spherical) > collisions(beam)
+
+    def test_full_turn(self, frame):
+        image = RangeProjector(64, 2048, fov_deg=(-180.0, 180.0))(frame.points)
+        assert image.data.shape == (5, 64, 2048)
+        assert (image.pixel[:, 0] >= 0).all()
+
+
+class TestConventions:
+    def test_columns_and_centre_tiebreak(self):
+        points = torch.tensor([_point(44.9), _point(0.01), _point(-44.9), _point(90.0)])
+        image = RangeProjector()(points, beam_ids=torch.tensor([5, 5, 5, 5]))
+        assert image.pixel.tolist() == [[5, 0], [5, 255], [5, 511], [-1, -1]]
+
+    def test_nearest_azimuth_to_the_pixel_centre_wins(self):
+        width_deg = 90.0 / 512
+        centre = 45.0 - 100.5 * width_deg  # centre azimuth of column 100
+        points = torch.tensor([_point(centre + 0.4 * width_deg), _point(centre - 0.1 * width_deg), _point(centre)])
+        image = RangeProjector()(points, beam_ids=torch.tensor([3, 3, 3]))
+        assert image.index[3, 100] == 2
+        image = RangeProjector()(points[:2], beam_ids=torch.tensor([3, 3]))
+        assert image.index[3, 100] == 1
+
+    def test_ties_go_to_the_lower_index_whatever_the_order(self):
+        points = torch.tensor([_point(10.0, 5.0), _point(10.0, 20.0)])  # same azimuth, other distance
+        for order in ([0, 1], [1, 0]):
+            image = RangeProjector()(points[order], beam_ids=torch.tensor([7, 7]))
+            assert image.index[7, image.pixel[0, 1]] == 0
+
+    def test_point_zero_is_kept(self):
+        # semantic-kitti-api's `proj_idx > 0` mask drops the point with index 0
+        points = torch.tensor([_point(0.5), _point(-20.0)])
+        image = RangeProjector()(points, beam_ids=torch.tensor([0, 1]))
+        row, col = image.pixel[0]
+        assert image.mask[row, col] and image.index[row, col] == 0
+        assert image.pixels_to_points(torch.full((64, 512), 3))[0] == 3
+
+    def test_invalid_points_get_no_pixel(self):
+        points = torch.tensor([_point(1.0), [float("nan"), 0.0, 0.0, 0.1], [0.0, 0.0, 0.0, 0.0], _point(2.0)])
+        image = RangeProjector()(points, beam_ids=torch.tensor([1, 1, 1, 2]))
+        assert image.pixel[1].tolist() == [-1, -1] and image.pixel[2].tolist() == [-1, -1]
+        assert int(image.mask.sum()) == 2 and torch.isfinite(image.data).all()
+
+    def test_out_of_range_beam_ids_get_no_pixel(self):
+        image = RangeProjector()(torch.tensor([_point(1.0), _point(2.0)]), beam_ids=torch.tensor([64, -1]))
+        assert (image.pixel == -1).all() and not image.mask.any()
+
+    def test_empty_sweep(self):
+        image = RangeProjector()(np.zeros((0, 4), np.float32))
+        assert not image.mask.any() and image.pixel.shape == (0, 2) and (image.index == -1).all()
+
+    def test_xyz_only_and_float64(self):
+        points = torch.tensor([_point(1.0)[:3]], dtype=torch.float64)
+        image = RangeProjector()(points, beam_ids=torch.tensor([0]))
+        assert image.data.dtype == torch.float32 and image.data[4].abs().sum() == 0
+
+    def test_spherical_rows(self):
+        points = torch.tensor([[10.0, 0.0, 10.0 * math.tan(math.radians(1.9)), 0.0]])
+        image = RangeProjector(64, 512, mode="spherical", vertical_fov_deg=(-25.0, 2.0))(points)
+        assert image.pixel[0, 0] == math.floor((2.0 - 1.9) / 27.0 * 64)
+
+
+class TestBadInput:
+    @pytest.mark.parametrize("shape", [(10,), (10, 2), (10, 5)])
+    def test_points_shape(self, shape):
+        with pytest.raises(ValueError, match="points"):
+            RangeProjector()(torch.zeros(shape))
+
+    def test_points_dtype(self):
+        with pytest.raises(TypeError, match="floating"):
+            RangeProjector()(torch.zeros(3, 4, dtype=torch.int32), beam_ids=torch.zeros(3, dtype=torch.int64))
+
+    def test_beam_ids(self):
+        with pytest.raises(ValueError, match="beam_ids"):
+            RangeProjector()(torch.zeros(3, 4), beam_ids=torch.zeros(2, dtype=torch.int64))
+        with pytest.raises(TypeError, match="beam_ids"):
+            RangeProjector()(torch.zeros(3, 4), beam_ids=torch.zeros(3))
+
+    @pytest.mark.parametrize(
+        "kwargs",
+        [
+            {"mode": "zenith"},
+            {"fov_deg": (45.0, -45.0)},
+            {"height": 0},
+            {"beam_source": "x"},
+            {"height": 32, "beam_source": "table"},
+            {"vertical_fov_deg": (5.0, 1.0)},
+        ],
+    )
+    def test_constructor(self, kwargs):
+        with pytest.raises(ValueError):
+            RangeProjector(**kwargs)
+
+    def test_value_maps(self, frame):
+        with pytest.raises(ValueError, match="values"):
+            frame.range_image.pixels_to_points(torch.zeros(64, 511))
+        with pytest.raises(ValueError, match="values"):
+            frame.range_image.points_to_pixels(torch.zeros(3))

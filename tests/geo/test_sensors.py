@@ -1,0 +1,98 @@
+import numpy as np
+import pytest
+import torch
+
+from fuseseg_geo import RangeProjector, SensorSpec, beam_ids_from_scan_order, samples
+
+
+class TestPresets:
+    @pytest.mark.parametrize(
+        ("preset", "beams", "top", "bottom"),
+        [
+            ("hdl64e", 64, 1.94, -25.0),
+            ("vlp32c", 32, 15.0, -25.0),
+            ("vlp16", 16, 15.0, -15.0),
+            ("os1_64", 64, 16.611, -16.611),
+        ],
+    )
+    def test_tables(self, preset, beams, top, bottom):
+        spec = getattr(SensorSpec, preset)()
+        assert spec.num_beams == beams and len(spec.heights_m) == beams
+        assert spec.inclinations_deg[0] == pytest.approx(top, abs=0.01)
+        assert spec.inclinations_deg[-1] == pytest.approx(bottom, abs=0.01)
+        assert np.all(np.diff(spec.inclinations_deg) < 0)
+
+    def test_hdl64e_heights_as_facts(self):
+        heights = np.array(SensorSpec.hdl64e().heights_m)
+        # FACTS: upper 32 beams at 0.209-0.198 m, lower 32 at 0.126-0.116 m
+        assert heights[:32].max() == pytest.approx(0.209, abs=1e-3) and heights[:32].min() == pytest.approx(
+            0.198, abs=1e-3
+        )
+        assert heights[32:].max() == pytest.approx(0.126, abs=1e-3) and heights[32:].min() == pytest.approx(
+            0.116, abs=1e-3
+        )
+
+    def test_vlp16_manual_offsets(self):
+        spec = SensorSpec.vlp16()
+        assert spec.heights_m[0] == pytest.approx(-0.0112) and spec.heights_m[-1] == pytest.approx(0.0112)
+        assert spec.heights_m[7] == pytest.approx(-0.0007)  # +1 deg
+
+    def test_invalid_tables(self):
+        with pytest.raises(ValueError, match="decreasing"):
+            SensorSpec("x", (1.0, 2.0), (0.0, 0.0))
+        with pytest.raises(ValueError, match="heights_m"):
+            SensorSpec("x", (1.0, 0.0), (0.0,))
+        with pytest.raises(ValueError, match="finite"):
+            SensorSpec("x", (1.0, float("nan")), (0.0, 0.0))
+
+
+class TestFitAndAssign:
+    def test_fit_on_one_frame_matches_the_preset(self, frames):
+        points = frames["000001"].points
+        fitted = SensorSpec.fit(points, beam_ids_from_scan_order(points), name="kitti")
+        preset = SensorSpec.hdl64e()
+        np.testing.assert_allclose(fitted.inclinations_deg, preset.inclinations_deg, atol=0.03)
+        np.testing.assert_allclose(fitted.heights_m, preset.heights_m, atol=3e-3)
+        assert fitted.name == "kitti"
+
+    def test_table_ids_agree_with_scan_order(self, frame):
+        scan = beam_ids_from_scan_order(frame.points)
+        table = SensorSpec.hdl64e().assign_beams(frame.points)
+        assert (table == scan).mean() >= 0.999
+
+    def test_inclination_alone_does_not_separate_beams(self, frame):
+        # FACTS: without the beam heights, 27-59% of points lie nearer another beam's median elevation
+        scan = beam_ids_from_scan_order(frame.points)
+        no_height = SensorSpec("no height", SensorSpec.hdl64e().inclinations_deg, (0.0,) * 64)
+        assert (no_height.assign_beams(frame.points) == scan).mean() < 0.9
+
+    def test_tensor_and_nan(self):
+        points = torch.tensor([[10.0, 0.0, 0.209 + 10 * np.tan(np.radians(1.9367))], [np.nan, 0.0, 0.0]])
+        ids = SensorSpec.hdl64e().assign_beams(points)
+        assert isinstance(ids, torch.Tensor) and ids.tolist() == [0, -1]
+
+    def test_fit_errors(self):
+        points = np.random.default_rng(0).normal(size=(10, 3))
+        with pytest.raises(ValueError, match="beam 1"):
+            SensorSpec.fit(points, np.array([0] * 9 + [2]))
+        with pytest.raises(ValueError, match="beam_ids"):
+            SensorSpec.fit(points, np.zeros(3, dtype=np.int64))
+
+
+class TestSqueezeSegNpyFrames:
+    """SqueezeSeg's .npy frames are beam-id images (shared/data/README.md): the table must put their points back."""
+
+    @pytest.mark.parametrize("path", samples.squeezeseg_npy_files(), ids=lambda p: p.stem)
+    def test_reprojection_puts_pixels_back(self, path):
+        frame = np.load(path)  # (64, 512, 6): x, y, z, intensity, range, label
+        assert frame.shape == (64, 512, 6)
+        rows, cols = np.nonzero(frame[..., 4] > 0)
+        points = frame[rows, cols][:, [0, 1, 2, 3]]
+        image = RangeProjector(64, 512, beam_source="table")(points)
+        back_in_place = (image.pixel == torch.from_numpy(np.stack([rows, cols], 1))).all(1)
+        assert back_in_place.float().mean() >= 0.999
+        # and the projected channels equal the file's own (x, y, z, range, intensity) where the pixel is kept
+        kept = image.index[torch.from_numpy(rows), torch.from_numpy(cols)] == torch.arange(len(rows))
+        expected = torch.from_numpy(frame[rows, cols][:, [0, 1, 2, 4, 3]]).T
+        got = image.data[:, torch.from_numpy(rows), torch.from_numpy(cols)]
+        torch.testing.assert_close(got[:, kept], expected[:, kept], atol=2e-3, rtol=1e-4)

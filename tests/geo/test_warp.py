@@ -1,0 +1,177 @@
+import pytest
+import torch
+import torch.nn.functional as F
+
+from fuseseg_geo import PolyharmonicSpline, SplineWarp, feature_pixel_centres, frame_to_grid
+
+# FACTS "The feature warp": order-1 spline on FPS control points, median / p90 image error at the correspondences
+FACTS_MEDIAN = {4: 22.0, 24: 9.0, 48: 3.4, 96: 2.0, 192: 1.4, 384: 1.2}
+
+
+def _identity_field(size: tuple[int, int], batch: int = 1, num: int = 16) -> tuple[SplineWarp, PolyharmonicSpline]:
+    h, w = size
+    xy = feature_pixel_centres((8, 8), (h, w))[None].expand(batch, -1, -1)
+    warp = SplineWarp(num)
+    return warp, warp.fit(xy, xy)
+
+
+class TestRealFrames:
+    @pytest.mark.parametrize("num", sorted(FACTS_MEDIAN))
+    def test_error_at_the_correspondences_as_facts(self, frame, num):
+        warp = SplineWarp(num)
+        error = (warp.positions(warp.fit(frame.target_xy, frame.source_xy), frame.target_xy) - frame.source_xy).norm(
+            dim=-1
+        )
+        assert float(error.median()) == pytest.approx(FACTS_MEDIAN[num], rel=0.1)
+        if num == 48:
+            assert float(error.quantile(0.9)) == pytest.approx(9.0, rel=0.1)
+
+    def test_three_fuseseg_levels_with_one_fit(self, frames):
+        batch = [frames["000000"], frames["000001"]]
+        num = max(f.target_xy.shape[1] for f in batch)
+        target = torch.zeros(2, num, 2)
+        source = torch.zeros(2, num, 2)
+        mask = torch.zeros(2, num, dtype=torch.bool)
+        for b, f in enumerate(batch):
+            m = f.target_xy.shape[1]
+            target[b, :m], source[b, :m], mask[b, :m] = f.target_xy[0], f.source_xy[0], True
+        warp = SplineWarp(48)
+        field = warp.fit(target, source, mask)
+        for channels, rgb_size, level_size in [
+            (32, (47, 156), (64, 128)),
+            (96, (24, 78), (64, 64)),
+            (1280, (12, 39), (64, 32)),
+        ]:
+            features = torch.rand(2, channels, *rgb_size)
+            out = warp(features, field, level_size, (64, 512), (375, 1242))
+            assert out.shape == (2, channels, *level_size) and torch.isfinite(out).all()
+        # the fit of a padded batch equals each sample's own fit
+        for b, f in enumerate(batch):
+            alone = warp.fit(f.target_xy, f.source_xy)
+            query = f.target_xy[:, :500]
+            torch.testing.assert_close(
+                warp.positions(field, query.expand(2, -1, -1))[b], alone(query)[0], atol=1e-3, rtol=0
+            )
+
+    def test_rgb_image_warped_into_the_range_view_matches_a_direct_lookup(self, frame):
+        # an image whose colour encodes its own position: the warp must read back the spline's position
+        h, w = 375, 1242
+        ys, xs = torch.meshgrid(torch.arange(h) + 0.5, torch.arange(w) + 0.5, indexing="ij")
+        image = torch.stack([xs, ys])[None]
+        warp = SplineWarp(48)
+        field = warp.fit(frame.target_xy, frame.source_xy)
+        out = warp(image, field, (64, 512), (64, 512), (h, w))
+        positions = warp.positions(field, feature_pixel_centres((64, 512), (64, 512))[None]).reshape(64, 512, 2)
+        inside = (out[0].abs().sum(0) > 0) & (positions[..., 0] > 1) & (positions[..., 0] < w - 1)
+        inside &= (positions[..., 1] > 1) & (positions[..., 1] < h - 1)
+        torch.testing.assert_close(out[0].permute(1, 2, 0)[inside], positions[inside], atol=1e-3, rtol=1e-4)
+
+
+class TestSampling:
+    def test_identity_warp_reproduces_the_features(self):
+        warp, field = _identity_field((16, 24))
+        features = torch.rand(2, 3, 16, 24)
+        field = warp.fit(*(feature_pixel_centres((4, 4), (16, 24))[None].expand(2, -1, -1),) * 2)
+        torch.testing.assert_close(warp(features, field, (16, 24), (16, 24), (16, 24)), features, atol=1e-5, rtol=0)
+
+    def test_scaling_warp_equals_area_sampling_of_the_source(self):
+        # target frame (8, 8), source frame (16, 16) = target scaled by 2; source features (16, 16)
+        target = feature_pixel_centres((5, 5), (8, 8))[None]
+        warp = SplineWarp(25)
+        field = warp.fit(target, 2 * target)
+        features = torch.rand(1, 2, 16, 16)
+        out = warp(features, field, (8, 8), (8, 8), (16, 16))
+        # target pixel centre (j + .5, i + .5) -> source (2j + 1, 2i + 1): the corner of 4 source pixels
+        expected = F.avg_pool2d(features, 2)
+        torch.testing.assert_close(out, expected, atol=1e-5, rtol=0)
+
+    def test_outside_the_source_frame_is_zero(self):
+        target = feature_pixel_centres((4, 4), (8, 8))[None]
+        warp = SplineWarp(16)
+        field = warp.fit(target, target + torch.tensor([6.0, 0.0]))  # shifted right by 6 px
+        out = warp(torch.ones(1, 1, 8, 8), field, (8, 8), (8, 8), (8, 8))
+        assert (out[0, 0, :, :2] == 1).all() and (out[0, 0, :, 2:] == 0).all()
+
+    def test_invalid_field_gives_zeros(self):
+        target = torch.tensor([[[1.0, 1.0], [2.0, 2.0], [3.0, 3.0]]]).expand(2, -1, -1).clone()
+        target[1] = torch.tensor([[1.0, 1.0], [5.0, 1.0], [1.0, 5.0]])
+        warp = SplineWarp(3)
+        field = warp.fit(target, target)
+        assert field.valid.tolist() == [False, True]
+        out = warp(torch.ones(2, 4, 8, 8), field, (8, 8), (8, 8), (8, 8))
+        assert (out[0] == 0).all() and (out[1] == 1).all()
+
+    def test_no_correspondences(self):
+        warp = SplineWarp(8)
+        field = warp.fit(torch.zeros(1, 0, 2), torch.zeros(1, 0, 2))
+        assert not field.valid.any()
+        assert (warp(torch.ones(1, 2, 4, 4), field, (3, 5), (6, 10), (4, 4)) == 0).all()
+
+    def test_reverse_direction_range_features_into_the_image(self, frame):
+        warp = SplineWarp(48)
+        field = warp.fit(frame.source_xy, frame.target_xy)  # image frame -> range frame
+        range_features = torch.ones(1, 8, 64, 128)
+        out = warp(range_features, field, (47, 156), (375, 1242), (64, 512))
+        assert out.shape == (1, 8, 47, 156)
+        covered = out[0, 0] > 0
+        assert 0.2 < covered.float().mean() < 0.9  # the LiDAR covers the lower part of the image
+        assert torch.allclose(out[0][:, covered], torch.ones(()), atol=1e-6)
+
+    def test_1x1_convolution_commutes_with_the_warp(self, frame):
+        # bilinear sampling is linear per channel: conv1x1(warp(x)) == warp(conv1x1_without_bias(x)) + bias
+        warp = SplineWarp(48)
+        field = warp.fit(frame.target_xy, frame.source_xy)
+        conv = torch.nn.Conv2d(64, 16, 1)
+        features = torch.rand(1, 64, 12, 39)
+        after = conv(warp(features, field, (64, 32), (64, 512), (375, 1242)))
+        before = warp(F.conv2d(features, conv.weight), field, (64, 32), (64, 512), (375, 1242))
+        torch.testing.assert_close(after, before + conv.bias[:, None, None], atol=1e-5, rtol=1e-5)
+
+    def test_gradients_reach_the_source_features(self, frame):
+        warp = SplineWarp(24)
+        field = warp.fit(frame.target_xy, frame.source_xy)
+        features = torch.rand(1, 4, 12, 39, requires_grad=True)
+        warp(features, field, (64, 32), (64, 512), (375, 1242)).sum().backward()
+        assert features.grad is not None and features.grad.abs().sum() > 0
+
+    def test_float64_and_non_divisible_sizes(self):
+        target = feature_pixel_centres((4, 4), (7, 9), dtype=torch.float64)[None]
+        warp = SplineWarp(16)
+        field = warp.fit(target, target)
+        out = warp(torch.rand(1, 2, 7, 9, dtype=torch.float64), field, (3, 5), (7, 9), (7, 9))
+        assert out.dtype == torch.float64 and out.shape == (1, 2, 3, 5)
+
+
+class TestConventions:
+    def test_feature_pixel_centres(self):
+        centres = feature_pixel_centres((2, 4), (64, 512))
+        assert centres[:4, 0].tolist() == [64.0, 192.0, 320.0, 448.0] and centres[:4, 1].tolist() == [16.0] * 4
+
+    def test_frame_to_grid_matches_align_corners_false(self):
+        grid = frame_to_grid(torch.tensor([[0.0, 0.0], [0.5, 0.5], [10.0, 4.0]]), (4, 10))
+        torch.testing.assert_close(grid, torch.tensor([[-1.0, -1.0], [-0.9, -0.75], [1.0, 1.0]]))
+
+
+class TestBadInput:
+    def test_constructor(self):
+        for kwargs in ({"num_control_points": 0}, {"order": 0}, {"regularization": -1.0}):
+            with pytest.raises(ValueError):
+                SplineWarp(**kwargs)
+
+    def test_fit(self):
+        warp = SplineWarp(4)
+        with pytest.raises(ValueError, match="source_xy"):
+            warp.fit(torch.rand(1, 5, 2), torch.rand(1, 4, 2))
+        with pytest.raises(TypeError, match="source_xy"):
+            warp.fit(torch.rand(1, 5, 2), torch.rand(1, 5, 2, dtype=torch.float64))
+        with pytest.raises(ValueError, match="mask"):
+            warp.fit(torch.rand(1, 5, 2), torch.rand(1, 5, 2), torch.ones(1, 4, dtype=torch.bool))
+
+    def test_forward(self):
+        warp, field = _identity_field((8, 8))
+        with pytest.raises(ValueError, match="source"):
+            warp(torch.rand(2, 3, 8, 8), field, (8, 8), (8, 8), (8, 8))
+        with pytest.raises(ValueError, match="target_size"):
+            warp(torch.rand(1, 3, 8, 8), field, (0, 8), (8, 8), (8, 8))
+        with pytest.raises(ValueError, match="frame_size"):
+            warp(torch.rand(1, 3, 8, 8), field, (8, 8), (8,), (8, 8))
