@@ -155,6 +155,14 @@ class FuseSeg(nn.Module):
         Returns:
             The fitted spline; pass it as ``field=`` to :meth:`forward` or to :meth:`forward_fitted`.
         """
+        if corr_range_xy.shape[1] == 0:
+            # A batch without any correspondence (e.g. SqueezeSeg .npy frames, which carry no camera): one masked
+            # dummy entry gives SplineWarp's documented "no usable control point" field, i.e. zero RGB features
+            # (its farthest point sampling cannot gather from an empty set).
+            batch = corr_range_xy.shape[0]
+            corr_range_xy = corr_range_xy.new_zeros(batch, 1, 2)
+            corr_image_xy = corr_image_xy.new_zeros(batch, 1, 2)
+            corr_mask = torch.zeros(batch, 1, dtype=torch.bool, device=corr_range_xy.device)
         return self.warp.fit(corr_range_xy, corr_image_xy, corr_mask)
 
     def _rgb_features(self, image: Tensor, field: PolyharmonicSpline, range_size: tuple[int, int]) -> list[Tensor]:
