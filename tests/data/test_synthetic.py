@@ -16,6 +16,7 @@ from fuseseg.data.synthetic import SyntheticFrame, kitti_calibration, objects
 from fuseseg.data.synthetic.materials import Material
 from fuseseg.data.synthetic.objects import Part
 from fuseseg.data.synthetic.primitives import Box, GroundPlane
+from fuseseg.data.synthetic.probe import knn_accuracy, person_features
 from fuseseg.data.synthetic.raycast import LidarConfig, scan
 from fuseseg.data.synthetic.render import Camera, camera_visibility
 from fuseseg.data.synthetic.scene import Scene
@@ -257,3 +258,16 @@ def test_person_like_classes_share_geometry_and_reflectance() -> None:
     colors = [{p.material.color for p in parts[:body]} for parts in built]
     assert len(colors[1]) == 1 and len(colors[0]) >= 2  # a mannequin is one colour; a pedestrian is not
     assert colors[0].isdisjoint(colors[2]) and colors[1].isdisjoint(colors[0])
+
+
+def test_colour_separates_the_person_kinds_that_the_lidar_cannot() -> None:
+    """The data design, measured without a network: leave-one-out 5-NN on hand-made per-object features."""
+    data = SyntheticScenes(10, seed=7, pedestrians=(3, 3), cyclists=(3, 3), mannequins=(3, 3))
+    lidar, colour, kinds = (np.concatenate(f) for f in zip(*(person_features(data.frame(i)) for i in range(10))))
+    assert np.bincount(kinds).min() >= 20
+    lidar_acc, confusion = knn_accuracy(lidar, kinds)
+    colour_acc, _ = knn_accuracy(colour, kinds)
+    # pedestrians (0) vs mannequins (2): the LiDAR is at chance; colour is not
+    ped_or_mannequin = confusion[np.ix_([0, 2], [0, 2])]
+    assert np.trace(ped_or_mannequin) / ped_or_mannequin.sum() < 0.65
+    assert lidar_acc < 0.6 and colour_acc > 0.9, (lidar_acc, colour_acc)

@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from fuseseg.data.synthetic.primitives import linear
+
 __all__ = ["TEXTURES", "Material", "albedo", "reflectance"]
 
 RGB = tuple[float, float, float]
@@ -63,7 +65,7 @@ class Material:
 
 def _noise(points: np.ndarray, scale: float, phase: float) -> np.ndarray:
     """``(R,)`` smooth pseudo-noise in [-1, 1] of ``(R, 3)`` points: a mean of four oriented sinusoids."""
-    arg = points @ (_NOISE_FREQ.T / max(scale, 1e-6)) + phase * np.arange(1, 5)
+    arg = linear(points, _NOISE_FREQ / max(scale, 1e-6)) + phase * np.arange(1, 5)
     return np.sin(arg).mean(axis=1)
 
 

@@ -5,7 +5,8 @@ Every builder returns the :class:`Part` list of one object, standing on the grou
 
 Pedestrians, mannequins and cyclist riders share one body builder (:func:`person_shapes`) and one reflectance
 distribution: their geometry and LiDAR intensity come from the same random distribution, so only their colours
-(and the bicycle, which the LiDAR mostly misses) tell them apart. See ``.notes/synthetic_readme.md``.
+(and the bicycle, which the LiDAR mostly misses, and which also stands riderless next to pedestrians and
+mannequins as background) tell them apart. See ``.notes/synthetic_readme.md``.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ __all__ = [
     "cyclist",
     "hedge",
     "mannequin",
+    "parked_bicycle",
     "pedestrian",
     "person_shapes",
     "pole",
@@ -133,32 +135,46 @@ def mannequin(rng: np.random.Generator, x: float, y: float, yaw: float, ground: 
 
 
 def cyclist(rng: np.random.Generator, x: float, y: float, yaw: float, ground: float, instance: int) -> list[Part]:
-    """A cyclist: a pedestrian-like rider in a high-visibility jacket and helmet on a bicycle.
+    """A cyclist: a pedestrian-like rider in a high-visibility jacket and helmet, on a bicycle.
 
-    The bicycle is thin tubes and spoked wheels (tyre rings): the LiDAR misses most of it (few rays meet it,
-    and dark rubber and thin tubes return little: dropout 0.6-0.8), the camera sees its bright frame. All parts
-    carry the cyclist label, as KITTI's boxes include the bicycle.
+    All parts carry the cyclist label, as KITTI's boxes include the bicycle.
     """
-    fwd, _ = _axes(yaw)
     shapes = person_shapes(rng, x, y, yaw, ground)
     refl = _body_reflectance(rng)
     jacket = Material(_pick(rng, _HIVIS), refl)
     colors = {"legs": Material(_pick(rng, _TROUSERS), refl), "arms": jacket, "torso": jacket,
               "head": Material(_pick(rng, _HELMET), refl)}  # fmt: skip
-    parts = _dress(shapes, colors, CYCLIST, instance)
-    frame = Material(_pick(rng, _BIKE), 0.1, dropout=0.8)
-    tyre = Material((0.05, 0.05, 0.05), 0.1, dropout=0.6)
+    return _dress(shapes, colors, CYCLIST, instance) + _bicycle(rng, x, y, yaw, ground, CYCLIST, instance)
+
+
+def parked_bicycle(rng: np.random.Generator, x: float, y: float, yaw: float, ground: float) -> list[Part]:
+    """A bicycle without a rider: background, as riderless bicycles are in KITTI (not "Cyclist")."""
+    return _bicycle(rng, x, y, yaw, ground, BACKGROUND, 0)
+
+
+def _bicycle(
+    rng: np.random.Generator, x: float, y: float, yaw: float, ground: float, label: int, instance: int
+) -> list[Part]:
+    """A bicycle centred at ``(x, y)``: two spoked wheels (tyre rings), a top tube, a stem and a handlebar.
+
+    Thin tubes and dark rubber: few LiDAR rays meet them and fewer return (dropout 0.8-0.9, reflectance 0.1),
+    while the camera sees the brightly painted frame. A cyclist thus differs from a pedestrian mostly in the
+    image.
+    """
+    fwd, _ = _axes(yaw)
+    frame = Material(_pick(rng, _BIKE), 0.1, dropout=0.9)
+    tyre = Material((0.05, 0.05, 0.05), 0.1, dropout=0.8)
     base = np.array([x, y])
+    parts = []
     for side in (-1.0, 1.0):
         hub = base + side * 0.55 * fwd
         wheel = Ellipsoid(np.array([*hub, ground + 0.34]), np.array([0.34, 0.025, 0.34]), yaw, hole=0.82)
-        parts.append(Part(wheel, tyre, CYCLIST, instance))
+        parts.append(Part(wheel, tyre, label, instance))
     bar = base + 0.42 * fwd
-    bike = [Box(np.array([x, y, ground + 0.62]), np.array([0.45, 0.02, 0.025]), yaw),
-            Box(np.array([*bar, ground + 1.0]), np.array([0.02, 0.24, 0.02]), yaw),
-            Box(np.array([*bar, ground + 0.8]), np.array([0.02, 0.02, 0.2]), yaw)]  # fmt: skip
-    parts += [Part(s, frame, CYCLIST, instance) for s in bike]
-    return parts
+    tubes = [Box(np.array([x, y, ground + 0.62]), np.array([0.45, 0.02, 0.025]), yaw),
+             Box(np.array([*bar, ground + 1.0]), np.array([0.02, 0.24, 0.02]), yaw),
+             Box(np.array([*bar, ground + 0.8]), np.array([0.02, 0.02, 0.2]), yaw)]  # fmt: skip
+    return parts + [Part(s, frame, label, instance) for s in tubes]
 
 
 def car(rng: np.random.Generator, x: float, y: float, yaw: float, ground: float, instance: int) -> list[Part]:

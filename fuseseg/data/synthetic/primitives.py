@@ -19,13 +19,23 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Box", "Cylinder", "Ellipsoid", "GroundPlane", "Shape"]
+__all__ = ["Box", "Cylinder", "Ellipsoid", "GroundPlane", "Shape", "linear"]
 
 # Rays parallel to a slab or axis would divide by zero; a tiny direction component keeps the arithmetic finite
 # and gives the same answer (the ray meets the slab at a huge t, i.e. not at all).
 _TINY = 1e-12
 # Hits closer than this to the ray origin are ignored, so a ray cast *from* a surface point does not re-hit it.
 _T_MIN = 1e-6
+
+
+def linear(points: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """``points @ matrix.T`` for ``(R, 3)`` points and a ``(K, 3)`` matrix, as ``(R, K)``.
+
+    Broadcast column by column instead of ``@``: a multithreaded BLAS on such skinny products gains nothing and,
+    with the CPU shared (data-loader workers, parallel tests), its spinning threads made a sample several times
+    slower.
+    """
+    return points[:, 0:1] * matrix[:, 0] + points[:, 1:2] * matrix[:, 1] + points[:, 2:3] * matrix[:, 2]
 
 
 def _safe(d: np.ndarray) -> np.ndarray:

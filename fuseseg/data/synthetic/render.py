@@ -21,6 +21,7 @@ import numpy as np
 
 from fuseseg.data.synthetic.materials import albedo
 from fuseseg.data.synthetic.objects import Part
+from fuseseg.data.synthetic.primitives import linear
 from fuseseg.data.synthetic.raycast import cast
 from fuseseg.data.synthetic.scene import Scene
 
@@ -54,7 +55,7 @@ class Camera:
 
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(R, 3)`` LiDAR points -> ``uv`` ``(R, 2)`` pixel coordinates and ``depth`` ``(R,)``."""
-        homo = points @ self.projection[:, :3].T + self.projection[:, 3]
+        homo = linear(points, self.projection[:, :3]) + self.projection[:, 3]
         depth = homo[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             return homo[:, :2] / depth[:, None], depth
@@ -70,7 +71,7 @@ class Camera:
         v = (np.arange(h) + 0.5) / scale - 0.5
         uu, vv = np.meshgrid(u, v)
         pix = np.stack([uu.ravel(), vv.ravel(), np.ones(h * w)], axis=1)
-        return pix @ self.inverse.T
+        return linear(pix, self.inverse)
 
     def footprint(self, part: Part) -> tuple[float, float, float, float] | None:
         """Pixel rectangle ``(u0, u1, v0, v1)`` containing the part's image, ``None`` if it is not seen at all.
@@ -147,7 +148,7 @@ def render(
         normal = scene.parts[p].shape.normal(points)
         facing = np.sign(-(normal * unit[sel]).sum(axis=1, keepdims=True))  # light the side the camera sees
         normal = normal * np.where(facing == 0, 1.0, facing)
-        diffuse = np.clip(normal @ scene.sun, 0.0, None)[:, None]
+        diffuse = np.clip(linear(normal, scene.sun[None, :]), 0.0, None)
         ambient = 0.45 + 0.15 * normal[:, 2:3]  # the sky lights up-facing surfaces more
         lit = albedo(scene.parts[p].material, points) * (ambient + 0.7 * diffuse)
         distance = t[sel, None] * np.linalg.norm(directions[sel], axis=1, keepdims=True)

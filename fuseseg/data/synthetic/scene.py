@@ -7,7 +7,8 @@ included, then returns points to the left and to the right, which KITTI's scan o
 
 Cars drive or park in the lanes; pedestrians, cyclists and mannequins are drawn from *one* spatial distribution
 (5-35 m away, mostly within the front 80 degrees, anywhere between the facades, any heading), so that where a
-person-shaped object stands says nothing about its class. Poles, trees, bushes and hedges line the pavements.
+person-shaped object stands says nothing about its class. Parked bicycles (background) stand beside some of the
+pedestrians and mannequins, or alone where people stand. Poles, trees, bushes and hedges line the pavements.
 """
 
 from __future__ import annotations
@@ -30,7 +31,10 @@ class SceneConfig:
     """How many objects of each kind a scene holds (inclusive ``(min, max)`` ranges) and where people stand.
 
     Args:
-        cars, pedestrians, cyclists, mannequins, poles, trees, bushes, hedges: count ranges.
+        cars, pedestrians, cyclists, mannequins, parked_bicycles, poles, trees, bushes, hedges: count ranges.
+        bicycle_beside_person: fraction of parked bicycles standing right beside a pedestrian or mannequin
+            (otherwise they stand where people stand), so that "a person with bicycle points" is not "a cyclist"
+            to the LiDAR.
         person_distance_m: range of distances from the sensor of pedestrians, cyclists and mannequins.
         person_azimuth_deg: half-width of the sector ahead where most people stand (the labelled front 90 deg).
         front_fraction: fraction of people and cars placed ahead; the rest anywhere around.
@@ -41,6 +45,8 @@ class SceneConfig:
     pedestrians: tuple[int, int] = (1, 4)
     cyclists: tuple[int, int] = (1, 3)
     mannequins: tuple[int, int] = (1, 4)
+    parked_bicycles: tuple[int, int] = (1, 3)
+    bicycle_beside_person: float = 0.5
     poles: tuple[int, int] = (2, 6)
     trees: tuple[int, int] = (1, 5)
     bushes: tuple[int, int] = (1, 4)
@@ -97,9 +103,13 @@ class _Footprints:
     def __init__(self) -> None:
         self.xyr: list[tuple[float, float, float]] = [(0.0, 0.0, 2.5)]  # the ego vehicle
 
-    def free(self, x: float, y: float, r: float) -> bool:
+    def free(self, x: float, y: float, r: float, beside: tuple[float, float] | None = None) -> bool:
+        """Whether a disc fits; ``beside``: the centre of a disc it may overlap (the person a bicycle leans by)."""
         taken = np.asarray(self.xyr)
-        return bool((np.hypot(taken[:, 0] - x, taken[:, 1] - y) >= taken[:, 2] + r).all())
+        ok = np.hypot(taken[:, 0] - x, taken[:, 1] - y) >= taken[:, 2] + r
+        if beside is not None:
+            ok |= (taken[:, 0] == beside[0]) & (taken[:, 1] == beside[1])
+        return bool(ok.all())
 
     def take(self, x: float, y: float, r: float) -> None:
         self.xyr.append((x, y, r))
@@ -191,6 +201,23 @@ def sample_scene(rng: np.random.Generator, config: SceneConfig | None = None) ->
         yaw = rng.uniform(0.0, 2.0 * np.pi)
         instance += 1
         scene.add(str(kind), *spot, yaw, builders[str(kind)](rng, *spot, yaw, ground, instance))
+
+    people = [o for o in scene.objects if o.kind in ("pedestrian", "mannequin")]
+    for _ in range(_count(rng, cfg.parked_bicycles)):
+        yaw = rng.uniform(0.0, 2.0 * np.pi)
+        spot: tuple[float, float] | None = None
+        if people and rng.random() < cfg.bicycle_beside_person:
+            host = people[rng.integers(len(people))]
+            side = 1.0 if rng.random() < 0.5 else -1.0
+            offset = side * rng.uniform(0.55, 0.8)  # beside the person, parallel to its heading
+            x, y = host.x - offset * np.sin(host.yaw), host.y + offset * np.cos(host.yaw)
+            if footprints.free(x, y, 0.3, beside=(host.x, host.y)):
+                footprints.take(x, y, 0.3)
+                spot, yaw = (float(x), float(y)), host.yaw + rng.normal(0.0, 0.2)
+        else:
+            spot = _place(rng, footprints, 0.9, draw_person)
+        if spot is not None:
+            scene.add("parked_bicycle", *spot, yaw, objects.parked_bicycle(rng, *spot, yaw, ground))
 
     def draw_kerb() -> tuple[float, float]:
         side = 1.0 if rng.random() < 0.5 else -1.0
