@@ -91,11 +91,19 @@ class LidarCameraCalibration:
         p_rect: ``(3, 4)`` rectified camera projection (KITTI ``P2``).
         r_rect: ``(3, 3)`` rectifying rotation (KITTI ``R0_rect``).
         velo_to_cam: ``(3, 4)`` rigid LiDAR-to-camera transform (KITTI ``Tr_velo_to_cam``).
+        image_size: ``(H, W)`` of the rectified image where the files say it (KITTI raw ``S_rect_0c``), else None.
 
     All matrices are kept as float64 tensors; :meth:`project` computes in the dtype of its input.
     """
 
-    def __init__(self, p_rect: Tensor | np.ndarray, r_rect: Tensor | np.ndarray, velo_to_cam: Tensor | np.ndarray):
+    def __init__(
+        self,
+        p_rect: Tensor | np.ndarray,
+        r_rect: Tensor | np.ndarray,
+        velo_to_cam: Tensor | np.ndarray,
+        image_size: tuple[int, int] | None = None,
+    ):
+        self.image_size = None if image_size is None else _image_size(image_size)
         self.p_rect = as_tensor(p_rect, "p_rect", torch.float64)
         self.r_rect = as_tensor(r_rect, "r_rect", torch.float64)
         self.velo_to_cam = as_tensor(velo_to_cam, "velo_to_cam", torch.float64)
@@ -134,10 +142,14 @@ class LidarCameraCalibration:
         velo = read_calibration_file(velo_path)
         rotation = _entry(velo, "R", 9, velo_path).reshape(3, 3)
         translation = _entry(velo, "T", 3, velo_path).reshape(3, 1)
+        size = cam.get(f"S_rect_{camera:02d}")
+        if size is not None and size.size != 2:
+            raise ValueError(f"{cam_path}: entry 'S_rect_{camera:02d}' must hold 2 numbers (W H), got {size.size}")
         return cls(
             _entry(cam, f"P_rect_{camera:02d}", 12, cam_path).reshape(3, 4),
             _entry(cam, "R_rect_00", 9, cam_path).reshape(3, 3),
             np.concatenate([rotation, translation], 1),
+            image_size=None if size is None else (int(size[1]), int(size[0])),
         )
 
     # ------------------------------------------------------------------------------------------ geometry
@@ -202,7 +214,9 @@ class LidarCameraCalibration:
         """Calibration of the horizontally mirrored pair: LiDAR ``y -> -y`` and image ``u -> W - 1 - u``.
 
         Projecting a mirrored point with the returned calibration gives the mirrored pixel, exactly, so the
-        correspondences of a flipped range image / image pair equal those computed from the flipped data.
+        correspondences of a flipped range image / image pair equal the mirrored correspondences. (Re-projecting
+        the mirrored *sweep* agrees too, except for points exactly on a column edge: columns are half-open
+        intervals, so such a point lands one column over after mirroring.)
         """
         flip_lidar = torch.diag(torch.tensor([1.0, -1.0, 1.0], dtype=torch.float64))
         flip_image = torch.tensor(
@@ -213,7 +227,7 @@ class LidarCameraCalibration:
         # The y-mirror on the LiDAR side undoes the mirrored input, so the flipped pair sees the same camera point.
         velo_to_cam = self.velo_to_cam.clone()
         velo_to_cam[:, :3] = velo_to_cam[:, :3] @ flip_lidar
-        return LidarCameraCalibration(p_rect, self.r_rect, velo_to_cam)
+        return LidarCameraCalibration(p_rect, self.r_rect, velo_to_cam, self.image_size)
 
 
 def _image_size(image_size: tuple[int, int]) -> tuple[int, int]:

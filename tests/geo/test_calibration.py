@@ -19,7 +19,7 @@ def write_raw_calibration(name: str, folder) -> tuple:
     fmt = lambda a: " ".join(f"{v:.12e}" for v in a)  # noqa: E731
     cam = folder / "calib_cam_to_cam.txt"
     cam.write_text(
-        "calib_time: 09-Jan-2012 13:57:47\ncorner_dist: 9.950000e-02\n"
+        "calib_time: 09-Jan-2012 13:57:47\ncorner_dist: 9.950000e-02\nS_rect_02: 1.242000e+03 3.750000e+02\n"
         f"R_rect_00: {fmt(m['R0_rect'])}\nP_rect_00: {fmt(m['P0'])}\nP_rect_02: {fmt(m['P2'])}\n"
     )
     velo = folder / "calib_velo_to_cam.txt"
@@ -102,6 +102,7 @@ class TestFiles:
         raw = LidarCameraCalibration.from_kitti_raw(cam, velo, camera=2)
         obj = LidarCameraCalibration.from_kitti_object(CALIB / "000000.txt")
         torch.testing.assert_close(raw.projection, obj.projection, rtol=1e-10, atol=1e-10)
+        assert raw.image_size == (375, 1242) and obj.image_size is None
 
     def test_missing_file(self, tmp_path):
         with pytest.raises(FileNotFoundError, match="nope.txt"):

@@ -1,0 +1,42 @@
+"""Shared helpers of the benchmark suites (run with `make bench`; see benchmarks/README.md)."""
+
+from __future__ import annotations
+
+import gc
+import platform
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+import torch
+
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def _status_kib(key: str) -> int:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(key):
+            return int(line.split()[1])
+    raise KeyError(key)
+
+
+def peak_memory_mib(fn: Callable[[], object]) -> float:
+    """Peak resident-memory growth (MiB) while ``fn`` runs (Linux: resets VmHWM through /proc/self/clear_refs)."""
+    gc.collect()
+    Path("/proc/self/clear_refs").write_text("5")  # resets the peak RSS to the current RSS
+    before = _status_kib("VmRSS")
+    fn()
+    return (_status_kib("VmHWM") - before) / 1024
+
+
+@pytest.fixture(autouse=True)
+def _machine_info(benchmark) -> None:
+    benchmark.extra_info["cpu"] = cpu_name()
+    benchmark.extra_info["threads"] = torch.get_num_threads()
