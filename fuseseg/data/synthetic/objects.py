@@ -253,7 +253,7 @@ def building(rng: np.random.Generator, x0: float, x1: float, facade_y: float, si
     """A building whose facade faces the street at ``y = facade_y``, spanning ``x0..x1``, on side ``side`` (+-1)."""
     height, depth = rng.uniform(5.0, 22.0), rng.uniform(8.0, 15.0)
     center = np.array([0.5 * (x0 + x1), facade_y + side * 0.5 * depth, ground + 0.5 * height])
-    wall = Material(_pick(rng, _FACADE), rng.uniform(0.2, 0.5), texture="facade",
+    wall = Material(_pick(rng, _FACADE), rng.uniform(0.1, 0.7), texture="facade",
                     color2=_pick(rng, ((0.15, 0.18, 0.22), (0.25, 0.3, 0.35))), scale=rng.uniform(1.8, 3.5),
                     phase=rng.uniform(0, 1), params=(ground,))  # fmt: skip
     return [Part(Box(center, np.array([0.5 * (x1 - x0), 0.5 * depth, 0.5 * height]), 0.0), wall, BACKGROUND, 0)]

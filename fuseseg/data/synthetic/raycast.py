@@ -70,7 +70,7 @@ class LidarConfig:
     azimuth_steps: int = 2088
     max_range_m: float = 100.0
     range_noise_m: float = 0.015
-    dropout: float = 0.02
+    dropout: float = 0.04
     intensity_noise: float = 0.2
 
 

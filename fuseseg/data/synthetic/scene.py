@@ -146,7 +146,7 @@ def sample_scene(rng: np.random.Generator, config: SceneConfig | None = None) ->
     road_c, road_half = rng.uniform(0.5, 2.5), rng.uniform(3.5, 7.0)  # the ego drives right of the centre
     facade_l = road_c + road_half + rng.uniform(2.0, 5.0)
     facade_r = road_c - road_half - rng.uniform(2.0, 5.0)
-    road = Material((0.22, 0.22, 0.23), 0.3, texture="road", color2=(0.55, 0.53, 0.50),
+    road = Material((0.22, 0.22, 0.23), rng.uniform(0.15, 0.4), texture="road", color2=(0.55, 0.53, 0.50),
                     phase=rng.uniform(0, 9), params=(road_c, road_half))  # fmt: skip
     elev, azim = np.radians(rng.uniform(25, 65)), rng.uniform(0, 2 * np.pi)
     sun = np.array([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)])
