@@ -2,7 +2,7 @@
 
 The two are deliberately separate fields. Colour is free to differ between objects that the LiDAR cannot tell
 apart (pedestrians and mannequins share one reflectance distribution but not one palette), which is how the
-synthetic data makes colour carry information that geometry and intensity do not (see ``synthetic_readme.md``).
+synthetic data makes colour carry information that geometry and intensity do not (:mod:`fuseseg.data.synthetic`).
 
 Textures are closed-form functions of the 3D surface point (sums of sinusoids, stripes, window grids, lane
 markings), so a texture costs a few vectorised numpy operations per pixel and is identical from any viewpoint.

@@ -6,7 +6,7 @@ Every builder returns the :class:`Part` list of one object, standing on the grou
 Pedestrians, mannequins and cyclist riders share one body builder (:func:`person_shapes`) and one reflectance
 distribution: their geometry and LiDAR intensity come from the same random distribution, so only their colours
 (and the bicycle, which the LiDAR mostly misses, and which also stands riderless next to pedestrians and
-mannequins as background) tell them apart. See ``.notes/synthetic_readme.md``.
+mannequins as background) tell them apart. See the design note of :mod:`fuseseg.data.synthetic`.
 """
 
 from __future__ import annotations

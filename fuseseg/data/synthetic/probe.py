@@ -4,7 +4,7 @@ For every pedestrian, cyclist and mannequin of a frame, :func:`person_features` 
 a LiDAR-only network could see it (the returns within 1 m of it: extent, point density, intensity, the share of
 low points that a bicycle adds) and as the camera sees it (colour statistics of the pixels of its visible
 returns). :func:`knn_accuracy` then classifies the objects by leave-one-out k-nearest neighbours on either set.
-The design goal of ``.notes/synthetic_readme.md`` is that the LiDAR features leave pedestrians and mannequins at
+The design goal (:mod:`fuseseg.data.synthetic`) is that the LiDAR features leave pedestrians and mannequins at
 chance while colour separates all three.
 """
 
