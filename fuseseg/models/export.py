@@ -104,10 +104,11 @@ class FuseSegGraph(nn.Module):
 
 def inference_graph(model: nn.Module) -> nn.Module:
     """Wrap a model of :func:`~fuseseg.models.factory.build_model` for export (the wrapper shares its weights)."""
+    # The wrapper takes the model's mode: a fresh nn.Module starts in training mode, which exporters warn about.
     if isinstance(model, FuseSeg):
-        return FuseSegGraph(model)
+        return FuseSegGraph(model).train(model.training)
     if isinstance(model, SqueezeSeg):
-        return SqueezeSegGraph(model)
+        return SqueezeSegGraph(model).train(model.training)
     raise TypeError(f"Expected a SqueezeSeg or FuseSeg model, got {type(model).__name__}")
 
 
