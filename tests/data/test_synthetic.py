@@ -163,6 +163,14 @@ class TestSchema:
             visible = sample["point_camera_visible"]  # type: ignore[typeddict-item]
             assert visible.dtype == torch.bool and visible.shape == sample["point_labels"].shape
 
+    def test_transform_keeps_the_visibility(self, samples: list[Sample]) -> None:
+        from fuseseg.data.transforms import PairedAugmentation
+
+        flipped = SyntheticScenes(4, seed=3, transform=PairedAugmentation(flip_p=1.0, seed=0))[0]
+        validate_sample(flipped)
+        torch.testing.assert_close(flipped["points"][:, 1], -samples[0]["points"][:, 1])
+        assert torch.equal(flipped["point_camera_visible"], samples[0]["point_camera_visible"])  # type: ignore[typeddict-item]
+
     def test_bad_options(self) -> None:
         with pytest.raises(TypeError, match="unknown SyntheticScenes option 'carz'"):
             SyntheticScenes(2, carz=(1, 2))

@@ -111,7 +111,7 @@ class SyntheticFrame:
     camera: Camera
 
 
-class SyntheticScenes(Dataset):
+class SyntheticScenes(Dataset[Sample]):
     """Seeded synthetic LiDAR + camera street scenes, in the sample format of every fuseseg data source.
 
     Args:
@@ -182,5 +182,13 @@ class SyntheticScenes(Dataset):
             name=f"synthetic_{self.seed}_{index:06d}",
             beam_ids=None,  # recovered from the scan order, exactly as for a KITTI .bin sweep
         )
-        sample["point_camera_visible"] = torch.from_numpy(frame.visible)  # type: ignore[typeddict-unknown-key]
-        return self.transform(sample) if self.transform is not None else sample
+        visible = torch.from_numpy(frame.visible)
+        sample["point_camera_visible"] = visible  # type: ignore[typeddict-unknown-key]
+        if self.transform is None:
+            return sample
+        out = self.transform(sample)
+        # A paired flip mirrors LiDAR, camera and image together (visibility is unchanged) and keeps the point
+        # order, but transforms may rebuild the dict with the common keys only: put the flag back.
+        if "point_camera_visible" not in out and out["points"].shape[0] == visible.shape[0]:
+            out["point_camera_visible"] = visible  # type: ignore[typeddict-unknown-key]
+        return out
