@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
+
 def cpu_name() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():

@@ -1,6 +1,6 @@
 """Summarise a pytest-benchmark JSON (default benchmarks/latest.json): medians, ratios to kornia, memory.
 
-    python benchmarks/report.py [path.json]
+python benchmarks/report.py [path.json]
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ def main(path: str = "benchmarks/latest.json") -> None:
     for bench in data["benchmarks"]:
         method = bench["params"].get("method", bench["name"]) if bench.get("params") else bench["name"]
         groups[bench["group"] or bench["name"]][str(method)] = bench
-    print(f"| group | method | median ms | / kornia | peak MiB |\n|---|---|---|---|---|")
+    print("| group | method | median ms | / kornia | peak MiB |\n|---|---|---|---|---|")
     for group in sorted(groups):
         entries = groups[group]
         base = entries.get("kornia_tps")

@@ -18,4 +18,4 @@ def test_readme_python_blocks_run(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # blocks that write files write them here
     namespace: dict = {"__name__": "__readme__"}
     for number, block in enumerate(_python_blocks(), 1):
-        exec(compile(block, f"README.md python block {number}", "exec"), namespace)  # noqa: S102
+        exec(compile(block, f"README.md python block {number}", "exec"), namespace)
