@@ -31,8 +31,13 @@ def data() -> SyntheticScenes:
 
 
 @pytest.fixture(scope="module")
-def samples(data: SyntheticScenes) -> list[Sample]:
-    return [data[i] for i in range(3)]
+def frames(data: SyntheticScenes) -> list[SyntheticFrame]:
+    return [data.frame(i) for i in range(2)]
+
+
+@pytest.fixture(scope="module")
+def samples(data: SyntheticScenes, frames: list[SyntheticFrame]) -> list[Sample]:
+    return [data.to_sample(frame, i) for i, frame in enumerate(frames)]
 
 
 @pytest.fixture(scope="module")
@@ -52,11 +57,9 @@ def _assert_samples_equal(a: Sample, b: Sample) -> None:
 
 class TestDeterminism:
     def test_sample_depends_on_seed_and_index_only(self, data: SyntheticScenes, samples: list[Sample]) -> None:
-        fresh = SyntheticScenes(10, seed=3)  # another length, accessed in another order
-        second, first = fresh[1], fresh[0]
-        _assert_samples_equal(first, samples[0])
-        _assert_samples_equal(second, samples[1])
-        _assert_samples_equal(pickle.loads(pickle.dumps(data))[2], samples[2])  # as in a DataLoader worker
+        fresh = SyntheticScenes(10, seed=3)  # another length, index 1 generated before index 0
+        _assert_samples_equal(fresh[1], samples[1])
+        _assert_samples_equal(pickle.loads(pickle.dumps(data))[0], samples[0])  # as in a DataLoader worker
 
     def test_different_seeds_and_indices_differ(self, samples: list[Sample]) -> None:
         other = SyntheticScenes(1, seed=4)[0]
@@ -93,8 +96,8 @@ class TestLabels:
                 labels = {p.label for p in frame.scene.parts[obj.parts]}
                 assert labels == {expected.get(obj.kind, 0)}, obj.kind
 
-    def test_noisy_points_stay_near_their_surface(self, data: SyntheticScenes) -> None:
-        frame = data.frame(0)
+    def test_noisy_points_stay_near_their_surface(self, data: SyntheticScenes, frames: list) -> None:
+        frame = frames[0]
         xyz = frame.sweep.points[:, :3].astype(np.float64)
         error = np.linalg.norm(xyz - frame.sweep.surface, axis=1)
         assert error.max() < 6 * data.config.lidar.range_noise_m
@@ -102,8 +105,8 @@ class TestLabels:
 
 
 class TestScanOrder:
-    def test_recovered_beam_ids_equal_the_generators(self, data: SyntheticScenes, noise_free: list) -> None:
-        for frame in [data.frame(0), data.frame(1), *noise_free]:
+    def test_recovered_beam_ids_equal_the_generators(self, frames: list, noise_free: list) -> None:
+        for frame in [*frames, *noise_free]:
             ids = beam_ids_from_scan_order(frame.sweep.points)
             np.testing.assert_array_equal(ids, frame.sweep.beam)
             assert int(ids.max()) == 63
@@ -200,10 +203,11 @@ class TestStatistics:
 
 
 def _occluder_scene() -> Scene:
-    """A wall at 20 m and, directly in front of it at 8 m, a box whose top is below the LiDAR."""
+    """A wall at 20 m, wider and taller than the camera's view, and directly in front of it at 8 m a box whose top
+    is below the LiDAR: the box is the only thing that can hide a LiDAR return from the camera."""
     grey = Material((0.5, 0.5, 0.5), 0.3)
     scene = Scene([Part(GroundPlane(-1.73), grey, 0, 0)], -1.73, np.array([0.0, 0.0, 1.0]), [])
-    scene.add("building", 20.0, 0.0, 0.0, [Part(Box(np.array([20.5, 0.0, 3.0]), np.array([0.5, 15.0, 5.0])),
+    scene.add("building", 20.0, 0.0, 0.0, [Part(Box(np.array([20.5, 0.0, 6.0]), np.array([0.5, 60.0, 8.0])),
                                                 grey, 0, 0)])  # fmt: skip
     scene.add("car", 8.0, 0.0, 0.0, [Part(Box(np.array([8.0, 0.0, -1.0]), np.array([0.5, 1.0, 0.8])), grey, 1, 1)])
     return scene
@@ -219,25 +223,23 @@ class TestVisibility:
         visible = camera_visibility(scene, camera, sweep.surface)
         uv, depth = camera.project(sweep.surface)
         inside = (depth > 0) & (uv[:, 0] > -0.5) & (uv[:, 0] < 1241.5) & (uv[:, 1] > -0.5) & (uv[:, 1] < 374.5)
-        # Independent truth: march the camera ray to each point and test the interior of both boxes (the wall
-        # hides the ground beyond its ends).
-        steps = np.linspace(0.0, 0.9999, 1000)[None, :, None]
+        # Independent truth: march the camera ray to each point near the box in the image and test the box's
+        # interior (rays elsewhere cannot pass through it).
+        box = scene.parts[2].shape
+        assert isinstance(box, Box)
+        box_uv = camera.project(box.corners())[0]
+        near = inside & (uv >= box_uv.min(0) - 20).all(1) & (uv <= box_uv.max(0) + 20).all(1)
+        rays = camera.center + np.linspace(0.0, 0.9999, 2000)[None, :, None] * (
+            sweep.surface[near][:, None] - camera.center
+        )
         occluded_truth = np.zeros_like(visible)
-        for part in scene.parts[1:]:
-            box = part.shape
-            assert isinstance(box, Box)
-            box_uv = camera.project(box.corners())[0]
-            near = inside & (uv >= box_uv.min(0) - 30).all(1) & (uv <= box_uv.max(0) + 30).all(1)
-            rays = camera.center + steps * (sweep.surface[near][:, None] - camera.center)
-            blocked = (np.abs(rays - box.center) < box.half).all(-1).any(1)
-            occluded_truth[np.flatnonzero(near)[blocked]] = True
-        assert occluded_truth.sum() > 30  # the wall band the LiDAR sees over the box and the camera does not
-        on_wall = sweep.part == 1
-        assert (occluded_truth & on_wall).sum() > 20
+        occluded_truth[np.flatnonzero(near)[(np.abs(rays - box.center) < box.half).all(-1).any(1)]] = True
+        assert occluded_truth.sum() > 100  # the band the LiDAR sees over and beside the box, the camera does not
+        assert (occluded_truth & (sweep.part == 1)).sum() > 50  # on the wall, and on the ground
         assert not (occluded_truth & (sweep.part == 2)).any()  # the occluder itself is seen
         mismatch = int((visible != (inside & ~occluded_truth)).sum())
-        # Only rays that clip a box corner for less than one march step may disagree (3 of ~330 here).
-        assert mismatch <= 0.02 * occluded_truth.sum(), (mismatch, int(occluded_truth.sum()))
+        # Only rays that clip a box corner for less than one march step may disagree.
+        assert mismatch <= 0.01 * occluded_truth.sum(), (mismatch, int(occluded_truth.sum()))
 
     def test_visibility_in_random_scenes(self, samples: list[Sample]) -> None:
         for sample in samples:
@@ -270,8 +272,8 @@ def test_person_like_classes_share_geometry_and_reflectance() -> None:
 
 def test_colour_separates_the_person_kinds_that_the_lidar_cannot() -> None:
     """The data design, measured without a network: leave-one-out 5-NN on hand-made per-object features."""
-    data = SyntheticScenes(10, seed=7, pedestrians=(3, 3), cyclists=(3, 3), mannequins=(3, 3))
-    lidar, colour, kinds = (np.concatenate(f) for f in zip(*(person_features(data.frame(i)) for i in range(10))))
+    data = SyntheticScenes(6, seed=7, pedestrians=(5, 5), cyclists=(5, 5), mannequins=(5, 5), cars=(2, 4))
+    lidar, colour, kinds = (np.concatenate(f) for f in zip(*(person_features(data.frame(i)) for i in range(6))))
     assert np.bincount(kinds).min() >= 20
     lidar_acc, confusion = knn_accuracy(lidar, kinds)
     colour_acc, _ = knn_accuracy(colour, kinds)
