@@ -41,7 +41,7 @@ def test_bench_stage(benchmark, data: SyntheticScenes, stage: str) -> None:
     run = {
         "scene": lambda: sample_scene(np.random.default_rng(1), data.config.scene),
         "lidar": lambda: scan(scene, spec.inclinations_deg, spec.heights_m, np.random.default_rng(1)),
-        "camera": lambda: render(scene, data.camera, np.random.default_rng(1), data.config.render_scale),
+        "camera": lambda: render(scene, data.camera, np.random.default_rng(1), data.render_scale),
         "visibility": lambda: camera_visibility(scene, data.camera, sweep.surface, sweep.points[:, :3]),
     }[stage]
     benchmark.pedantic(run, rounds=10, iterations=1, warmup_rounds=1)
@@ -51,3 +51,11 @@ def test_bench_full_resolution_camera(benchmark, data: SyntheticScenes) -> None:
     """The camera ray cast at every pixel of 1242 x 375 (``render_scale=1.0``) instead of half resolution."""
     scene = sample_scene(np.random.default_rng(0), data.config.scene)
     benchmark.pedantic(lambda: render(scene, data.camera, np.random.default_rng(1), 1.0), rounds=5, iterations=1)
+
+
+def test_bench_sample_half_size_image(benchmark) -> None:
+    """A sample with ``image_scale=0.5`` (188 x 621 image, as a CPU demo might train on)."""
+    data = SyntheticScenes(10_000, seed=0, image_scale=0.5)
+    indices = itertools.count()
+    sample = benchmark.pedantic(lambda: data[next(indices)], rounds=10, iterations=1, warmup_rounds=1)
+    assert sample["image"].shape == (3, 188, 621)

@@ -174,6 +174,19 @@ class TestSchema:
         torch.testing.assert_close(flipped["points"][:, 1], -samples[0]["points"][:, 1])
         assert torch.equal(flipped["point_camera_visible"], samples[0]["point_camera_visible"])  # type: ignore[typeddict-item]
 
+    def test_image_scale_renders_a_smaller_consistent_camera(self, samples: list[Sample]) -> None:
+        small = SyntheticScenes(4, seed=3, image_scale=0.5)[0]
+        validate_sample(small)
+        assert small["image"].shape == (3, 188, 621)
+        assert torch.equal(small["range_image"], samples[0]["range_image"])  # same scene and sweep
+        # Same correspondences (up to pixels at the border), image positions scaled by one half.
+        full = {tuple(p): q for p, q in zip(samples[0]["corr_range_xy"].tolist(), samples[0]["corr_image_xy"])}
+        common = [(q, full[tuple(p)]) for p, q in zip(small["corr_range_xy"].tolist(), small["corr_image_xy"])
+                  if tuple(p) in full]  # fmt: skip
+        assert len(common) > 0.99 * len(full)
+        mine, theirs = torch.stack([c[0] for c in common]), torch.stack([c[1] for c in common])
+        torch.testing.assert_close(mine, 0.5 * theirs, atol=1e-3, rtol=0)
+
     def test_bad_options(self) -> None:
         with pytest.raises(TypeError, match="unknown SyntheticScenes option 'carz'"):
             SyntheticScenes(2, carz=(1, 2))

@@ -56,7 +56,8 @@ class SyntheticConfig:
     Args:
         scene: object counts and placement.
         lidar: the simulated sensor's noise and resolution.
-        render_scale: the camera image is ray cast at this fraction of 1242 x 375 and resized (bilinear).
+        render_scale: the camera image is ray cast at this fraction of its full size (1242 x 375 before
+            ``image_scale``) and resized (bilinear).
         image_noise: standard deviation of the pixel noise.
         range_width: range-image columns over ``fov_deg`` (FuseSeg: 512).
         fov_deg: range-image azimuth field of view (FuseSeg: the labelled front 90 degrees).
@@ -119,7 +120,10 @@ class SyntheticScenes(Dataset[Sample]):
         seed: non-negative integer; sample ``i`` depends on ``(seed, i)`` only.
         **options: overrides of :class:`SyntheticConfig` (flat, see :meth:`SyntheticConfig.from_options`), or
             ``config=SyntheticConfig(...)``; ``calibration=LidarCameraCalibration`` (default: the bundled KITTI
-            frame 000000's), ``image_size=(H, W)`` (default 375 x 1242), and as for ``KittiObjectDataset``
+            frame 000000's), ``image_size=(H, W)`` (default 375 x 1242), ``image_scale`` (default 1: a smaller
+            camera image, e.g. 0.5 for 188 x 621, with ``P_rect`` scaled to match, for cheap CPU training; not
+            to be confused with ``render_scale``, the internal ray-casting resolution), and as for
+            ``KittiObjectDataset``
             ``projector=RangeProjector`` (default 64 x ``range_width`` over ``fov_deg``) and ``transform``
             (applied to every sample, e.g. ``PairedAugmentation``).
 
@@ -135,8 +139,10 @@ class SyntheticScenes(Dataset[Sample]):
             raise ValueError(f"num_samples must be a non-negative int, got {num_samples!r}")
         if not isinstance(seed, int) or seed < 0:
             raise ValueError(f"seed must be a non-negative int, got {seed!r}")
-        self.calibration: LidarCameraCalibration = options.pop("calibration", None) or kitti_calibration()
-        self.image_size: tuple[int, int] = tuple(options.pop("image_size", KITTI_IMAGE_SIZE))  # type: ignore[assignment]
+        calibration: LidarCameraCalibration = options.pop("calibration", None) or kitti_calibration()
+        image_size: tuple[int, int] = tuple(options.pop("image_size", KITTI_IMAGE_SIZE))  # type: ignore[assignment]
+        image_scale = options.pop("image_scale", 1.0)
+        self.calibration, self.image_size = _scaled_camera(calibration, image_size, image_scale)
         self.transform: Callable[[Sample], Sample] | None = options.pop("transform", None)
         projector: RangeProjector | None = options.pop("projector", None)
         config = options.pop("config", None)
@@ -147,6 +153,8 @@ class SyntheticScenes(Dataset[Sample]):
             64, self.config.range_width, fov_deg=self.config.fov_deg, mode="beam", sensor=self.sensor
         )
         self.camera = Camera(self.calibration.projection.numpy(), self.image_size)
+        # render_scale is relative to the full-size image: a smaller image is ray cast at the same detail.
+        self.render_scale = min(1.0, self.config.render_scale / image_scale)
 
     def __len__(self) -> int:
         return self.num_samples
@@ -165,7 +173,7 @@ class SyntheticScenes(Dataset[Sample]):
         scene = sample_scene(np.random.default_rng(scene_seq), cfg.scene)
         sweep = scan(scene, self.sensor.inclinations_deg, self.sensor.heights_m, np.random.default_rng(lidar_seq),
                      cfg.lidar)  # fmt: skip
-        image = render(scene, self.camera, np.random.default_rng(camera_seq), cfg.render_scale, cfg.image_noise)
+        image = render(scene, self.camera, np.random.default_rng(camera_seq), self.render_scale, cfg.image_noise)
         visible = camera_visibility(scene, self.camera, sweep.surface, sweep.points[:, :3])
         return SyntheticFrame(scene, sweep, image, visible, self.camera)
 
@@ -196,3 +204,18 @@ class SyntheticScenes(Dataset[Sample]):
         if "point_camera_visible" not in out and out["points"].shape[0] == visible.shape[0]:
             out["point_camera_visible"] = visible  # type: ignore[typeddict-unknown-key]
         return out
+
+
+def _scaled_camera(
+    calibration: LidarCameraCalibration, image_size: tuple[int, int], scale: float
+) -> tuple[LidarCameraCalibration, tuple[int, int]]:
+    """Calibration and size of the camera image resized by ``scale`` (corner convention: ``x' = scale * x``)."""
+    if not (isinstance(scale, (int, float)) and 0 < scale <= 4):
+        raise ValueError(f"image_scale must be a number in (0, 4], got {scale!r}")
+    if scale == 1:
+        return calibration, image_size
+    # KITTI pixel coordinates have the first pixel's centre at 0: u' + 0.5 = scale * (u + 0.5).
+    offset = 0.5 * (scale - 1.0)
+    resize = torch.tensor([[scale, 0.0, offset], [0.0, scale, offset], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    size = (max(1, round(image_size[0] * scale)), max(1, round(image_size[1] * scale)))
+    return LidarCameraCalibration(resize @ calibration.p_rect, calibration.r_rect, calibration.velo_to_cam), size
