@@ -122,10 +122,9 @@ class SyntheticScenes(Dataset[Sample]):
             ``config=SyntheticConfig(...)``; ``calibration=LidarCameraCalibration`` (default: the bundled KITTI
             frame 000000's), ``image_size=(H, W)`` (default 375 x 1242), ``image_scale`` (default 1: a smaller
             camera image, e.g. 0.5 for 188 x 621, with ``P_rect`` scaled to match, for cheap CPU training; not
-            to be confused with ``render_scale``, the internal ray-casting resolution), and as for
-            ``KittiObjectDataset``
-            ``projector=RangeProjector`` (default 64 x ``range_width`` over ``fov_deg``) and ``transform``
-            (applied to every sample, e.g. ``PairedAugmentation``).
+            to be confused with ``render_scale``, the internal ray-casting resolution), and, as for
+            ``KittiObjectDataset``, ``projector=RangeProjector`` (default 64 x ``range_width`` over ``fov_deg``)
+            and ``transform`` (applied to every sample, e.g. ``PairedAugmentation``).
 
     Example:
         >>> data = SyntheticScenes(4, seed=0)
