@@ -148,13 +148,28 @@ class RecurrentCRF(nn.Module):
                 f"Invalid shape for mask, expected Bx{logits.shape[-2]}x{logits.shape[-1]}. Got {tuple(mask.shape)}"
             )
         pad = (self.kernel_size[0] // 2, self.kernel_size[1] // 2)
-        k_angular, k_bilateral = self.kernels(xyz.to(logits.dtype), mask)
+        dtype = logits.dtype
+        valid = mask.unsqueeze(1).to(dtype)  # (B, 1, H, W)
+        xyz = xyz.to(dtype)
+        # Masking without a (B, K, C, H, W) pair mask: invalid pixels send zero probability (Q is masked at the
+        # source, and the zero padding does the same at the borders) and receive nothing (the pairwise term is
+        # masked at the receiver). The kernels' values at such pairs then never matter.
+        ang_exp = self.angular_exponent.to(dtype)  # (K, C)
+        diff_sq = ((xyz.unsqueeze(1) - _neighbours(xyz, self.offsets, pad)) ** 2).sum(2, keepdim=True)  # (B,K,1,H,W)
+        inv_r = self.inv_two_theta_r_sq.to(dtype)[None, None, :, None, None]  # (1, 1, C, 1, 1)
+        k_bilateral = torch.exp(ang_exp[None, :, :, None, None] - diff_sq * inv_r)  # (B, K, C, H, W), once per call
+        # The angular kernel does not depend on the points: a fixed depthwise convolution (C, 1, kh, kw).
+        k_angular = ang_exp.new_zeros(self.num_classes, 1, *self.kernel_size)
+        for k, (dy, dx) in enumerate(self.offsets):
+            # conv2d correlates: output (i, j) reads input (i + dy', j + dx') at kernel tap (pad_h + dy', pad_w + dx').
+            k_angular[:, 0, pad[0] + dy, pad[1] + dx] = torch.exp(ang_exp[k])
         # conv2d weights are (out, in, 1, 1): the transpose of the (C_in, C_out) compatibility matrix.
-        w_ang = self.angular_compatibility.t()[:, :, None, None].to(logits.dtype)
-        w_bil = self.bilateral_compatibility.t()[:, :, None, None].to(logits.dtype)
+        w_ang = self.angular_compatibility.t()[:, :, None, None].to(dtype)
+        w_bil = self.bilateral_compatibility.t()[:, :, None, None].to(dtype)
         out = logits
         for _ in range(self.num_iterations):
-            prob_n = _neighbours(torch.softmax(out, dim=1), self.offsets, pad)  # (B, K, C, H, W)
-            pairwise = F.conv2d((k_angular * prob_n).sum(1), w_ang) + F.conv2d((k_bilateral * prob_n).sum(1), w_bil)
-            out = logits - pairwise
+            prob = torch.softmax(out, dim=1) * valid  # (B, C, H, W), zero at pixels without a return
+            m_ang = F.conv2d(prob, k_angular, padding=pad, groups=self.num_classes)
+            m_bil = (k_bilateral * _neighbours(prob, self.offsets, pad)).sum(1)  # (B, C, H, W)
+            out = logits - (F.conv2d(m_ang, w_ang) + F.conv2d(m_bil, w_bil)) * valid
         return out
