@@ -20,11 +20,19 @@ RGB slice ``W_rgb`` of the consuming Fire's 1x1 squeeze commutes with it:
 The parameters are the same either way; ``squeeze_before_warp=False`` runs the plain concatenation.
 
 FuseSeg R-RGB (``rgb_input="range_view"``, FACTS "Baselines"): the RGB *image* is warped into the range view
-(64 x W, the same fitted spline), then the RGB branch runs on that. Its parameters are FuseSeg's. Stride mapping:
-the range view keeps all 64 rows, so the RGB branch strides like the range branch, on the width only, and its stem
-does not stride: ``strides = (1, (1, 2), (1, 2), (1, 2), (1, 2))``. Then ``features[6]``, ``[13]``, ``[18]`` come out
-at exactly 64 x W/4, W/8, W/16, the resolutions of Fire2, Fire4, Fire7, and are concatenated as they are (a
-bilinear resize is applied only if another ``fused_layers`` choice makes the sizes differ).
+(64 x W, the same fitted spline), then the RGB branch runs on that. Its parameters are FuseSeg's (strides change
+none). Stride mapping, :data:`RANGE_VIEW_STRIDES` ``= (1, (1, 2), (1, 2), 2, 2)`` for the five stride-2 layers of
+MobileNetV2 (``features[0, 2, 4, 7, 14]``):
+
+- widths: the stem does not stride and the other four halve the width, so ``features[6]``, ``[13]``, ``[18]`` are
+  W/4, W/8, W/16 wide, the widths of Fire2, Fire4, Fire7 that they are concatenated with;
+- heights: the range view has only 64 rows, so the first three stages keep them all (``features[6]`` is exactly
+  64 x W/4), and the last two halve them (``features[13]`` 32 x W/8, ``features[18]`` 16 x W/16, about the row
+  counts of FuseSeg's own maps, 24 and 12); these two are bilinearly resized to 64 rows (``align_corners=False``,
+  the corner convention) before the concatenation.
+
+Keeping all 64 rows in every stage would cost 6.1 GMAC in the RGB branch; this mapping costs 2.6 GMAC, close to
+FuseSeg's MobileNetV2 on the 375 x 1242 image (2.8 GMAC), as the paper's equal runtimes (20 ms each) suggest.
 """
 
 from __future__ import annotations
@@ -48,7 +56,7 @@ __all__ = ["PAPER_FUSED_LAYERS", "RANGE_VIEW_STRIDES", "FuseSeg"]
 #: The paper's fusion: range-branch layer -> MobileNetV2 ``features`` index whose output is concatenated after it.
 PAPER_FUSED_LAYERS: dict[str, int] = {"fire2": 6, "fire4": 13, "fire7": 18}
 #: MobileNetV2 strides of FuseSeg R-RGB (see the module docstring).
-RANGE_VIEW_STRIDES: tuple[tuple[int, int], ...] = ((1, 1), (1, 2), (1, 2), (1, 2), (1, 2))
+RANGE_VIEW_STRIDES: tuple[tuple[int, int], ...] = ((1, 1), (1, 2), (1, 2), (2, 2), (2, 2))
 
 
 class FuseSeg(nn.Module):
@@ -192,7 +200,7 @@ class FuseSeg(nn.Module):
             size = (int(x.shape[-2]), int(x.shape[-1]))
             c_range = x.shape[1]
             if self.rgb_input == "range_view":
-                if tuple(rgb.shape[-2:]) != size:
+                if tuple(rgb.shape[-2:]) != size:  # features[13] and [18] have half and a quarter of the rows
                     rgb = F.interpolate(rgb, size=size, mode="bilinear", align_corners=False)
                 return fire.squeeze(torch.cat([x, rgb], dim=1))
             if self.squeeze_before_warp:

@@ -252,8 +252,8 @@ class TestFuseSegRRGB:
         with torch.no_grad():
             out = model(**inputs_of(kitti_batch))
         assert out.shape == (1, 4, 64, 512)
-        # Documented stride mapping: the warped 64 x 512 RGB view gives maps at exactly the Fire2/4/7 resolutions.
-        assert seen == [[(1, 32, 64, 128), (1, 96, 64, 64), (1, 1280, 64, 32)]]
+        # Documented stride mapping: the widths of Fire2/4/7; all 64 rows, then 32 and 16 (resized to 64).
+        assert seen == [[(1, 32, 64, 128), (1, 96, 32, 64), (1, 1280, 16, 32)]]
 
     def test_gradients_reach_the_image(self) -> None:
         model = build_model("fuseseg_rrgb", num_control_points=24)

@@ -121,7 +121,7 @@ class TestMobileNetV2:
         net = MobileNetV2(strides=RANGE_VIEW_STRIDES).eval()
         with torch.no_grad():
             feats = net(torch.rand(1, 3, 64, 128))
-        assert [tuple(f.shape) for f in feats] == [(1, 32, 64, 32), (1, 96, 64, 16), (1, 1280, 64, 8)]
+        assert [tuple(f.shape) for f in feats] == [(1, 32, 64, 32), (1, 96, 32, 16), (1, 1280, 16, 8)]
 
     def test_imagenet_normalisation_inside(self) -> None:
         net = MobileNetV2()
