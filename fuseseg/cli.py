@@ -1,0 +1,406 @@
+"""The ``fuseseg`` command line: ``train``, ``evaluate``, ``infer``, ``bench``, ``rgb-lookup``, ``demo``.
+
+Every subcommand prints its options with their defaults under ``--help``. User errors (a bad configuration, a
+missing file, an unusable checkpoint) end with one ``fuseseg <command>: error: ...`` line and exit status 2;
+an interrupted run exits with 130 after saying where its last checkpoint is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+
+__all__ = ["build_parser", "main"]
+
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Defaults in the option help, and the description/epilog kept as written."""
+
+
+def _config_epilog() -> str:
+    import dataclasses
+
+    from fuseseg.config import Config, _scalar
+
+    lines = ["configuration keys (default; override with --set KEY=VALUE, document: --print-config):"]
+
+    def walk(obj: object, prefix: str) -> None:
+        for f in dataclasses.fields(obj):  # type: ignore[arg-type]
+            value = getattr(obj, f.name)
+            if dataclasses.is_dataclass(value):
+                walk(value, f"{prefix}{f.name}.")
+            else:
+                lines.append(f"  {prefix}{f.name} = {_scalar(value)}")
+
+    walk(Config(), "")
+    return "\n".join(lines)
+
+
+def _add_config_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--config",
+        default=None,
+        help="YAML or TOML configuration file (only the keys it changes), or a packaged preset: "
+        "default, demo, miniature, kitti",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one configuration key, e.g. --set train.steps=100 --set model.variant=sqseg (repeatable)",
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of every subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="fuseseg",
+        description="FuseSeg (Krispel et al., WACV 2020): LiDAR point cloud segmentation fusing RGB. "
+        "Train, evaluate, infer, benchmark, compare with RGB-only labels, or run the demo.",
+        formatter_class=_Formatter,
+    )
+    from fuseseg import __version__
+
+    parser.add_argument("--version", action="version", version=f"fuseseg {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    p = sub.add_parser(
+        "train",
+        help="train a model (also under torchrun)",
+        formatter_class=_Formatter,
+        description="Train a model. Configuration: defaults < --config file < --set overrides. Multi-process: "
+        "torchrun --nproc-per-node N -m fuseseg train ... (gloo on CPU, nccl on GPU).",
+        epilog=_config_epilog(),
+    )
+    _add_config_options(p)
+    p.add_argument("--out-dir", default=None, help="shortcut for --set train.out_dir=DIR")
+    p.add_argument(
+        "--resume",
+        nargs="?",
+        const="last",
+        default=None,
+        metavar="CHECKPOINT",
+        help="continue a run: from CHECKPOINT, or from OUT_DIR/last.pt when no path is given",
+    )
+    p.add_argument("--print-config", action="store_true", help="print the resolved, commented configuration and exit")
+
+    p = sub.add_parser(
+        "evaluate",
+        help="IoU per class of a checkpoint on a data split",
+        formatter_class=_Formatter,
+        description="Per-class IoU (car, pedestrian, cyclist) and their mean, TP / (TP + FP + FN) accumulated "
+        "over the whole split. The data settings are the checkpoint's unless --config / --set change them "
+        "(e.g. --set data.root=/data/kitti).",
+    )
+    p.add_argument("--checkpoint", required=True, type=Path, help="checkpoint written by fuseseg train")
+    _add_config_options(p)
+    p.add_argument("--split", default="val", choices=("val", "train"), help="which split of the data configuration")
+    p.add_argument("--only-in-image", action="store_true", help="count only pixels whose point is in the image")
+    p.add_argument("--out", type=Path, default=None, help="folder for eval.md / eval.json (default: print only)")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
+    p.add_argument("--batch-size", type=int, default=None, help="frames per forward pass (default: eval.batch_size)")
+    p.add_argument("--name", default=None, help="method name in the table (default: the variant)")
+
+    p = sub.add_parser(
+        "infer",
+        help="per-point labels for KITTI sweeps",
+        formatter_class=_Formatter,
+        description="Writes OUT/<stem>.label.npy (int64, one class per point of the .bin, in its order; 0 outside "
+        "the range image's field of view), OUT/<stem>.range.png and OUT/<stem>.image.png.",
+    )
+    p.add_argument("--velodyne", type=Path, default=None, help="KITTI .bin sweep (float32 x, y, z, reflectance)")
+    p.add_argument("--image", type=Path, default=None, help="the left colour camera image (PNG)")
+    p.add_argument("--calib", type=Path, default=None, help="KITTI object calib .txt, or a raw calib_cam_to_cam.txt")
+    p.add_argument("--input", type=Path, default=None, help="instead: a folder in the KITTI object layout")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default: next to each sweep)")
+    group = p.add_mutually_exclusive_group(required=True)
+    group.add_argument("--checkpoint", type=Path, default=None, help="trained checkpoint")
+    group.add_argument("--variant", default=None, help="untrained model of this variant (for a dry run)")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
+    p.add_argument("--no-pictures", action="store_true", help="write only the .label.npy files")
+
+    p = sub.add_parser(
+        "bench",
+        help="latency per variant and per control-point count",
+        formatter_class=_Formatter,
+        description="Inference latency on the bundled KITTI frame 000000: median and p90 over --repeats timed "
+        "forward passes after --warmup (CUDA-synchronised), per variant and for fuseseg per control-point count.",
+    )
+    p.add_argument("--variants", default="sqseg,sqseg_rgb,fuseseg_rrgb,fuseseg", help="comma-separated variants")
+    p.add_argument("--control-points", default="4,24,48,96,192,384", help="comma-separated counts ('' for none)")
+    p.add_argument("--repeats", type=int, default=20, help="timed forward passes per configuration")
+    p.add_argument("--warmup", type=int, default=3, help="untimed forward passes first")
+    p.add_argument("--batch-size", type=int, default=1, help="frames per forward pass")
+    p.add_argument("--range-width", type=int, default=512, help="range-image columns")
+    p.add_argument("--image-scale", type=float, default=1.0, help="camera image scale")
+    p.add_argument("--no-crf", action="store_true", help="time the networks without the recurrent CRF")
+    p.add_argument("--amp", default="off", choices=("off", "fp16", "bf16"), help="autocast dtype")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--out", type=Path, default=None, help="folder for bench.md / bench.json")
+
+    p = sub.add_parser(
+        "rgb-lookup",
+        help="label points by image class masks (the paper's RGB-only comparison)",
+        formatter_class=_Formatter,
+        description="Each range pixel whose point is in the image takes the class of MASKS/<frame>.png (8-bit, "
+        "value = class id) at its projection; IoU over those in-image pixels only. --compare evaluates "
+        "checkpoints on the same pixels.",
+    )
+    p.add_argument("--masks", required=True, type=Path, help="folder of <frame name>.png class-id masks")
+    _add_config_options(p)
+    p.add_argument("--split", default="val", choices=("val", "train"), help="which split of the data configuration")
+    p.add_argument("--compare", type=Path, nargs="*", default=[], help="checkpoints to evaluate on the same pixels")
+    p.add_argument("--name", default="RGB lookup", help="name of the lookup row")
+    p.add_argument("--out", type=Path, default=None, help="folder for rgb_lookup.md / .json")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
+
+    p = sub.add_parser(
+        "demo",
+        help="the whole system on synthetic data in under 10 minutes (no data set needed)",
+        formatter_class=_Formatter,
+        description="Generates a small synthetic train/val set, trains sqseg and fuseseg for a few minutes on the "
+        "CPU, evaluates both, prints the comparison, writes pictures to --out, then runs the geometry on the "
+        "bundled real KITTI frames. Budgeted to finish in under 10 minutes on 2 CPU cores.",
+    )
+    p.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder")
+    p.add_argument(
+        "--budget-min", type=float, default=9.0, help="hard time budget in minutes (training stops early to meet it)"
+    )
+    p.add_argument("--quick", action="store_true", help="a tiny smoke run (seconds; the numbers mean nothing)")
+    return parser
+
+
+# --------------------------------------------------------------------------------------------------- commands
+def _cmd_train(args: argparse.Namespace) -> int:
+    from fuseseg.config import dump_yaml, load_config
+    from fuseseg.engine import distributed
+    from fuseseg.engine.trainer import Trainer
+
+    overrides = list(args.overrides) + ([f"train.out_dir={args.out_dir}"] if args.out_dir else [])
+    cfg = load_config(args.config, overrides)
+    if args.print_config:
+        print(dump_yaml(cfg), end="")
+        return 0
+    world = distributed.init(cfg.train.device)
+    try:
+        resume: Path | bool | None = None
+        if args.resume == "last":
+            resume = True
+            if not (Path(cfg.train.out_dir) / "last.pt").is_file():
+                raise FileNotFoundError(f"--resume: no checkpoint {Path(cfg.train.out_dir) / 'last.pt'}")
+        elif args.resume:
+            resume = Path(args.resume)
+        trainer = Trainer(cfg, world, resume)
+        if world.is_main:
+            where = f"{world.world_size} processes" if world.distributed else str(world.device)
+            start = f" from step {trainer.step}" if resume else ""
+            print(
+                f"fuseseg train: {cfg.model.variant} on {cfg.data.source} ({len(trainer.train_set)} training frames, "
+                f"{trainer.steps_per_epoch} steps per epoch) on {where}{start} -> {cfg.train.out_dir}",
+                flush=True,
+            )
+        result = trainer.fit()
+    finally:
+        distributed.shutdown()
+    if world.is_main:
+        if result.val:
+            print(json.dumps({"step": result.step, **{k: v for k, v in result.val.items() if "iou" in k}}))
+        if result.status == "interrupted":
+            print(
+                f"fuseseg train: interrupted at step {result.step}; checkpoint {result.last_checkpoint} is complete. "
+                f"Continue with: fuseseg train ... --resume",
+                file=sys.stderr,
+            )
+        elif result.status == "time limit":
+            print(f"fuseseg train: stopped by train.max_time_s at step {result.step}", file=sys.stderr)
+    return EXIT_INTERRUPTED if result.status == "interrupted" else 0
+
+
+def _checkpoint_config(path: Path, config: str | None, overrides: Sequence[str]) -> tuple[dict, object]:
+    from fuseseg.config import load_config
+    from fuseseg.engine.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(path)
+    cfg = load_config(config, overrides, base=ckpt["config"])
+    return ckpt, cfg
+
+
+def _load_trained(ckpt: dict, cfg: object, path: Path, device: object) -> object:
+    from fuseseg.engine.checkpoint import CheckpointError
+    from fuseseg.engine.modeling import build_from_config
+    from fuseseg.engine.trainer import check_compatible
+
+    check_compatible(ckpt, cfg, path)  # type: ignore[arg-type]
+    model = build_from_config(cfg.model)  # type: ignore[attr-defined]
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as e:
+        raise CheckpointError(f"checkpoint {path} does not fit a {ckpt['variant']} model: {e}") from e
+    return model.to(device).eval()
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from fuseseg.engine.data import build_dataset
+    from fuseseg.engine.distributed import resolve_device
+    from fuseseg.engine.evaluate import evaluate_model, report
+
+    ckpt, cfg = _checkpoint_config(args.checkpoint, args.config, args.overrides)
+    device = resolve_device(args.device)
+    model = _load_trained(ckpt, cfg, args.checkpoint, device)
+    dataset = build_dataset(cfg.data, args.split, train=False)  # type: ignore[attr-defined]
+    result = evaluate_model(
+        model,  # type: ignore[arg-type]
+        dataset,
+        batch_size=args.batch_size or cfg.eval.batch_size,  # type: ignore[attr-defined]
+        device=device,
+        progress=True,
+    )
+    table, _ = report(result, args.name or ckpt["variant"], args.out, args.only_in_image)
+    print(table, end="")
+    if args.out:
+        print(f"written: {args.out / 'eval.md'}, {args.out / 'eval.json'}")
+    return 0
+
+
+def _cmd_infer(args: argparse.Namespace) -> int:
+    from fuseseg.engine.distributed import resolve_device
+    from fuseseg.engine.infer import Frame, find_frames, infer_frame, load_model
+
+    if args.input is not None:
+        if any(x is not None for x in (args.velodyne, args.image, args.calib)):
+            raise ValueError("give either --input DIR or --velodyne/--image/--calib, not both")
+        frames = find_frames(args.input)
+    else:
+        missing = [n for n, v in (("--velodyne", args.velodyne), ("--image", args.image), ("--calib", args.calib))
+                   if v is None]  # fmt: skip
+        if missing:
+            raise ValueError(f"missing {', '.join(missing)} (or give --input DIR)")
+        frames = [Frame(args.velodyne, args.image, args.calib)]
+    device = resolve_device(args.device)
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        model, cfg = load_model(args.checkpoint, args.variant, device)
+    for frame in frames:
+        info = infer_frame(model, cfg, frame, args.out, device, pictures=not args.no_pictures)
+        names = ("unknown", "car", "pedestrian", "cyclist")
+        counts = ", ".join(f"{n} {c}" for n, c in zip(names, info["class_counts"]))
+        print(f"{frame.stem}: {info['points']} points ({counts}) -> {info['labels']}")
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    import torch
+
+    from fuseseg.engine.bench import benchmark, device_name, format_bench
+    from fuseseg.engine.distributed import resolve_device
+    from fuseseg.engine.modeling import amp_dtype
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = resolve_device(args.device)
+    variants = [v for v in args.variants.split(",") if v]
+    counts = [int(k) for k in args.control_points.split(",") if k.strip()]
+    rows = benchmark(
+        variants,
+        counts,
+        device=device,
+        repeats=args.repeats,
+        warmup=args.warmup,
+        batch_size=args.batch_size,
+        range_width=args.range_width,
+        image_scale=args.image_scale,
+        crf=not args.no_crf,
+        amp=amp_dtype(args.amp, device),
+    )
+    table = format_bench(rows, device_name(device))
+    print(table, end="")
+    if args.out:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "bench.md").write_text(table)
+        settings = {k: str(v) for k, v in vars(args).items() if k != "func"}
+        (args.out / "bench.json").write_text(json.dumps({"device": device_name(device), "args": settings,
+                                                          "rows": rows}, indent=2))  # fmt: skip
+    return 0
+
+
+def _cmd_rgb_lookup(args: argparse.Namespace) -> int:
+    from fuseseg.config import load_config
+    from fuseseg.engine.data import build_dataset
+    from fuseseg.engine.distributed import resolve_device
+    from fuseseg.engine.evaluate import evaluate_model
+    from fuseseg.engine.metrics import format_table, write_results
+    from fuseseg.engine.rgb_lookup import rgb_lookup
+
+    device = resolve_device(args.device)
+    if args.compare:
+        ckpt, cfg = _checkpoint_config(args.compare[0], args.config, args.overrides)
+    else:
+        cfg = load_config(args.config, args.overrides)
+    dataset = build_dataset(cfg.data, args.split, train=False)  # type: ignore[attr-defined]
+    cm = rgb_lookup(dataset, args.masks, progress=True)
+    s = cm.summary()
+    rows = [{"method": args.name, "iou": s["iou"], "mean_iou": s["mean_iou"], "summary": s}]
+    for path in args.compare:
+        ckpt, cfg_i = _checkpoint_config(path, args.config, args.overrides)
+        model = _load_trained(ckpt, cfg_i, path, device)
+        result = evaluate_model(model, dataset, batch_size=cfg_i.eval.batch_size, device=device)  # type: ignore
+        si = result["in_image"].summary()
+        rows.append({"method": f"{ckpt['variant']} ({path})", "iou": si["iou"], "mean_iou": si["mean_iou"],
+                     "summary": si})  # fmt: skip
+    title = f"IoU (%) over the in-image pixels of {len(dataset)} frames"  # type: ignore[arg-type]
+    table = write_results(args.out, "rgb_lookup", rows, title) if args.out else format_table(rows, title, False)
+    print(table, end="")
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from fuseseg.demo import run_demo
+
+    run_demo(args.out, budget_min=args.budget_min, quick=args.quick)
+    return 0
+
+
+_COMMANDS = {
+    "train": _cmd_train,
+    "evaluate": _cmd_evaluate,
+    "infer": _cmd_infer,
+    "bench": _cmd_bench,
+    "rgb-lookup": _cmd_rgb_lookup,
+    "demo": _cmd_demo,
+}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit status.
+
+    User errors are reported in one line (no traceback): configuration errors, missing files, unusable
+    checkpoints and invalid values. Anything else is a bug and propagates with its traceback.
+    """
+    from fuseseg.config import ConfigError
+    from fuseseg.engine.checkpoint import CheckpointError
+    from fuseseg.engine.trainer import TrainingError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return _COMMANDS[args.command](args)
+    except (ConfigError, CheckpointError, FileNotFoundError, TrainingError, ValueError) as e:
+        print(f"fuseseg {args.command}: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"fuseseg {args.command}: aborted; completed checkpoints are intact", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

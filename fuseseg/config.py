@@ -1,0 +1,478 @@
+"""The configuration of ``fuseseg train`` (and of what a checkpoint remembers about its run).
+
+One tree of dataclasses holds every setting, each field with its documentation (``metadata["doc"]``) and, where
+the set of values is closed, its choices. The defaults are the paper's (``../shared/FACTS.md``): SqueezeSeg's
+optimiser and loss, FuseSeg's 48 control points and fused layers, KITTI's 64 x 512 range image over the front
+90 degrees. A configuration is built in three layers, each overriding the one before::
+
+    defaults  <-  a YAML or TOML file (partial: only the keys it changes)  <-  ``--set key=value`` overrides
+
+Every key is checked: an unknown key (with the nearest valid name suggested) or a value of the wrong type raises
+:class:`ConfigError` naming the key and the file, before anything runs. :func:`dump_yaml` writes a complete,
+commented file; ``fuseseg/configs/default.yaml`` is that file for the defaults (a test keeps the two equal).
+
+Example:
+    >>> cfg = load_config(overrides=["model.variant=sqseg", "train.steps=10"])
+    >>> cfg.model.variant, cfg.train.steps, cfg.optim.lr
+    ('sqseg', 10, 0.01)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import textwrap
+import types
+import typing
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Union
+
+import yaml
+
+__all__ = [
+    "PRESETS",
+    "Config",
+    "ConfigError",
+    "DataConfig",
+    "EvalConfig",
+    "LossConfig",
+    "ModelConfig",
+    "OptimConfig",
+    "TrainConfig",
+    "config_from_dict",
+    "config_to_dict",
+    "dump_yaml",
+    "load_config",
+    "preset_path",
+]
+
+DATA_SOURCES = ("synthetic", "kitti-raw", "kitti-object", "squeezeseg-npy")
+VARIANTS = ("sqseg", "sqseg_rgb", "fuseseg_rrgb", "fuseseg")
+
+
+class ConfigError(ValueError):
+    """A configuration file or override is invalid (unknown key, wrong type, value out of its choices)."""
+
+
+def _field(default: Any, doc: str, choices: tuple[Any, ...] | None = None) -> Any:
+    """A dataclass field carrying its documentation (and choices) for ``--help``, the YAML dump and the checks."""
+    return field(default=default, metadata=_meta(doc, choices))
+
+
+def _meta(doc: str, choices: tuple[Any, ...] | None = None) -> dict[str, Any]:
+    return {"doc": doc, "choices": choices}
+
+
+@dataclass
+class DataConfig:
+    """Where the frames come from and how they are prepared."""
+
+    source: str = _field(
+        "synthetic",
+        "Data source: synthetic (generated street scenes, no files), kitti-raw (KITTI raw drives + tracklets, "
+        "what FuseSeg trains on), kitti-object (KITTI 3D object benchmark, labels from label_2 boxes) or "
+        "squeezeseg-npy (SqueezeSeg's preprocessed lidar_2d/*.npy frames, no camera).",
+        DATA_SOURCES,
+    )
+    root: str | None = _field(
+        None,
+        "Data folder: kitti-raw: the folder holding the date folders (2011_09_26/...); kitti-object: the folder "
+        "holding training/; squeezeseg-npy: the folder of .npy frames. Unused for synthetic.",
+    )
+    train_split: str = _field(
+        "train",
+        "Training frames. kitti-raw and squeezeseg-npy: 'train', 'val' or 'all' (SqueezeSeg's split of KITTI raw, "
+        "shipped with fuseseg) or the path of a file with one frame name per line; kitti-object: 'all' or such a "
+        "file. Unused for synthetic.",
+    )
+    val_split: str = _field("val", "Validation frames, as train_split.")
+    synthetic_train_samples: int = _field(64, "synthetic: number of training scenes (scene seed synthetic_seed).")
+    synthetic_val_samples: int = _field(16, "synthetic: number of validation scenes (scene seed synthetic_seed + 1).")
+    synthetic_seed: int = _field(0, "synthetic: seed of the training scenes; validation uses synthetic_seed + 1.")
+    synthetic_options: dict[str, Any] = field(
+        default_factory=dict,
+        metadata=_meta(
+            "synthetic: overrides of the scene generator (fuseseg.data.synthetic.SyntheticConfig, flat), e.g. "
+            "{pedestrians: [2, 6], azimuth_steps: 1044}. Empty: the generator's defaults."
+        ),
+    )
+    range_width: int = _field(
+        512, "Range-image columns over fov_deg (FuseSeg: 512; a multiple of 16). squeezeseg-npy frames are 512."
+    )
+    fov_deg: list[float] = field(
+        default_factory=lambda: [-45.0, 45.0],
+        metadata=_meta("Azimuth field of view [min, max] in degrees (KITTI labels: the front 90)."),
+    )
+    image_scale: float = _field(
+        1.0,
+        "Resize the camera image by this factor (the calibration and the correspondences follow); below 1 makes "
+        "the RGB branch cheaper. 1: KITTI's 375 x 1242.",
+    )
+    augment: bool = _field(True, "Training augmentation: paired horizontal flip and colour jitter (FACTS).")
+    flip_p: float = _field(0.5, "Probability of the paired horizontal flip.")
+    color_jitter: float = _field(0.1, "Strength of the brightness, contrast and saturation jitter of the image.")
+    num_workers: int = _field(0, "DataLoader worker processes (0: load in the training process).")
+    cache: bool = _field(
+        False, "Keep every prepared sample in memory after its first load (augmentation still runs each epoch)."
+    )
+    cache_dir: str | None = _field(
+        None,
+        "Folder for an on-disk cache of the prepared data set (one file per split and data configuration); "
+        "later runs with the same data settings load it instead of generating or reading the frames again.",
+    )
+
+
+@dataclass
+class ModelConfig:
+    """Which network (``fuseseg.models.build_model``) and its settings."""
+
+    variant: str = _field(
+        "fuseseg",
+        "Model variant: sqseg (SqueezeSeg, range only), sqseg_rgb (point colours as 3 extra inputs), "
+        "fuseseg_rrgb (RGB image warped into the range view first), fuseseg (MobileNetV2 features warped in).",
+        VARIANTS,
+    )
+    num_control_points: int = _field(48, "FuseSeg: control points of the spline warp (the paper's choice: 48).")
+    spline_order: int = _field(1, "FuseSeg: order of the polyharmonic spline (the paper: first order).")
+    crf: bool = _field(True, "Apply SqueezeSeg's recurrent CRF after conv14.")
+    crf_iterations: int = _field(3, "Mean-field iterations of the CRF (FACTS: 3).")
+    dropout: float = _field(0.5, "Drop probability before conv14 (FACTS: keep 0.5).")
+    rgb_weights: str | None = _field(
+        None,
+        "FuseSeg: path of a torchvision mobilenet_v2 ImageNet state dict for the RGB branch (the paper starts from "
+        "ImageNet); null: random initialisation (nothing is ever downloaded).",
+    )
+
+
+@dataclass
+class OptimConfig:
+    """Optimiser and learning-rate schedule (FACTS: SqueezeSeg's)."""
+
+    name: str = _field("sgd", "Optimiser: sgd (the paper's, with momentum) or adamw.", ("sgd", "adamw"))
+    lr: float = _field(0.01, "Initial learning rate (FACTS: 0.01).")
+    momentum: float = _field(0.9, "SGD momentum (FACTS: 0.9).")
+    betas: list[float] = field(default_factory=lambda: [0.9, 0.999], metadata=_meta("AdamW betas."))
+    weight_decay: float = _field(1e-4, "Weight decay (FACTS: 1e-4).")
+    lr_step: int = _field(10000, "Multiply the learning rate by lr_gamma every lr_step steps (FACTS: 10k).")
+    lr_gamma: float = _field(0.5, "Learning-rate factor every lr_step steps (FACTS: halved).")
+    grad_clip: float = _field(1.0, "Clip the global gradient norm at this value (FACTS: 1); 0 disables.")
+
+
+@dataclass
+class LossConfig:
+    """The masked, class-weighted cross entropy (FACTS "SqueezeSeg")."""
+
+    class_weights: list[float] = field(
+        default_factory=lambda: [1.0 / 15.0, 1.0, 10.0, 10.0],
+        metadata=_meta("Loss weight of unknown, car, pedestrian, cyclist (FACTS: 1/15, 1, 10, 10)."),
+    )
+    coefficient: float = _field(15.0, "Loss coefficient (FACTS: 15).")
+
+
+@dataclass
+class TrainConfig:
+    """The training loop."""
+
+    out_dir: str = _field(
+        "runs/fuseseg", "Run folder: checkpoints (last.pt, best.pt), metrics.csv / .jsonl, steps.jsonl, config.yaml."
+    )
+    steps: int = _field(
+        40000,
+        "Optimiser steps in total. FACTS gives no total; 40000 halves the learning rate four times (lr_step 10k).",
+    )
+    batch_size: int = _field(32, "Global batch size, split evenly over torchrun processes (FACTS: 32).")
+    device: str = _field("auto", "Device: auto (cuda if available), cpu, cuda or cuda:N.")
+    amp: str = _field(
+        "auto",
+        "Mixed precision: auto (fp16 on CUDA, off on CPU), off, fp16 (CUDA only) or bf16.",
+        ("auto", "off", "fp16", "bf16"),
+    )
+    deterministic: bool = _field(
+        True, "Deterministic algorithms (bit-exact repeats and resumes on CPU; some CUDA kernels are slower)."
+    )
+    threads: int | None = _field(None, "torch CPU threads per process (null: torch's default).")
+    log_every: int = _field(10, "Steps between progress-bar updates and steps.jsonl records.")
+    eval_every_epochs: int = _field(1, "Evaluate on the validation split every this many epochs (0: only at the end).")
+    checkpoint_every: int = _field(1000, "Steps between checkpoints (last.pt); one is also written at the end.")
+    max_time_s: float | None = _field(
+        None, "Stop after this many seconds of training (with a checkpoint); null: no limit. Not deterministic."
+    )
+    progress: bool = _field(True, "Show a tqdm progress bar (loss and throughput).")
+
+
+@dataclass
+class EvalConfig:
+    """Evaluation settings used during training and by ``fuseseg evaluate``."""
+
+    batch_size: int = _field(8, "Batch size of evaluation.")
+    only_in_image: bool = _field(False, "Count only pixels whose point projects into the camera image.")
+
+
+@dataclass
+class Config:
+    """A complete ``fuseseg train`` configuration."""
+
+    seed: int = _field(0, "Seed of the initialisation, the data order, dropout and the augmentation draws.")
+    data: DataConfig = field(default_factory=DataConfig, metadata={"doc": "Data source and preparation."})
+    model: ModelConfig = field(default_factory=ModelConfig, metadata={"doc": "Network."})
+    optim: OptimConfig = field(default_factory=OptimConfig, metadata={"doc": "Optimiser and schedule."})
+    loss: LossConfig = field(default_factory=LossConfig, metadata={"doc": "Loss."})
+    train: TrainConfig = field(default_factory=TrainConfig, metadata={"doc": "Training loop."})
+    eval: EvalConfig = field(default_factory=EvalConfig, metadata={"doc": "Evaluation."})
+
+
+#: Packaged presets (``fuseseg/configs/<name>.yaml``), usable as ``--config <name>``.
+PRESETS = ("default", "demo", "miniature", "kitti")
+
+
+def preset_path(name: str) -> Path:
+    """Path of a packaged preset."""
+    return Path(__file__).parent / "configs" / f"{name}.yaml"
+
+
+# ----------------------------------------------------------------------------------------------- type checking
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _type_name(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if origin in (Union, types.UnionType):
+        return " or ".join(_type_name(a) for a in typing.get_args(tp))
+    if origin is not None:
+        args = ", ".join(_type_name(a) for a in typing.get_args(tp))
+        return f"{origin.__name__}[{args}]"
+    return "null" if tp is type(None) else getattr(tp, "__name__", str(tp))
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    """Check ``value`` against the annotation ``tp``; ints are accepted for floats (YAML writes ``1`` for 1.0)."""
+    origin = typing.get_origin(tp)
+    if origin in (Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(value, arg, key)
+            except ConfigError as e:
+                errors.append(str(e))
+        raise ConfigError(f"{key}: expected {_type_name(tp)}, got {value!r} ({type(value).__name__})")
+    if origin is list:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{key}: expected a list ({_type_name(tp)}), got {value!r} ({type(value).__name__})")
+        (item,) = typing.get_args(tp)
+        return [_coerce(v, item, f"{key}[{i}]") for i, v in enumerate(value)]
+    if origin is dict:
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{key}: expected a mapping, got {value!r} ({type(value).__name__})")
+        return dict(value)
+    if tp is Any:
+        return value
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+    elif tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        if isinstance(value, str):  # YAML 1.1 reads "1e-3" (no dot) as a string; it is a number to a user
+            try:
+                return float(value)
+            except ValueError:
+                pass
+    elif tp is str:
+        if isinstance(value, str):
+            return value
+    else:  # pragma: no cover - every annotation of this module is handled above
+        raise TypeError(f"unsupported annotation {tp!r} for {key}")
+    raise ConfigError(f"{key}: expected {_type_name(tp)}, got {value!r} ({type(value).__name__})")
+
+
+def _unknown(key: str, valid: Iterable[str], where: str) -> ConfigError:
+    valid = sorted(valid)
+    close = difflib.get_close_matches(key.rsplit(".", 1)[-1], valid, n=1)
+    hint = f" Did you mean {close[0]!r}?" if close else ""
+    parent = key.rsplit(".", 1)[0] + "." if "." in key else ""
+    scope = parent or "the top level"
+    return ConfigError(f"unknown key {key!r}{where}.{hint} Valid keys of {scope}: {', '.join(valid)}")
+
+
+def _merge(obj: Any, values: Mapping[str, Any], prefix: str, where: str) -> Any:
+    """Return a copy of the dataclass ``obj`` with ``values`` (a nested mapping, partial) applied and checked."""
+    if not isinstance(values, Mapping):
+        raise ConfigError(f"{prefix.rstrip('.') or 'the configuration'}{where}: expected a mapping, got {values!r}")
+    fields = {f.name: f for f in dataclasses.fields(obj)}
+    hints = _hints(type(obj))
+    changes: dict[str, Any] = {}
+    for name, value in values.items():
+        key = f"{prefix}{name}"
+        if name not in fields:
+            raise _unknown(key, fields, where)
+        current = getattr(obj, name)
+        if dataclasses.is_dataclass(current):
+            changes[name] = _merge(current, value, f"{key}.", where)
+            continue
+        if isinstance(current, dict) and isinstance(value, Mapping):
+            value = {**current, **value}  # option mappings merge key by key, as sections do
+        checked = _coerce(value, hints[name], key)
+        choices = fields[name].metadata.get("choices")
+        if choices and checked not in choices:
+            raise ConfigError(f"{key}{where}: {checked!r} is not one of {', '.join(map(str, choices))}")
+        changes[name] = checked
+    return dataclasses.replace(obj, **changes)
+
+
+def _validate(cfg: Config) -> None:
+    """Cross-field checks that types alone do not express."""
+    checks = [
+        (len(cfg.data.fov_deg) == 2 and cfg.data.fov_deg[0] < cfg.data.fov_deg[1], "data.fov_deg must be [min, max]"),
+        (cfg.data.range_width > 0 and cfg.data.range_width % 16 == 0, "data.range_width must be a positive multiple "
+         "of 16 (SqueezeSeg pools the width four times)"),
+        (0.0 < cfg.data.image_scale <= 4.0, "data.image_scale must lie in (0, 4]"),
+        (cfg.data.synthetic_train_samples >= 0 and cfg.data.synthetic_val_samples >= 0,
+         "data.synthetic_*_samples must be >= 0"),
+        (cfg.train.steps >= 0, "train.steps must be >= 0"),
+        (cfg.train.batch_size >= 1, "train.batch_size must be >= 1"),
+        (cfg.eval.batch_size >= 1, "eval.batch_size must be >= 1"),
+        (cfg.train.log_every >= 1, "train.log_every must be >= 1"),
+        (cfg.train.checkpoint_every >= 1, "train.checkpoint_every must be >= 1"),
+        (cfg.optim.lr_step >= 1, "optim.lr_step must be >= 1"),
+        (cfg.optim.lr > 0, "optim.lr must be > 0"),
+        (len(cfg.optim.betas) == 2, "optim.betas needs two values"),
+        (len(cfg.loss.class_weights) == 4, "loss.class_weights needs 4 values (unknown, car, pedestrian, cyclist)"),
+        (cfg.model.num_control_points >= 1, "model.num_control_points must be >= 1"),
+        (cfg.data.num_workers >= 0, "data.num_workers must be >= 0"),
+    ]  # fmt: skip
+    for ok, message in checks:
+        if not ok:
+            raise ConfigError(message)
+
+
+def config_from_dict(values: Mapping[str, Any], where: str = "") -> Config:
+    """Defaults with a (partial, nested) mapping applied; ``where`` names the source in error messages."""
+    cfg = _merge(Config(), values, "", where)
+    _validate(cfg)
+    return cfg
+
+
+def config_to_dict(cfg: Config) -> dict[str, Any]:
+    """The configuration as plain nested dicts and lists (YAML/JSON serialisable, loadable by ``config_from_dict``)."""
+    return dataclasses.asdict(cfg)
+
+
+def _read_file(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path} (packaged presets: {', '.join(PRESETS)})")
+    text = path.read_text()
+    try:
+        if path.suffix.lower() == ".toml":
+            import tomllib  # Python >= 3.11; TOML is optional on 3.10
+
+            data = tomllib.loads(text)
+        else:
+            data = yaml.safe_load(text)
+    except Exception as e:  # YAML and TOML raise their own error types; both mean "not a valid file"
+        raise ConfigError(f"cannot parse {path}: {e}") from e
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping of keys at the top level, got {type(data).__name__}")
+    return data
+
+
+def _parse_override(text: str) -> tuple[list[str], Any]:
+    if "=" not in text:
+        raise ConfigError(f"override {text!r} is not of the form key=value (e.g. train.steps=100)")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    if not key:
+        raise ConfigError(f"override {text!r} has no key")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else None
+    except yaml.YAMLError as e:
+        raise ConfigError(f"override {text!r}: cannot parse the value ({e})") from e
+    return key.split("."), value
+
+
+def _resolve_file(config: str | Path) -> Path:
+    text = str(config)
+    if text in PRESETS:
+        return preset_path(text)
+    return Path(config)
+
+
+def load_config(
+    config: str | Path | None = None,
+    overrides: Iterable[str] = (),
+    base: Mapping[str, Any] | None = None,
+) -> Config:
+    """Build a configuration: defaults, then ``base``, then the file ``config``, then ``key=value`` overrides.
+
+    Args:
+        config: a YAML (``.yaml``/``.yml``) or TOML (``.toml``) file, or a preset name of :data:`PRESETS`.
+        overrides: ``"section.key=value"`` strings; the value is parsed as YAML (``true``, ``1e-3``, ``[1, 2]``).
+        base: a mapping applied before the file (e.g. the configuration stored in a checkpoint).
+
+    Raises:
+        ConfigError: an unknown key, a value of the wrong type or out of its choices, an unreadable file.
+    """
+    cfg = Config()
+    if base is not None:
+        cfg = _merge(cfg, base, "", " (in the checkpoint's configuration)")
+    if config is not None:
+        path = _resolve_file(config)
+        cfg = _merge(cfg, _read_file(path), "", f" (in {path})")
+    for text in overrides:
+        parts, value = _parse_override(text)
+        nested: dict[str, Any] = {}
+        node = nested
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = value
+        cfg = _merge(cfg, nested, "", f" (in --set {text})")
+    _validate(cfg)
+    return cfg
+
+
+# ------------------------------------------------------------------------------------------------- YAML dump
+def _scalar(value: Any) -> str:
+    text = yaml.safe_dump(value, default_flow_style=True, width=10_000).strip()
+    return text.removesuffix("\n...").strip()
+
+
+def dump_yaml(cfg: Config | None = None, header: str | None = None) -> str:
+    """A complete YAML file of ``cfg`` (defaults when None) with every field's documentation as a comment."""
+    cfg = cfg or Config()
+    lines = [f"# {line}" if line else "#" for line in (header or _HEADER).splitlines()] + [""]
+
+    def emit(obj: Any, indent: str) -> None:
+        for f in dataclasses.fields(obj):
+            value = getattr(obj, f.name)
+            doc = f.metadata.get("doc", "")
+            choices = f.metadata.get("choices")
+            if choices:
+                doc += f" One of: {', '.join(map(str, choices))}."
+            if dataclasses.is_dataclass(value):
+                lines.append("")
+                lines.extend(f"{indent}# {w}" for w in textwrap.wrap(doc, 110 - len(indent)))
+                lines.append(f"{indent}{f.name}:")
+                emit(value, indent + "  ")
+            else:
+                lines.extend(f"{indent}# {w}" for w in textwrap.wrap(doc, 110 - len(indent)))
+                lines.append(f"{indent}{f.name}: {_scalar(value)}")
+
+    emit(cfg, "")
+    return "\n".join(lines) + "\n"
+
+
+_HEADER = """fuseseg training configuration: every field, with the paper's defaults (../shared/FACTS.md).
+Generated by `fuseseg train --print-config`; a config file may hold only the keys it changes.
+Override any key on the command line: fuseseg train --config FILE --set train.steps=100 --set model.variant=sqseg"""

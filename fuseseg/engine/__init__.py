@@ -1,0 +1,7 @@
+"""The application layer of fuseseg: training, evaluation, inference, benchmarks and the demo.
+
+Modules: :mod:`.trainer` (the training loop), :mod:`.evaluate` and :mod:`.metrics` (IoU), :mod:`.checkpoint`
+(atomic, validated checkpoints), :mod:`.distributed` (torchrun), :mod:`.data` (data sets from a configuration),
+:mod:`.infer`, :mod:`.bench`, :mod:`.rgb_lookup` and :mod:`.viz` (pictures). The command line is
+:mod:`fuseseg.cli`.
+"""

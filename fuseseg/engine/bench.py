@@ -1,0 +1,138 @@
+"""``fuseseg bench``: inference latency per variant and per control-point count, like the paper's runtime column.
+
+The input is a real frame: the bundled KITTI object frame 000000 (its range image, camera image and the ~19k
+correspondences), replicated to the batch size. Each configuration runs ``warmup`` forward passes, then
+``repeats`` timed ones; on CUDA every timing is bracketed by ``torch.cuda.synchronize()`` so that it measures the
+kernels, not their launch. The time covers the whole forward pass of the model, FuseSeg's per-frame spline fit
+(control point selection and the linear solve) included; data loading and the projection are not included.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+import warnings
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+
+from fuseseg.config import ModelConfig
+from fuseseg.engine.modeling import amp_context, build_from_config, model_inputs, seed_everything
+
+__all__ = ["PAPER_CONTROL_POINTS", "bench_input", "benchmark", "time_model"]
+
+#: The control-point counts of the paper's Table 3.
+PAPER_CONTROL_POINTS = (4, 24, 48, 96, 192, 384)
+
+
+def bench_input(range_width: int = 512, image_scale: float = 1.0, batch_size: int = 1) -> dict[str, Any]:
+    """A collated batch of the bundled KITTI frame 000000 at the given range width and image scale."""
+    from fuseseg.data import KittiObjectDataset, collate
+    from fuseseg.engine.data import drop_points, scale_sample_image
+    from fuseseg_geo import RangeProjector, samples
+
+    data = KittiObjectDataset(
+        samples.kitti_object_root(), ["000000"], projector=RangeProjector(64, range_width, (-45.0, 45.0), mode="beam")
+    )
+    sample = drop_points(scale_sample_image(data[0], image_scale))
+    return collate([sample] * batch_size)  # type: ignore[list-item]
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+@torch.no_grad()
+def time_model(
+    model: torch.nn.Module,
+    batch: dict[str, Any],
+    device: torch.device,
+    repeats: int = 20,
+    warmup: int = 3,
+    amp: torch.dtype | None = None,
+) -> dict[str, float]:
+    """Median, p90, mean and minimum latency in milliseconds of ``model`` on ``batch``."""
+    model = model.to(device).eval()
+    inputs = model_inputs(batch, device)
+    for _ in range(warmup):
+        with amp_context(amp, device):
+            model(**inputs)
+    _sync(device)
+    times = []
+    for _ in range(repeats):
+        _sync(device)
+        start = time.perf_counter()
+        with amp_context(amp, device):
+            model(**inputs)
+        _sync(device)
+        times.append(1000.0 * (time.perf_counter() - start))
+    times.sort()
+    p90 = times[min(len(times) - 1, round(0.9 * (len(times) - 1)))]
+    return {
+        "median_ms": statistics.median(times),
+        "p90_ms": p90,
+        "mean_ms": statistics.fmean(times),
+        "min_ms": times[0],
+        "repeats": repeats,
+    }
+
+
+def benchmark(
+    variants: Sequence[str] = ("sqseg", "sqseg_rgb", "fuseseg_rrgb", "fuseseg"),
+    control_points: Sequence[int] = PAPER_CONTROL_POINTS,
+    *,
+    device: torch.device,
+    repeats: int = 20,
+    warmup: int = 3,
+    batch_size: int = 1,
+    range_width: int = 512,
+    image_scale: float = 1.0,
+    crf: bool = True,
+    amp: torch.dtype | None = None,
+    progress: bool = True,
+) -> list[dict[str, Any]]:
+    """Time every variant (FuseSeg variants with 48 control points), then ``fuseseg`` per control-point count.
+
+    Returns:
+        One row per measurement: ``method``, ``variant``, ``num_control_points`` and the latency figures.
+    """
+    batch = bench_input(range_width, image_scale, batch_size)
+    runs: list[tuple[str, str, int | None]] = [(v, v, 48 if v.startswith("fuseseg") else None) for v in variants]
+    runs += [(f"fuseseg, {k} control points", "fuseseg", k) for k in control_points]
+    rows = []
+    for method, variant, k in runs:
+        seed_everything(0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            model = build_from_config(ModelConfig(variant=variant, crf=crf, num_control_points=k or 48))
+        timing = time_model(model, batch, device, repeats, warmup, amp)
+        row = {"method": method, "variant": variant, "num_control_points": k, **timing}
+        rows.append(row)
+        if progress:
+            print(f"{method:32s} median {timing['median_ms']:8.1f} ms   p90 {timing['p90_ms']:8.1f} ms", flush=True)
+    return rows
+
+
+def format_bench(rows: Sequence[dict[str, Any]], device: str, batch: dict[str, Any] | None = None) -> str:
+    """Markdown table of :func:`benchmark` rows."""
+    lines = [
+        f"Latency per forward pass on {device} (median and p90 over the timed repeats, after warm-up)",
+        "",
+        "| method | control points | median ms | p90 ms |",
+        "|---|---|---|---|",
+    ]
+    for r in rows:
+        k = "-" if r["num_control_points"] is None else str(r["num_control_points"])
+        lines.append(f"| {r['method']} | {k} | {r['median_ms']:.1f} | {r['p90_ms']:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def device_name(device: torch.device) -> str:
+    """A readable name of the device (GPU model or CPU with its thread count)."""
+    if device.type == "cuda":
+        return f"{torch.cuda.get_device_name(device)} (CUDA)"
+    import platform
+
+    return f"CPU {platform.processor() or platform.machine()} with {torch.get_num_threads()} torch threads"

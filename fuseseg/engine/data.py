@@ -1,0 +1,288 @@
+"""Data sets from a :class:`~fuseseg.config.DataConfig`: source, split, image scaling, caching, augmentation.
+
+The pipeline of one sample is ``source -> prepare (image scaling, point lists dropped) -> [cache] -> augment``.
+Everything before the augmentation is deterministic, so it may be cached in memory or on disk; the augmentation
+(:class:`fuseseg.data.PairedAugmentation`, seeded by seed, epoch and frame name) runs afresh every epoch.
+
+Training and evaluation count range-image pixels (SqueezeSeg's definition), so the per-point lists (``points``,
+``point_labels``, ``point_pixel``: the whole 360-degree sweep, up to 130k points) are replaced by empty ones after
+projection: collating them would cost more than the network on a small range image. ``fuseseg infer`` works on
+the full sweep through its own path.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch.utils.data import Dataset
+
+from fuseseg.config import DataConfig
+from fuseseg.data import Sample
+from fuseseg_geo import LidarCameraCalibration, RangeProjector
+
+__all__ = [
+    "Augmented",
+    "PreparedDataset",
+    "build_dataset",
+    "scale_calibration",
+    "scale_sample_image",
+]
+
+KITTI_IMAGE_SIZE = (375, 1242)
+_POINT_KEYS = ("points", "point_labels", "point_pixel")
+_EXTRA_KEYS = ("point_camera_visible",)
+
+
+def scale_matrix(scale: float) -> torch.Tensor:
+    """``(3, 3)`` pixel transform of an image resized by ``scale`` (KITTI/OpenCV pixel centres at integers).
+
+    A corner-convention position ``x`` becomes ``scale * x``; the raw pixel coordinate ``u = x - 0.5`` therefore
+    maps to ``scale * u + 0.5 * scale - 0.5`` (OpenCV's resize convention).
+    """
+    off = 0.5 * scale - 0.5
+    return torch.tensor([[scale, 0.0, off], [0.0, scale, off], [0.0, 0.0, 1.0]], dtype=torch.float64)
+
+
+def scale_calibration(calib: LidarCameraCalibration, scale: float) -> LidarCameraCalibration:
+    """The calibration of the image resized by ``scale``."""
+    return LidarCameraCalibration(scale_matrix(scale) @ calib.p_rect, calib.r_rect, calib.velo_to_cam)
+
+
+def scaled_size(size: tuple[int, int], scale: float) -> tuple[int, int]:
+    """Image size after resizing by ``scale`` (at least 1 x 1)."""
+    return max(1, round(size[0] * scale)), max(1, round(size[1] * scale))
+
+
+def scale_sample_image(sample: Sample, scale: float) -> Sample:
+    """Resize a sample's image by ``scale``; the correspondences and the projection follow exactly.
+
+    The image is resized with area averaging when shrinking (no aliasing of thin structures) and bilinearly when
+    growing; ``corr_image_xy`` (corner convention) is multiplied by the exact size ratio per axis, so every
+    correspondence stays inside the image, and ``calibration`` is premultiplied by the matching pixel transform.
+    """
+    if scale == 1.0:
+        return sample
+    import cv2  # only needed here; keeps ``import fuseseg.engine.data`` light
+
+    image = sample["image"]
+    h, w = int(image.shape[-2]), int(image.shape[-1])
+    nh, nw = scaled_size((h, w), scale)
+    array = image.permute(1, 2, 0).contiguous().numpy()
+    interp = cv2.INTER_AREA if scale < 1.0 else cv2.INTER_LINEAR
+    resized = cv2.resize(array, (nw, nh), interpolation=interp)
+    out = dict(sample)
+    out["image"] = torch.from_numpy(resized).permute(2, 0, 1).contiguous().clamp(0.0, 1.0)
+    ratio = torch.tensor([nw / w, nh / h], dtype=sample["corr_image_xy"].dtype)
+    out["corr_image_xy"] = sample["corr_image_xy"] * ratio
+    sx, sy = nw / w, nh / h
+    pixel = torch.tensor(
+        [[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]], dtype=sample["calibration"].dtype
+    )
+    if bool(sample["calibration"].abs().sum() > 0):  # an all-zero calibration (no camera) stays zero
+        out["calibration"] = pixel @ sample["calibration"]
+    return out  # type: ignore[return-value]
+
+
+def drop_points(sample: Sample) -> Sample:
+    """Replace the per-point lists by empty ones (see the module docstring) and drop source-specific extras."""
+    out = {k: v for k, v in sample.items() if k not in _EXTRA_KEYS}
+    out["points"] = sample["points"].new_zeros((0, 4))
+    out["point_labels"] = sample["point_labels"].new_zeros((0,))
+    out["point_pixel"] = sample["point_pixel"].new_zeros((0, 2))
+    return out  # type: ignore[return-value]
+
+
+class PreparedDataset(Dataset):
+    """A source data set with the deterministic preparation applied, optionally cached in memory or on disk.
+
+    Args:
+        base: the source data set.
+        prepare: deterministic per-sample function (image scaling, point dropping).
+        memory_cache: keep prepared samples after their first load.
+        cache_file: load every prepared sample from this file if it exists, else prepare them all once and
+            write it (atomically); implies an in-memory copy.
+        describe: a name for progress messages.
+    """
+
+    def __init__(
+        self,
+        base: Dataset,
+        prepare: Callable[[Sample], Sample],
+        *,
+        memory_cache: bool = False,
+        cache_file: Path | None = None,
+        describe: str = "data",
+    ) -> None:
+        self.base = base
+        self.prepare = prepare
+        self.memory_cache = memory_cache or cache_file is not None
+        self._cache: dict[int, Sample] = {}
+        self.describe = describe
+        if cache_file is not None:
+            self._load_or_build(cache_file)
+
+    def __len__(self) -> int:
+        return len(self.base)  # type: ignore[arg-type]
+
+    def __getitem__(self, index: int) -> Sample:
+        if index in self._cache:
+            return self._cache[index]
+        sample = self.prepare(self.base[index])
+        if self.memory_cache:
+            self._cache[index] = sample
+        return sample
+
+    def _load_or_build(self, path: Path) -> None:
+        from fuseseg.engine.checkpoint import save_checkpoint
+
+        if path.is_file():
+            try:
+                stored = torch.load(path, weights_only=False)
+                if isinstance(stored, dict) and len(stored.get("samples", [])) == len(self):
+                    self._cache = dict(enumerate(stored["samples"]))
+                    return
+            except Exception:  # a damaged cache is rebuilt, never trusted
+                pass
+        from tqdm import tqdm
+
+        samples = [self[i] for i in tqdm(range(len(self)), desc=f"preparing {self.describe}", leave=False)]
+        save_checkpoint(path, {"samples": samples})  # atomic write, shared with the checkpoints
+        self._cache = dict(enumerate(samples))
+
+
+class Augmented(Dataset):
+    """Applies a (seeded) augmentation on top of a data set; :meth:`set_epoch` forwards to the augmentation."""
+
+    def __init__(self, base: Dataset, augment: Callable[[Sample], Sample] | None) -> None:
+        self.base = base
+        self.augment = augment
+
+    def __len__(self) -> int:
+        return len(self.base)  # type: ignore[arg-type]
+
+    def set_epoch(self, epoch: int) -> None:
+        if self.augment is not None and hasattr(self.augment, "set_epoch"):
+            self.augment.set_epoch(epoch)
+
+    def __getitem__(self, index: int) -> Sample:
+        sample = self.base[index]
+        return self.augment(sample) if self.augment is not None else sample
+
+
+def _split_frames(cfg: DataConfig, split: str) -> list[str] | None:
+    """Frame names of a split of a file-based source; None means every frame of the folder."""
+    from fuseseg.data import split_names
+
+    if split == "all" and cfg.source in ("kitti-object", "squeezeseg-npy"):
+        return None
+    if split in ("train", "val", "all"):
+        if cfg.source == "kitti-object":
+            raise FileNotFoundError(
+                f"kitti-object has no built-in {split!r} split: set data.{'train' if split == 'train' else 'val'}"
+                "_split to 'all' or to a file with one frame name (000123) per line"
+            )
+        return split_names(split)
+    path = Path(split)
+    if not path.is_file():
+        raise FileNotFoundError(f"split file not found: {path} (expected one frame name per line)")
+    names = [line.strip() for line in path.read_text().splitlines() if line.strip() and not line.startswith("#")]
+    if not names:
+        raise ValueError(f"split file {path} lists no frames")
+    return names
+
+
+def _require_root(cfg: DataConfig) -> Path:
+    if cfg.root is None:
+        raise FileNotFoundError(f"data.root is not set: the {cfg.source} source needs the folder of the data set")
+    root = Path(cfg.root).expanduser()
+    if not root.exists():
+        raise FileNotFoundError(f"data.root not found: {root} (data.source {cfg.source})")
+    return root
+
+
+def source_dataset(cfg: DataConfig, split: str) -> Dataset:
+    """The raw data set of ``split`` ("train" or "val": the config's train_split / val_split) before preparation."""
+    projector = RangeProjector(64, cfg.range_width, tuple(cfg.fov_deg), mode="beam")
+    which = cfg.train_split if split == "train" else cfg.val_split
+    if cfg.source == "synthetic":
+        from fuseseg.data import SyntheticScenes
+        from fuseseg.data.synthetic import kitti_calibration
+
+        options: dict[str, Any] = dict(cfg.synthetic_options)
+        options = {k: tuple(v) if isinstance(v, list) else v for k, v in options.items()}
+        if cfg.image_scale != 1.0:
+            # Render directly at the scaled size (cheaper than rendering large and resizing); keep the default
+            # supersampling of the generator (render at half the full KITTI resolution) where it still applies.
+            options.setdefault("render_scale", min(1.0, 0.5 / cfg.image_scale))
+            options["calibration"] = scale_calibration(kitti_calibration(), cfg.image_scale)
+            options["image_size"] = scaled_size(KITTI_IMAGE_SIZE, cfg.image_scale)
+        count = cfg.synthetic_train_samples if split == "train" else cfg.synthetic_val_samples
+        seed = cfg.synthetic_seed + (0 if split == "train" else 1)
+        options.setdefault("range_width", cfg.range_width)
+        options.setdefault("fov_deg", tuple(cfg.fov_deg))
+        return SyntheticScenes(count, seed=seed, **options)
+    root = _require_root(cfg)
+    frames = _split_frames(cfg, which)
+    if cfg.source == "kitti-object":
+        from fuseseg.data import KittiObjectDataset
+
+        return KittiObjectDataset(root, frames, projector=projector)
+    if cfg.source == "kitti-raw":
+        from fuseseg.data import KittiRawDataset
+
+        return KittiRawDataset(root, names=frames if frames is not None else None, projector=projector)
+    if cfg.source == "squeezeseg-npy":
+        from fuseseg.data import SqueezeSegNpyDataset
+
+        if cfg.range_width != 512 or list(cfg.fov_deg) != [-45.0, 45.0]:
+            raise ValueError("squeezeseg-npy frames are 64 x 512 over -45..45 degrees: keep data.range_width=512")
+        return SqueezeSegNpyDataset(root, names=frames)
+    raise ValueError(f"unknown data source {cfg.source!r}")
+
+
+def _cache_key(cfg: DataConfig, split: str) -> str:
+    from fuseseg import __version__
+
+    relevant = {
+        k: v
+        for k, v in vars(cfg).items()
+        if k not in ("augment", "flip_p", "color_jitter", "num_workers", "cache", "cache_dir")
+    }
+    text = json.dumps({"split": split, "cfg": relevant, "version": __version__}, sort_keys=True, default=str)
+    return hashlib.sha1(text.encode()).hexdigest()[:12]
+
+
+def build_dataset(cfg: DataConfig, split: str, *, train: bool, seed: int = 0) -> Dataset:
+    """The prepared (and, for training, augmented) data set of ``split``.
+
+    Args:
+        cfg: the data configuration.
+        split: ``"train"`` or ``"val"``.
+        train: apply the training augmentation (when ``cfg.augment``).
+        seed: seed of the augmentation draws.
+
+    Raises:
+        FileNotFoundError: the data folder, a split file or a frame is missing (named in the message).
+    """
+    base = source_dataset(cfg, split)
+    scale = cfg.image_scale if cfg.source != "synthetic" else 1.0  # synthetic renders at the scaled size
+
+    def prepare(sample: Sample) -> Sample:
+        return drop_points(scale_sample_image(sample, scale))
+
+    cache_file = None
+    if cfg.cache_dir is not None:
+        cache_file = Path(cfg.cache_dir).expanduser() / f"{cfg.source}-{split}-{_cache_key(cfg, split)}.pt"
+    prepared = PreparedDataset(base, prepare, memory_cache=cfg.cache, cache_file=cache_file, describe=split)
+    augment = None
+    if train and cfg.augment:
+        from fuseseg.data import PairedAugmentation
+
+        j = cfg.color_jitter
+        augment = PairedAugmentation(cfg.flip_p, j, j, j, seed=seed)
+    return Augmented(prepared, augment)

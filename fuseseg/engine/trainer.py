@@ -1,0 +1,516 @@
+"""The training loop of ``fuseseg train``: seeded, resumable bit-exactly, data-parallel under torchrun.
+
+Reproducibility: the model is initialised under ``seed``; each epoch's order comes from
+``DistributedSampler(seed=seed).set_epoch(epoch)`` (also in one process), cut into per-process batches; the
+augmentation draws depend on (seed, epoch, frame name) only; the DataLoader gets a private generator so that
+creating one (at an epoch start, or when resuming in the middle of one) never draws from the global RNG, which
+dropout uses. A checkpoint stores the model, optimiser, scheduler, scaler, RNG states and the position (step,
+epoch, batch within the epoch, the epoch's running loss); resuming skips the batches already done without loading
+them. On CPU with deterministic kernels, N steps in one go and N/2 + resume + N/2 give bit-identical weights.
+
+Stopping: the first Ctrl-C (SIGINT) finishes the current step, writes a checkpoint and exits with status 130; a
+second one aborts at once. Checkpoint writes are atomic, so either way the last good checkpoint stays intact.
+
+Files in ``train.out_dir``: ``config.yaml`` (the resolved configuration), ``last.pt`` (latest checkpoint),
+``best.pt`` (best validation mean IoU), ``metrics.jsonl`` and ``metrics.csv`` (one record per epoch),
+``steps.jsonl`` (loss, learning rate and throughput every ``log_every`` steps: the loss curve).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import signal
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
+
+from fuseseg.config import Config, config_to_dict, dump_yaml
+from fuseseg.engine.checkpoint import CheckpointError, capture_rng, load_checkpoint, restore_rng, save_checkpoint
+from fuseseg.engine.data import build_dataset
+from fuseseg.engine.distributed import World, all_reduce_sum
+from fuseseg.engine.evaluate import evaluate_model
+from fuseseg.engine.modeling import (
+    amp_context,
+    amp_dtype,
+    build_from_config,
+    model_inputs,
+    seed_everything,
+    set_deterministic,
+)
+
+__all__ = ["EPOCH_FIELDS", "TrainResult", "Trainer", "TrainingError", "check_compatible"]
+
+#: Columns of metrics.csv (and keys of every metrics.jsonl record).
+EPOCH_FIELDS = (
+    "epoch",
+    "step",
+    "lr",
+    "train_loss",
+    "samples_per_s",
+    "elapsed_s",
+    "val_mean_iou",
+    "val_iou_car",
+    "val_iou_pedestrian",
+    "val_iou_cyclist",
+)
+
+
+class TrainingError(RuntimeError):
+    """Training cannot go on (e.g. the loss became non-finite)."""
+
+
+@dataclass
+class TrainResult:
+    """What a finished (or stopped) run reports."""
+
+    step: int
+    epoch: int
+    status: str  # "finished", "interrupted", "time limit"
+    last_checkpoint: Path | None
+    val: dict[str, Any] | None
+    history: list[dict[str, Any]]
+
+
+class _BatchSampler(Sampler[list[int]]):
+    """One epoch of per-process batches from a DistributedSampler, starting at batch ``start`` (for resumes)."""
+
+    def __init__(self, sampler: DistributedSampler, batch_size: int, start: int = 0) -> None:
+        self.sampler, self.batch_size, self.start = sampler, batch_size, start
+
+    def __len__(self) -> int:
+        return len(self.sampler) // self.batch_size - self.start  # type: ignore[arg-type]
+
+    def __iter__(self) -> Iterator[list[int]]:
+        order = list(self.sampler)
+        full = len(order) // self.batch_size  # drop the last incomplete batch: every step sees a full batch
+        for b in range(self.start, full):
+            yield order[b * self.batch_size : (b + 1) * self.batch_size]
+
+
+def check_compatible(checkpoint: dict[str, Any], cfg: Config, path: Path) -> None:
+    """Refuse a checkpoint of another model than the configuration asks for."""
+    stored = checkpoint["config"]["model"]
+    if checkpoint["variant"] != cfg.model.variant:
+        raise CheckpointError(
+            f"checkpoint {path} holds a {checkpoint['variant']!r} model but the configuration asks for "
+            f"{cfg.model.variant!r}: set model.variant={checkpoint['variant']} or start a new run (another out_dir)"
+        )
+    for key in ("num_control_points", "spline_order", "crf", "crf_iterations"):
+        if stored.get(key) != getattr(cfg.model, key):
+            raise CheckpointError(
+                f"checkpoint {path} was trained with model.{key}={stored.get(key)!r}, the configuration says "
+                f"{getattr(cfg.model, key)!r}"
+            )
+
+
+def _unwrap(model: nn.Module) -> nn.Module:
+    return model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
+
+
+class Trainer:
+    """Trains one configuration.
+
+    Args:
+        cfg: the configuration.
+        world: the torchrun world (one process by default).
+        resume: continue from this checkpoint (``True``: ``out_dir/last.pt``).
+    """
+
+    def __init__(self, cfg: Config, world: World | None = None, resume: Path | bool | None = None) -> None:
+        self.cfg = cfg
+        self.world = world or World()
+        self.out_dir = Path(cfg.train.out_dir)
+        if cfg.train.batch_size % self.world.world_size:
+            raise ValueError(
+                f"train.batch_size {cfg.train.batch_size} is not divisible by the {self.world.world_size} processes"
+            )
+        self.local_batch = cfg.train.batch_size // self.world.world_size
+        if cfg.train.threads:
+            torch.set_num_threads(cfg.train.threads)
+        set_deterministic(cfg.train.deterministic)
+        self.device = self.world.device
+        self.amp = amp_dtype(cfg.train.amp, self.device)
+        seed_everything(cfg.seed)
+
+        self.train_set = build_dataset(cfg.data, "train", train=True, seed=cfg.seed)
+        self.val_set = build_dataset(cfg.data, "val", train=False) if self._has_val() else None
+        if len(self.train_set) < cfg.train.batch_size:
+            raise ValueError(
+                f"the training set has {len(self.train_set)} frames, fewer than train.batch_size {cfg.train.batch_size}"
+            )
+        self.sampler = DistributedSampler(
+            self.train_set,
+            num_replicas=self.world.world_size,
+            rank=self.world.rank,
+            shuffle=True,
+            seed=cfg.seed,
+            drop_last=True,
+        )
+        self.steps_per_epoch = len(self.sampler) // self.local_batch
+
+        seed_everything(cfg.seed)  # the initialisation does not depend on how much the data set construction drew
+        model = build_from_config(cfg.model).to(self.device)
+        self.model: nn.Module = model
+        if self.world.distributed:
+            # find_unused_parameters: MobileNetV2 layers past the last fused one receive no gradient.
+            self.model = nn.parallel.DistributedDataParallel(
+                model,
+                device_ids=[self.device.index] if self.device.type == "cuda" else None,
+                find_unused_parameters=cfg.model.variant in ("fuseseg", "fuseseg_rrgb"),
+            )
+        from fuseseg.models import SegmentationLoss
+
+        self.criterion = SegmentationLoss(cfg.loss.class_weights, cfg.loss.coefficient).to(self.device)
+        self.optimizer = self._optimizer(model)
+        self.scheduler = torch.optim.lr_scheduler.StepLR(
+            self.optimizer, step_size=cfg.optim.lr_step, gamma=cfg.optim.lr_gamma
+        )
+        self.scaler = torch.amp.GradScaler(self.device.type, enabled=self.amp == torch.float16)
+
+        self.step = 0
+        self.epoch = 0
+        self.batch_in_epoch = 0
+        self.epoch_loss = [0.0, 0]  # running sum and count of the current epoch (checkpointed)
+        self.best = -math.inf
+        self.history: list[dict[str, Any]] = []
+        self._stop_requested = False
+        self._interrupts = 0
+        self.last_checkpoint: Path | None = None
+        if resume:
+            self._resume(self.out_dir / "last.pt" if resume is True else Path(resume))
+
+    # ------------------------------------------------------------------------------------------------ set-up
+    def _has_val(self) -> bool:
+        if self.cfg.data.source == "synthetic":
+            return self.cfg.data.synthetic_val_samples > 0
+        return bool(self.cfg.data.val_split)
+
+    def _optimizer(self, model: nn.Module) -> torch.optim.Optimizer:
+        o = self.cfg.optim
+        params = [p for p in model.parameters() if p.requires_grad]
+        if o.name == "sgd":
+            return torch.optim.SGD(params, lr=o.lr, momentum=o.momentum, weight_decay=o.weight_decay)
+        return torch.optim.AdamW(params, lr=o.lr, betas=tuple(o.betas), weight_decay=o.weight_decay)  # type: ignore[arg-type]
+
+    def _resume(self, path: Path) -> None:
+        ckpt = load_checkpoint(path, map_location=self.device)
+        check_compatible(ckpt, self.cfg, path)
+        for key in ("optimizer", "scheduler", "step", "epoch", "batch_in_epoch", "rng"):
+            if key not in ckpt:
+                raise CheckpointError(f"checkpoint {path} cannot resume training: it lacks {key!r} (an export?)")
+        _unwrap(self.model).load_state_dict(ckpt["model"])
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        self.scheduler.load_state_dict(ckpt["scheduler"])
+        if "scaler" in ckpt:
+            self.scaler.load_state_dict(ckpt["scaler"])
+        self.step, self.epoch, self.batch_in_epoch = int(ckpt["step"]), int(ckpt["epoch"]), int(ckpt["batch_in_epoch"])
+        self.epoch_loss = list(ckpt.get("epoch_loss", [0.0, 0]))
+        self.best = float(ckpt.get("best", -math.inf))
+        self.history = list(ckpt.get("history", []))
+        # Each process restores its own generators (dropout masks differ per rank and must continue as they were).
+        rng = ckpt["rng"]
+        restore_rng(rng[self.world.rank] if isinstance(rng, list) else rng)
+        self.last_checkpoint = path
+        if self.world.is_main:
+            self._trim_logs()
+
+    def _trim_logs(self) -> None:
+        """Drop log records past the resumed step (written after the checkpoint by the interrupted run)."""
+        for name in ("steps.jsonl", "metrics.jsonl"):
+            path = self.out_dir / name
+            if path.is_file():
+                kept = [ln for ln in path.read_text().splitlines() if ln and json.loads(ln)["step"] <= self.step]
+                path.write_text("".join(ln + "\n" for ln in kept))
+        csv_path = self.out_dir / "metrics.csv"
+        if csv_path.is_file():
+            rows = [r for r in csv.DictReader(csv_path.open()) if int(r["step"]) <= self.step]
+            self._write_csv(rows)
+
+    # ------------------------------------------------------------------------------------------------ logging
+    def _write_csv(self, rows: list[dict[str, Any]]) -> None:
+        with (self.out_dir / "metrics.csv").open("w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=EPOCH_FIELDS, extrasaction="ignore")
+            writer.writeheader()
+            writer.writerows(rows)
+
+    def _append_jsonl(self, name: str, record: dict[str, Any]) -> None:
+        if self.world.is_main:
+            with (self.out_dir / name).open("a") as f:
+                f.write(json.dumps(record) + "\n")
+
+    # ------------------------------------------------------------------------------------------------ checkpoint
+    def _payload(self) -> dict[str, Any]:
+        rng = capture_rng()
+        if self.world.distributed:
+            gathered: list[Any] = [None] * self.world.world_size
+            torch.distributed.all_gather_object(gathered, rng)
+            rng = gathered
+        return {
+            "variant": self.cfg.model.variant,
+            "model": _unwrap(self.model).state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "scaler": self.scaler.state_dict(),
+            "step": self.step,
+            "epoch": self.epoch,
+            "batch_in_epoch": self.batch_in_epoch,
+            "epoch_loss": list(self.epoch_loss),
+            "best": self.best,
+            "history": self.history,
+            "config": config_to_dict(self.cfg),
+            "rng": rng,
+            "world_size": self.world.world_size,
+        }
+
+    def save(self, name: str = "last.pt") -> Path | None:
+        """Write a checkpoint (rank 0 writes; every rank takes part in gathering the RNG states)."""
+        payload = self._payload()
+        path = None
+        if self.world.is_main:
+            path = save_checkpoint(self.out_dir / name, payload)
+            if name == "last.pt":
+                self.last_checkpoint = path
+        return path
+
+    # ------------------------------------------------------------------------------------------------ loop
+    def _loader(self) -> DataLoader:
+        from fuseseg.data import collate
+
+        self.sampler.set_epoch(self.epoch)
+        self.train_set.set_epoch(self.epoch)  # type: ignore[attr-defined]
+        return DataLoader(
+            self.train_set,
+            batch_sampler=_BatchSampler(self.sampler, self.local_batch, self.batch_in_epoch),
+            num_workers=self.cfg.data.num_workers,
+            collate_fn=collate,
+            generator=torch.Generator().manual_seed(self.cfg.seed),  # never the global RNG (see module docstring)
+        )
+
+    def _train_step(self, batch: dict[str, Any]) -> float:
+        inputs = model_inputs(batch, self.device)
+        labels = batch["labels"].to(self.device)
+        mask = inputs["mask"] & (labels >= 0)
+        with amp_context(self.amp, self.device):
+            logits = self.model(**inputs)
+        loss = self.criterion(logits.float(), labels, mask)
+        if not bool(torch.isfinite(loss)):
+            raise TrainingError(
+                f"the loss became {float(loss)} at step {self.step + 1}; nothing after the last checkpoint "
+                f"({self.last_checkpoint}) was kept. Lower optim.lr or keep optim.grad_clip on."
+            )
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(loss).backward()
+        if self.cfg.optim.grad_clip > 0:
+            self.scaler.unscale_(self.optimizer)
+            nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.optim.grad_clip)
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        self.scheduler.step()
+        return float(loss.detach())
+
+    def _mean_over_ranks(self, value: float) -> float:
+        if not self.world.distributed:
+            return value
+        t = torch.tensor([value], dtype=torch.float64)
+        return float(all_reduce_sum(t, self.world)[0]) / self.world.world_size
+
+    def _evaluate(self) -> dict[str, Any] | None:
+        if self.val_set is None or len(self.val_set) == 0:
+            return None
+        state = capture_rng()  # evaluation draws nothing today; keep it that way for the bit-exact resume
+        result = evaluate_model(
+            _unwrap(self.model),
+            self.val_set,
+            batch_size=self.cfg.eval.batch_size,
+            device=self.device,
+            world=self.world,
+            amp=self.amp,
+            num_workers=self.cfg.data.num_workers,
+        )
+        restore_rng(state)
+        key = "in_image" if self.cfg.eval.only_in_image else "all"
+        return result[key].summary()
+
+    def _end_epoch(self, started: float, steps_done: int) -> dict[str, Any]:
+        total, count = self.epoch_loss
+        total = self._mean_over_ranks(total)
+        elapsed = time.perf_counter() - started
+        record: dict[str, Any] = {
+            "epoch": self.epoch + 1,
+            "step": self.step,
+            "lr": self.optimizer.param_groups[0]["lr"],
+            "train_loss": total / max(count, 1),
+            "samples_per_s": steps_done * self.cfg.train.batch_size / max(elapsed, 1e-9),
+            "elapsed_s": elapsed,
+        }
+        every = self.cfg.train.eval_every_epochs
+        if every and (self.epoch + 1) % every == 0:
+            val = self._evaluate()
+            if val is not None:
+                record["val_mean_iou"] = val["mean_iou"]
+                for name in ("car", "pedestrian", "cyclist"):
+                    record[f"val_iou_{name}"] = val["iou"][name]
+        return record
+
+    def _on_sigint(self, signum: int, frame: Any) -> None:
+        self._interrupts += 1
+        if self._interrupts > 1:
+            raise KeyboardInterrupt
+        self._stop_requested = True
+        if self.world.is_main:
+            print("\nfuseseg: interrupt: finishing this step and writing a checkpoint (Ctrl-C again to abort)")
+
+    def _agree(self, flag: bool) -> bool:
+        """True on every rank if it is true on any (so that all processes stop at the same step)."""
+        if not self.world.distributed:
+            return flag
+        t = torch.tensor([1.0 if flag else 0.0])
+        return bool(all_reduce_sum(t, self.world)[0] > 0)
+
+    def fit(self) -> TrainResult:
+        """Train until ``train.steps`` (or a stop request / the time limit); see the module docstring."""
+        cfg = self.cfg
+        if self.world.is_main:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            (self.out_dir / "config.yaml").write_text(dump_yaml(cfg))
+        previous = signal.getsignal(signal.SIGINT)
+        try:
+            signal.signal(signal.SIGINT, self._on_sigint)
+        except ValueError:  # not the main thread (e.g. an embedding application): keep its handler
+            previous = None
+        status = "finished"
+        started = time.perf_counter()
+        try:
+            status = self._loop(started)
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
+        val = self.history[-1] if self.history else None
+        return TrainResult(self.step, self.epoch, status, self.last_checkpoint, val, self.history)
+
+    def _loop(self, started: float) -> str:
+        cfg = self.cfg
+        progress = None
+        if cfg.train.progress and self.world.is_main:
+            from tqdm import tqdm
+
+            progress = tqdm(total=cfg.train.steps, initial=self.step, desc=cfg.model.variant, unit="step")
+        status = "finished"
+        epoch_started, epoch_steps = time.perf_counter(), 0
+        window_start, window_steps, window_loss = time.perf_counter(), 0, 0.0
+        try:
+            while self.step < cfg.train.steps and status == "finished":
+                for batch in self._loader():
+                    loss = self._train_step(batch)
+                    self.step += 1
+                    self.batch_in_epoch += 1
+                    self.epoch_loss[0] += loss
+                    self.epoch_loss[1] += 1
+                    epoch_steps += 1
+                    window_steps += 1
+                    window_loss += loss
+                    if self.step % cfg.train.log_every == 0 or self.step == cfg.train.steps:
+                        now = time.perf_counter()
+                        rate = window_steps * cfg.train.batch_size / max(now - window_start, 1e-9)
+                        mean_loss = self._mean_over_ranks(window_loss / window_steps)
+                        lr = self.optimizer.param_groups[0]["lr"]
+                        self._append_jsonl(
+                            "steps.jsonl", {"step": self.step, "loss": mean_loss, "lr": lr, "samples_per_s": rate}
+                        )
+                        if progress is not None:
+                            progress.set_postfix(loss=f"{mean_loss:.3f}", lr=f"{lr:.2g}", samples_s=f"{rate:.1f}")
+                        window_start, window_steps, window_loss = now, 0, 0.0
+                    if progress is not None:
+                        progress.update(1)
+                    epoch_done = self.batch_in_epoch == self.steps_per_epoch
+                    if epoch_done:
+                        record = self._end_epoch(epoch_started, epoch_steps)
+                        self.history.append(record)
+                        self._log_epoch(record, progress)
+                        self.epoch += 1
+                        self.batch_in_epoch = 0
+                        self.epoch_loss = [0.0, 0]
+                        epoch_started, epoch_steps = time.perf_counter(), 0
+                    if self._agree(self._stop_requested):
+                        status = "interrupted"
+                    elif cfg.train.max_time_s is not None and self._agree(
+                        time.perf_counter() - started > cfg.train.max_time_s
+                    ):
+                        status = "time limit"
+                    if (
+                        self.step % cfg.train.checkpoint_every == 0
+                        or self.step == cfg.train.steps
+                        or status != "finished"
+                    ):
+                        self.save("last.pt")
+                    if status != "finished" or self.step >= cfg.train.steps or epoch_done:
+                        break  # a finished epoch starts a new loader (new order, new augmentation draws)
+        finally:
+            if progress is not None:
+                progress.close()
+        if status == "finished" and self.history and self.history[-1]["step"] != self.step:
+            # The run ended inside an epoch: evaluate the final weights too.
+            val = self._evaluate()
+            if val is not None:
+                record = {"epoch": self.epoch + 1, "step": self.step, "lr": self.optimizer.param_groups[0]["lr"]}
+                record.update({"val_mean_iou": val["mean_iou"]})
+                record.update({f"val_iou_{n}": val["iou"][n] for n in ("car", "pedestrian", "cyclist")})
+                self.history.append(record)
+                self._log_epoch(record, None)
+        elif status == "finished" and not self.history:
+            val = self._evaluate()
+            if val is not None:
+                record = {"epoch": self.epoch, "step": self.step, "val_mean_iou": val["mean_iou"]}
+                record.update({f"val_iou_{n}": val["iou"][n] for n in ("car", "pedestrian", "cyclist")})
+                self.history.append(record)
+                self._log_epoch(record, None)
+        return status
+
+    def _log_epoch(self, record: dict[str, Any], progress: Any) -> None:
+        if not self.world.is_main:
+            self._maybe_best(record)
+            return
+        self._append_jsonl("metrics.jsonl", record)
+        csv_path = self.out_dir / "metrics.csv"
+        rows = list(csv.DictReader(csv_path.open())) if csv_path.is_file() else []
+        self._write_csv([*rows, record])
+        parts = [f"epoch {record['epoch']}", f"step {record['step']}"]
+        if "train_loss" in record:
+            parts.append(f"loss {record['train_loss']:.3f}")
+        if "val_mean_iou" in record:
+            parts.append(
+                "val IoU car {:.1f} ped {:.1f} cyc {:.1f} mean {:.1f}".format(
+                    *(100 * (record[f"val_iou_{n}"] or 0.0) for n in ("car", "pedestrian", "cyclist")),
+                    100 * record["val_mean_iou"],
+                )
+            )
+        message = " | ".join(parts)
+        if progress is not None:
+            progress.write(message)
+        else:
+            print(message)
+        self._maybe_best(record)
+
+    def _maybe_best(self, record: dict[str, Any]) -> None:
+        score = record.get("val_mean_iou")
+        if score is not None and score > self.best:
+            self.best = float(score)
+            self.save("best.pt")
+
+
+def train(cfg: Config, world: World | None = None, resume: Path | bool | None = None) -> TrainResult:
+    """Build a :class:`Trainer` and run it."""
+    return Trainer(cfg, world, resume).fit()
+
+
+def build_eval_set(cfg: Config) -> Dataset:
+    """The validation set of a configuration (for ``fuseseg evaluate``)."""
+    return build_dataset(cfg.data, "val", train=False)

@@ -1,0 +1,123 @@
+"""The configuration: the paper's defaults, the packaged files, overrides and the errors of bad input."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+
+from fuseseg.config import (
+    PRESETS,
+    Config,
+    ConfigError,
+    config_from_dict,
+    config_to_dict,
+    dump_yaml,
+    load_config,
+    preset_path,
+)
+
+
+def test_defaults_are_the_papers() -> None:
+    """FACTS: SGD lr 0.01 halved every 10k steps, momentum 0.9, wd 1e-4, clip 1, batch 32, weights, 48 points."""
+    cfg = Config()
+    assert (cfg.optim.name, cfg.optim.lr, cfg.optim.momentum, cfg.optim.weight_decay) == ("sgd", 0.01, 0.9, 1e-4)
+    assert (cfg.optim.lr_step, cfg.optim.lr_gamma, cfg.optim.grad_clip) == (10000, 0.5, 1.0)
+    assert cfg.train.batch_size == 32
+    assert cfg.loss.class_weights == pytest.approx([1 / 15, 1, 10, 10]) and cfg.loss.coefficient == 15
+    assert (cfg.model.variant, cfg.model.num_control_points, cfg.model.spline_order) == ("fuseseg", 48, 1)
+    assert cfg.model.crf and cfg.model.crf_iterations == 3 and cfg.model.dropout == 0.5
+    assert (cfg.data.range_width, cfg.data.fov_deg, cfg.data.image_scale) == (512, [-45.0, 45.0], 1.0)
+    assert cfg.data.augment and cfg.data.flip_p == 0.5
+
+
+def test_every_field_is_documented() -> None:
+    def walk(obj: object) -> None:
+        for f in dataclasses.fields(obj):  # type: ignore[arg-type]
+            assert f.metadata.get("doc"), f"{type(obj).__name__}.{f.name} has no documentation"
+            value = getattr(obj, f.name)
+            if dataclasses.is_dataclass(value):
+                walk(value)
+
+    walk(Config())
+
+
+def test_packaged_default_file_is_the_generated_one() -> None:
+    """fuseseg/configs/default.yaml must stay equal to dump_yaml() (regenerate it when a field changes)."""
+    assert preset_path("default").read_text() == dump_yaml()
+    assert load_config("default") == Config()
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_presets_load(name: str) -> None:
+    load_config(name)
+
+
+def test_dump_round_trips(tmp_path: Path) -> None:
+    cfg = load_config(overrides=["model.variant=sqseg", "data.fov_deg=[-30, 30]", "optim.name=adamw"])
+    path = tmp_path / "c.yaml"
+    path.write_text(dump_yaml(cfg))
+    assert load_config(path) == cfg
+    assert config_from_dict(config_to_dict(cfg)) == cfg
+
+
+def test_overrides_parse_values() -> None:
+    cfg = load_config(overrides=["train.steps=10", "optim.lr=1e-3", "model.crf=false", "train.max_time_s=null"])
+    assert cfg.train.steps == 10 and cfg.optim.lr == 1e-3 and cfg.model.crf is False and cfg.train.max_time_s is None
+    assert isinstance(load_config(overrides=["optim.lr=1"]).optim.lr, float)  # an int is a fine float
+
+
+def test_option_mappings_merge_key_by_key(tmp_path: Path) -> None:
+    path = tmp_path / "c.yaml"
+    path.write_text("data:\n  synthetic_options: {cars: [1, 2]}\n")
+    cfg = load_config(path, ["data.synthetic_options.azimuth_steps=512"])
+    assert cfg.data.synthetic_options == {"cars": [1, 2], "azimuth_steps": 512}
+
+
+def test_toml_file(tmp_path: Path) -> None:
+    pytest.importorskip("tomllib")
+    path = tmp_path / "c.toml"
+    path.write_text('[model]\nvariant = "sqseg_rgb"\n[train]\nsteps = 7\n')
+    cfg = load_config(path)
+    assert cfg.model.variant == "sqseg_rgb" and cfg.train.steps == 7
+
+
+def test_unknown_key_names_it_and_suggests(tmp_path: Path) -> None:
+    path = tmp_path / "c.yaml"
+    path.write_text("train:\n  stepz: 5\n")
+    with pytest.raises(ConfigError, match=r"unknown key 'train.stepz' \(in .*c.yaml\)\. Did you mean 'steps'\?"):
+        load_config(path)
+    with pytest.raises(ConfigError, match="unknown key 'modle'"):
+        load_config(overrides=["modle.variant=sqseg"])
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("train.steps=ten", r"train.steps: expected int, got 'ten'"),
+        ("train.steps=1.5", r"train.steps: expected int, got 1.5"),
+        ("model.crf=3", r"model.crf: expected bool"),
+        ("data.fov_deg=45", r"data.fov_deg: expected a list"),
+        ("model.variant=resnet", r"'resnet' is not one of sqseg, sqseg_rgb, fuseseg_rrgb, fuseseg"),
+        ("data.range_width=100", r"multiple of 16"),
+        ("train", r"not of the form key=value"),
+        ("model=3", r"model.*expected a mapping"),
+    ],
+)
+def test_wrong_values_are_clear_errors(override: str, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        load_config(overrides=[override])
+
+
+def test_missing_and_malformed_files(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="config file not found"):
+        load_config(tmp_path / "absent.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("train: [1, 2\n")
+    with pytest.raises(ConfigError, match="cannot parse"):
+        load_config(bad)
+    scalar = tmp_path / "scalar.yaml"
+    scalar.write_text("3\n")
+    with pytest.raises(ConfigError, match="expected a mapping"):
+        load_config(scalar)
