@@ -51,10 +51,14 @@ def _control_points(batch: int, num: int) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def kornia_tps(centres: torch.Tensor, values: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
-    if centres.shape[1] > 150 and centres.shape[0] > 1:  # batched linalg.solve hangs here: fit per sample
-        parts = [kornia_tps(c[None], v[None], q[None]) for c, v, q in zip(centres, values, queries)]
-        return torch.cat(parts)
-    kernel_weights, affine_weights = get_tps_transform(centres, values)
+    """kornia's TPS path; the fit goes per sample past 150 centres (batched linalg.solve hangs there), the
+    evaluation stays batched as kornia does it (its (B, Q, N, 2) difference tensor included)."""
+    if centres.shape[1] > 150 and centres.shape[0] > 1:
+        fits = [get_tps_transform(c[None], v[None]) for c, v in zip(centres, values)]
+        kernel_weights = torch.cat([f[0] for f in fits])
+        affine_weights = torch.cat([f[1] for f in fits])
+    else:
+        kernel_weights, affine_weights = get_tps_transform(centres, values)
     return warp_points_tps(queries, values, kernel_weights, affine_weights)
 
 
