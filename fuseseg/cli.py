@@ -122,9 +122,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--calib", type=Path, default=None, help="KITTI object calib .txt, or a raw calib_cam_to_cam.txt")
     p.add_argument("--input", type=Path, default=None, help="instead: a folder in the KITTI object layout")
     p.add_argument("--out", type=Path, default=None, help="output folder (default: next to each sweep)")
-    group = p.add_mutually_exclusive_group(required=True)
-    group.add_argument("--checkpoint", type=Path, default=None, help="trained checkpoint")
-    group.add_argument("--variant", default=None, help="untrained model of this variant (for a dry run)")
+    p.add_argument("--checkpoint", type=Path, default=None, help="trained checkpoint")
+    p.add_argument(
+        "--variant",
+        default=None,
+        help="without --checkpoint: an untrained model of this variant (a dry run); with it: the variant the "
+        "checkpoint must hold",
+    )
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     p.add_argument("--no-pictures", action="store_true", help="write only the .label.npy files")
 

@@ -59,7 +59,7 @@ def lookup_labels(sample: dict, mask: np.ndarray) -> tuple[torch.Tensor, torch.T
     xy = sample["corr_image_xy"].numpy().astype(np.float64)
     cols = np.clip(np.floor(xy[:, 0] * mw / img_w).astype(np.int64), 0, mw - 1)
     rows = np.clip(np.floor(xy[:, 1] * mh / img_h).astype(np.int64), 0, mh - 1)
-    values = torch.from_numpy(mask[rows, cols])
+    values = torch.from_numpy(np.asarray(mask, dtype=np.int64)[rows, cols])
     rc = sample["corr_range_xy"].floor().long()
     pred = torch.zeros(h, w, dtype=torch.int64)
     inside = torch.zeros(h, w, dtype=torch.bool)

@@ -160,11 +160,8 @@ class Trainer:
         model = build_from_config(cfg.model).to(self.device)
         self.model: nn.Module = model
         if self.world.distributed:
-            # find_unused_parameters: MobileNetV2 layers past the last fused one receive no gradient.
             self.model = nn.parallel.DistributedDataParallel(
-                model,
-                device_ids=[self.device.index] if self.device.type == "cuda" else None,
-                find_unused_parameters=cfg.model.variant in ("fuseseg", "fuseseg_rrgb"),
+                model, device_ids=[self.device.index] if self.device.type == "cuda" else None
             )
         from fuseseg.models import SegmentationLoss
 
