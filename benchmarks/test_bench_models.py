@@ -13,7 +13,10 @@ correspondences). Groups:
         --benchmark-json=benchmarks/models.json
 
 Every timed call runs under ``torch.inference_mode`` and synchronises when the device is CUDA
-(``FUSESEG_BENCH_DEVICE=cuda``); the default is the CPU, with torch's default thread count.
+(``FUSESEG_BENCH_DEVICE=cuda``); the default is the CPU. ``FUSESEG_BENCH_THREADS=n`` sets torch's thread count
+(default: torch's own). On a shared machine use 1: when other processes hold the cores, every OpenMP parallel
+region of a 2-thread run waits for a descheduled thread, which inflates small element-wise ops 30-fold (measured
+here: the 14k-query spline evaluation took 70 ms per level with 2 threads under load, 0.5-1.2 ms with 1).
 """
 
 from __future__ import annotations
@@ -29,6 +32,8 @@ import torch.nn.functional as F
 from fuseseg.models import MODEL_NAMES, RandomInitWarning, build_model
 
 DEVICE = torch.device(os.environ.get("FUSESEG_BENCH_DEVICE", "cpu"))
+if os.environ.get("FUSESEG_BENCH_THREADS"):
+    torch.set_num_threads(int(os.environ["FUSESEG_BENCH_THREADS"]))
 CONTROL_POINTS = (4, 24, 48, 96, 192, 384)
 INPUTS = ("range_image", "mask", "image", "corr_range_xy", "corr_image_xy", "corr_mask")
 ROUNDS = 10
@@ -64,6 +69,7 @@ def run(benchmark, fn: Callable[[], object]) -> None:
             torch.cuda.synchronize()
 
     benchmark.extra_info["device"] = str(DEVICE)
+    benchmark.extra_info["torch_threads"] = torch.get_num_threads()
     benchmark.pedantic(timed, rounds=ROUNDS, warmup_rounds=2, iterations=1)
 
 

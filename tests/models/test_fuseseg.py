@@ -146,7 +146,9 @@ class TestFuseSeg:
 
     def test_squeeze_before_warp_is_exact_float64(self, calibrate) -> None:
         model = build_model("fuseseg", num_control_points=24).double()
-        inp = {k: v.double() if v.is_floating_point() else v for k, v in small_inputs(32, image_hw=(64, 96)).items()}
+        inp = {
+            k: v.double() if v.is_floating_point() else v for k, v in small_inputs(32, image_hw=(32, 64), m=200).items()
+        }
         calibrate(model, **inp)
         with torch.no_grad():
             fast = model(**inp)

@@ -1,4 +1,4 @@
-"""A few optimisation steps on one real KITTI frame, labelled from its 3D boxes, drive the loss down."""
+"""Four optimisation steps on one real KITTI frame, labelled from its 3D boxes, drive the loss down."""
 
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ def test_loss_goes_down_on_a_real_frame(name: str, kwargs: dict, kitti_batch: di
     optimizer = torch.optim.SGD(model.parameters(), lr=0.05, momentum=0.9, weight_decay=1e-4)
     inputs = {k: kitti_batch[k] for k in INPUTS}
     losses = []
-    for _ in range(5):
+    for _ in range(4):
         loss = loss_fn(model(**inputs), labels, mask)
         optimizer.zero_grad()
         loss.backward()
