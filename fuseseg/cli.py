@@ -13,6 +13,12 @@ import sys
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # the CLI imports torch and the engine lazily, so that --help answers at once
+    import torch
+
+    from fuseseg.config import Config
 
 __all__ = ["build_parser", "main"]
 
@@ -105,7 +111,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_options(p)
     p.add_argument("--split", default="val", choices=("val", "train"), help="which split of the data configuration")
     p.add_argument("--only-in-image", action="store_true", help="count only pixels whose point is in the image")
-    p.add_argument("--out", type=Path, default=None, help="folder for eval.md / eval.json (default: print only)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="folder for eval.md / eval.json (default: next to the checkpoint, eval_SPLIT)",
+    )
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     p.add_argument("--batch-size", type=int, default=None, help="frames per forward pass (default: eval.batch_size)")
     p.add_argument("--name", default=None, help="method name in the table (default: the variant)")
@@ -230,7 +241,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return EXIT_INTERRUPTED if result.status == "interrupted" else 0
 
 
-def _checkpoint_config(path: Path, config: str | None, overrides: Sequence[str]) -> tuple[dict, object]:
+def _checkpoint_config(path: Path, config: str | None, overrides: Sequence[str]) -> tuple[dict[str, Any], Config]:
+    """A checkpoint and its configuration, with --config / --set applied on top (e.g. another data root)."""
     from fuseseg.config import load_config
     from fuseseg.engine.checkpoint import load_checkpoint
 
@@ -239,13 +251,14 @@ def _checkpoint_config(path: Path, config: str | None, overrides: Sequence[str])
     return ckpt, cfg
 
 
-def _load_trained(ckpt: dict, cfg: object, path: Path, device: object) -> object:
+def _load_trained(ckpt: dict[str, Any], cfg: Config, path: Path, device: torch.device) -> torch.nn.Module:
+    """The checkpoint's model, checked against the configuration, in eval mode on ``device``."""
     from fuseseg.engine.checkpoint import CheckpointError
     from fuseseg.engine.modeling import build_from_config
     from fuseseg.engine.trainer import check_compatible
 
-    check_compatible(ckpt, cfg, path)  # type: ignore[arg-type]
-    model = build_from_config(cfg.model)  # type: ignore[attr-defined]
+    check_compatible(ckpt, cfg, path)
+    model = build_from_config(cfg.model)
     try:
         model.load_state_dict(ckpt["model"])
     except RuntimeError as e:
@@ -261,18 +274,18 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     ckpt, cfg = _checkpoint_config(args.checkpoint, args.config, args.overrides)
     device = resolve_device(args.device)
     model = _load_trained(ckpt, cfg, args.checkpoint, device)
-    dataset = build_dataset(cfg.data, args.split, train=False)  # type: ignore[attr-defined]
+    dataset = build_dataset(cfg.data, args.split, train=False)
     result = evaluate_model(
-        model,  # type: ignore[arg-type]
+        model,
         dataset,
-        batch_size=args.batch_size or cfg.eval.batch_size,  # type: ignore[attr-defined]
+        batch_size=args.batch_size or cfg.eval.batch_size,
         device=device,
         progress=True,
     )
-    table, _ = report(result, args.name or ckpt["variant"], args.out, args.only_in_image)
+    out = args.out or args.checkpoint.parent / f"eval_{args.split}"
+    table, _ = report(result, args.name or ckpt["variant"], out, args.only_in_image)
     print(table, end="")
-    if args.out:
-        print(f"written: {args.out / 'eval.md'}, {args.out / 'eval.json'}")
+    print(f"written: {out / 'eval.md'}, {out / 'eval.json'}")
     return 0
 
 
@@ -350,14 +363,14 @@ def _cmd_rgb_lookup(args: argparse.Namespace) -> int:
         ckpt, cfg = _checkpoint_config(args.compare[0], args.config, args.overrides)
     else:
         cfg = load_config(args.config, args.overrides)
-    dataset = build_dataset(cfg.data, args.split, train=False)  # type: ignore[attr-defined]
+    dataset = build_dataset(cfg.data, args.split, train=False)
     cm = rgb_lookup(dataset, args.masks, progress=True)
     s = cm.summary()
     rows = [{"method": args.name, "iou": s["iou"], "mean_iou": s["mean_iou"], "summary": s}]
     for path in args.compare:
         ckpt, cfg_i = _checkpoint_config(path, args.config, args.overrides)
         model = _load_trained(ckpt, cfg_i, path, device)
-        result = evaluate_model(model, dataset, batch_size=cfg_i.eval.batch_size, device=device)  # type: ignore
+        result = evaluate_model(model, dataset, batch_size=cfg_i.eval.batch_size, device=device)
         si = result["in_image"].summary()
         rows.append({"method": f"{ckpt['variant']} ({path})", "iou": si["iou"], "mean_iou": si["mean_iou"],
                      "summary": si})  # fmt: skip

@@ -1,11 +1,11 @@
-# Preset of `fuseseg demo` (and `fuseseg train --config demo`): the system end to end in minutes on 2 CPU cores.
-# Only the keys that differ from default.yaml are listed. Compared with the paper's setting (default.yaml):
-# a 64 x 128 range image over the same 90 degrees (1/4 of the columns), the camera image at 1/4 scale, no CRF,
-# a short schedule with AdamW, and scenes with more people than the generator's default, so that a few dozen
-# scenes hold enough pedestrians, cyclists and mannequins to learn from.
+# Preset of `fuseseg demo` (also `fuseseg train --config demo`): the system end to end in minutes on 2 CPU cores.
+# Only the keys that differ from default.yaml are listed. It is the miniature preset (see miniature.yaml for
+# why each setting differs from the paper's) with fewer scenes and steps, so that data generation, two
+# trainings, the evaluation and the pictures fit in under 10 minutes; the demo also caps each training run's
+# time (train.max_time_s) from what is left of its budget.
 data:
   source: synthetic
-  synthetic_train_samples: 48
+  synthetic_train_samples: 40
   synthetic_val_samples: 12
   synthetic_options: {azimuth_steps: 1044, pedestrians: [2, 6], cyclists: [2, 5], mannequins: [2, 6]}
   range_width: 128
@@ -15,11 +15,10 @@ model:
 optim:
   name: adamw
   lr: 0.002
-  lr_step: 150
-  weight_decay: 0.0001
+  lr_step: 80
 train:
   out_dir: demo_out/runs/fuseseg
-  steps: 300
+  steps: 200
   batch_size: 4
   log_every: 5
   checkpoint_every: 50

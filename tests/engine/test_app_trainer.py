@@ -106,3 +106,15 @@ def test_batches_resume_where_they_stopped() -> None:
 def test_bad_data_settings(tiny_config: Path, overrides: list[str], message: str) -> None:
     with pytest.raises((FileNotFoundError, ValueError), match=message):
         Trainer(load_config(tiny_config, overrides))
+
+
+def test_mixed_precision_settings(tiny_config: Path) -> None:
+    """bf16 autocast runs on the CPU; fp16 is refused there (it needs CUDA) with a clear message."""
+    from fuseseg.engine.modeling import amp_dtype
+
+    cpu = torch.device("cpu")
+    assert amp_dtype("auto", cpu) is None and amp_dtype("bf16", cpu) == torch.bfloat16
+    with pytest.raises(ValueError, match="fp16 needs a CUDA device"):
+        amp_dtype("fp16", cpu)
+    cfg = load_config(tiny_config, ["train.amp=bf16", "train.steps=1", "model.variant=sqseg"])
+    assert Trainer(cfg).fit().step == 1
