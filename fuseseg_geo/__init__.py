@@ -6,12 +6,18 @@ The data flow, one concept per module::
     RangeImage + LidarCameraCalibration --> Correspondences (range_xy, image_xy, valid, depth)
     Correspondences --SplineWarp.fit--> PolyharmonicSpline (FPS control points, once per batch)
     features (B, C, h, w) --SplineWarp(features, field, sizes)--> features in the other frame
+
+Beyond the paper: camera_occlusion_mask (occlusion.py), edge_aware_sampling (edge_sampling.py) and the
+exact-where-known HybridField (hybrid.py), each an option of SplineWarp whose default is the paper's behaviour.
 """
 
 __version__ = "0.1.0"
 
 from fuseseg_geo.beams import beam_ids_from_scan_order, median_beam_elevations
 from fuseseg_geo.calibration import Correspondences, LidarCameraCalibration, read_calibration_file
+from fuseseg_geo.edge_sampling import depth_discontinuities, edge_aware_sampling
+from fuseseg_geo.hybrid import HybridField
+from fuseseg_geo.occlusion import camera_occlusion_mask
 from fuseseg_geo.range_image import RangeImage, RangeProjector
 from fuseseg_geo.sampling import farthest_point_sampling
 from fuseseg_geo.sensors import SensorSpec
@@ -20,6 +26,7 @@ from fuseseg_geo.warp import SplineWarp, feature_pixel_centres, frame_to_grid
 
 __all__ = [
     "Correspondences",
+    "HybridField",
     "LidarCameraCalibration",
     "PolyharmonicSpline",
     "RangeImage",
@@ -28,6 +35,9 @@ __all__ = [
     "SplineWarp",
     "__version__",
     "beam_ids_from_scan_order",
+    "camera_occlusion_mask",
+    "depth_discontinuities",
+    "edge_aware_sampling",
     "farthest_point_sampling",
     "feature_pixel_centres",
     "frame_to_grid",

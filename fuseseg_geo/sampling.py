@@ -47,6 +47,19 @@ def farthest_point_sampling(points: Tensor, k: int, mask: Tensor | None = None) 
     if num == 0:
         return torch.zeros(batch, k, dtype=torch.int64, device=points.device)
 
+    picks, _ = _farthest_point_sampling(points, k, valid)
+    num_valid = valid.sum(1, keepdim=True)
+    slot = torch.arange(k, device=points.device)[None]
+    return torch.where(slot < num_valid, picks, picks[:, :1])
+
+
+def _farthest_point_sampling(points: Tensor, k: int, valid: Tensor) -> tuple[Tensor, Tensor]:
+    """The FPS loop on checked input: raw picks ``(B, k)`` and the final state ``(B, M)``.
+
+    The state holds each point's squared distance to its nearest pick, -1 for taken and masked points; samplers
+    that continue FPS under other rules (:mod:`fuseseg_geo.edge_sampling`) start from it.
+    """
+    batch, num, _ = points.shape
     coords = torch.where(valid[..., None], points.detach(), torch.zeros((), dtype=points.dtype, device=points.device))
     columns = [c.contiguous() for c in coords.unbind(-1)]  # (B, M) each: cheaper than (B, M, D) reductions
     # Masked points start at -1 and distances are >= 0, so they can never beat a valid point.
@@ -64,6 +77,4 @@ def farthest_point_sampling(points: Tensor, k: int, mask: Tensor | None = None) 
         torch.minimum(min_dist, dist, out=min_dist)
         min_dist[batch_index, current] = -1.0  # taken points are never taken again, duplicates still can be
         current = min_dist.argmax(1)  # torch.argmax returns the first maximal index
-    num_valid = valid.sum(1, keepdim=True)
-    slot = torch.arange(k, device=points.device)[None]
-    return torch.where(slot < num_valid, picks, picks[:, :1])
+    return picks, min_dist

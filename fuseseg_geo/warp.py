@@ -10,17 +10,38 @@ Convention:
 FuseSeg (FACTS "The feature warp"): the target frame is the range image, the source the camera image; the spline
 maps range-frame positions to image positions and is fitted once per batch on farthest-point-sampled control
 points, then serves every fused layer. The same module warps range features into the image (swap the roles).
+
+Beyond the paper (all off by default, so the defaults reproduce it):
+
+- ``occlusion="drop"``: correspondences whose LiDAR point the camera cannot see (:mod:`fuseseg_geo.occlusion`)
+  take no part in the fit; needs the camera ``depth`` of each correspondence.
+- ``sampler="edge_aware"``: control points on both sides of depth discontinuities
+  (:mod:`fuseseg_geo.edge_sampling`); needs the LiDAR range ``target_range`` of each correspondence.
+- ``mode="hybrid"``: the exact positions of the correspondences wherever they are dense, the spline elsewhere
+  (:mod:`fuseseg_geo.hybrid`); ``fit`` returns a :class:`~fuseseg_geo.hybrid.HybridField`, which is a
+  :class:`~fuseseg_geo.spline.PolyharmonicSpline` too.
+
+Measured on the bundled KITTI frames by cross-validation in ``experiments/warp_cross_validation.md``.
 """
 
 from __future__ import annotations
+
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from fuseseg_geo._checks import check_floating, check_mask, check_same_device, check_shape
+from fuseseg_geo._checks import check_finite, check_floating, check_mask, check_same_device, check_shape
+from fuseseg_geo.edge_sampling import edge_aware_sampling
+from fuseseg_geo.hybrid import HybridField
+from fuseseg_geo.occlusion import DEFAULT_OCCLUSION_RADIUS_PX, camera_occlusion_mask, occlusion_radius
 from fuseseg_geo.sampling import farthest_point_sampling
 from fuseseg_geo.spline import PolyharmonicSpline
+
+Sampler = Literal["fps", "edge_aware"]
+Occlusion = Literal["keep", "drop"]
+Mode = Literal["spline", "hybrid"]
 
 __all__ = ["SplineWarp", "feature_pixel_centres", "frame_to_grid"]
 
@@ -66,6 +87,16 @@ class SplineWarp(nn.Module):
             coordinates (FuseSeg: 48).
         order: spline order (1: ``phi(r) = r`` as the paper; 2: thin-plate spline).
         regularization: spline smoothing, 0 interpolates the control points exactly.
+        sampler: ``"fps"`` (the paper) or ``"edge_aware"`` (:func:`~fuseseg_geo.edge_aware_sampling`, with
+            ``edge_fraction`` of the points in pairs across range jumps of more than ``jump_m``).
+        occlusion: ``"keep"`` (the paper) or ``"drop"``: leave out correspondences that
+            :func:`~fuseseg_geo.camera_occlusion_mask` finds hidden from the camera (window ``occlusion_radius_px``
+            around each point's image pixel; the z-buffer spans the valid source positions' bounding box).
+        mode: ``"spline"`` (the paper: :meth:`fit` returns the :class:`PolyharmonicSpline`) or ``"hybrid"``
+            (:class:`~fuseseg_geo.hybrid.HybridField`: exact positions where the correspondences are dense).
+        edge_fraction: share of the control points that ``sampler="edge_aware"`` places across discontinuities.
+        jump_m: range difference between neighbouring range pixels that counts as a discontinuity (metres).
+        occlusion_radius_px: z-buffer window half-size ``(rx, ry)`` for ``occlusion="drop"``.
 
     Example:
         >>> warp = SplineWarp(num_control_points=4)
@@ -78,7 +109,19 @@ class SplineWarp(nn.Module):
         torch.Size([1, 3, 8, 8])
     """
 
-    def __init__(self, num_control_points: int = 48, order: int = 1, regularization: float = 0.0) -> None:
+    def __init__(
+        self,
+        num_control_points: int = 48,
+        order: int = 1,
+        regularization: float = 0.0,
+        *,
+        sampler: Sampler = "fps",
+        occlusion: Occlusion = "keep",
+        mode: Mode = "spline",
+        edge_fraction: float = 0.25,
+        jump_m: float = 1.0,
+        occlusion_radius_px: int | tuple[int, int] = DEFAULT_OCCLUSION_RADIUS_PX,
+    ) -> None:
         super().__init__()
         if not isinstance(num_control_points, int) or num_control_points < 1:
             raise ValueError(f"num_control_points must be a positive int, got {num_control_points!r}")
@@ -86,32 +129,86 @@ class SplineWarp(nn.Module):
             raise ValueError(f"order must be an int >= 1, got {order!r}")
         if not float(regularization) >= 0.0:
             raise ValueError(f"regularization must be >= 0, got {regularization!r}")
+        for name, value, allowed in (
+            ("sampler", sampler, ("fps", "edge_aware")),
+            ("occlusion", occlusion, ("keep", "drop")),
+            ("mode", mode, ("spline", "hybrid")),
+        ):
+            if value not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
+        if not 0.0 <= float(edge_fraction) <= 1.0:
+            raise ValueError(f"edge_fraction must lie in [0, 1], got {edge_fraction!r}")
+        if not float(jump_m) > 0.0:
+            raise ValueError(f"jump_m must be > 0, got {jump_m!r}")
         self.num_control_points = num_control_points
         self.order = order
         self.regularization = float(regularization)
+        self.sampler: Sampler = sampler
+        self.occlusion: Occlusion = occlusion
+        self.mode: Mode = mode
+        self.edge_fraction = float(edge_fraction)
+        self.jump_m = float(jump_m)
+        self.occlusion_radius_px = occlusion_radius(occlusion_radius_px, "occlusion_radius_px")
 
     def extra_repr(self) -> str:
-        return f"num_control_points={self.num_control_points}, order={self.order}, regularization={self.regularization}"
+        text = f"num_control_points={self.num_control_points}, order={self.order}, regularization={self.regularization}"
+        if (self.sampler, self.occlusion, self.mode) != ("fps", "keep", "spline"):
+            text += f", sampler={self.sampler!r}, occlusion={self.occlusion!r}, mode={self.mode!r}"
+        return text
 
-    def select_control_points(self, target_xy: Tensor, mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    def select_control_points(
+        self, target_xy: Tensor, mask: Tensor | None = None, target_range: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
         """Indices ``(B, K)`` of the control points and their validity ``(B, K)``."""
         batch, num, _ = target_xy.shape
         valid = check_mask(mask, "mask", (batch, num), target_xy.device)
-        index = farthest_point_sampling(target_xy, self.num_control_points, valid)
+        if self.sampler == "edge_aware":
+            if target_range is None:
+                raise ValueError(
+                    "sampler='edge_aware' needs target_range, the (B, M) LiDAR range of each correspondence"
+                )
+            index = edge_aware_sampling(
+                target_xy, self.num_control_points, target_range, valid, self.edge_fraction, self.jump_m
+            )
+        else:
+            index = farthest_point_sampling(target_xy, self.num_control_points, valid)
         slot = torch.arange(self.num_control_points, device=target_xy.device)
         return index, slot[None] < valid.sum(1, keepdim=True)
 
-    def fit(self, target_xy: Tensor, source_xy: Tensor, mask: Tensor | None = None) -> PolyharmonicSpline:
-        """Fit the target-frame -> source-frame spline on FPS control points, once per batch.
+    def occluded(self, source_xy: Tensor, depth: Tensor, mask: Tensor | None = None) -> Tensor:
+        """``(B, M)`` bool: the correspondences ``occlusion="drop"`` leaves out (z-buffer over the bounding box of
+        the valid, finite source positions)."""
+        batch, num, _ = source_xy.shape
+        valid = check_mask(mask, "mask", (batch, num), source_xy.device)
+        valid = valid & torch.isfinite(source_xy).all(-1) & (source_xy >= 0).all(-1)
+        if not bool(valid.any()):
+            return torch.zeros(batch, num, dtype=torch.bool, device=source_xy.device)
+        extent = torch.where(valid[..., None], source_xy.detach(), 0.0).amax((0, 1)).floor()
+        size = (int(extent[1]) + 1, int(extent[0]) + 1)
+        return camera_occlusion_mask(source_xy, depth, size, valid, radius_px=self.occlusion_radius_px)
+
+    def fit(
+        self,
+        target_xy: Tensor,
+        source_xy: Tensor,
+        mask: Tensor | None = None,
+        depth: Tensor | None = None,
+        target_range: Tensor | None = None,
+    ) -> PolyharmonicSpline:
+        """Fit the target-frame -> source-frame warp on the control points, once per batch.
 
         Args:
             target_xy: ``(B, M, 2)`` correspondence positions in the target frame (FuseSeg: range pixels).
             source_xy: ``(B, M, 2)`` their positions in the source frame (FuseSeg: image positions).
             mask: ``(B, M)`` bool, false for padding / correspondences to ignore.
+            depth: ``(B, M)`` camera depth of each correspondence; required by ``occlusion="drop"``.
+            target_range: ``(B, M)`` LiDAR range of each correspondence; required by ``sampler="edge_aware"``.
 
         Returns:
-            the fitted spline (the "field"). A sample with fewer than 3 usable (non-collinear) control points gets
-            ``field.valid == False``: the module returns zero features for it.
+            the fitted spline (the "field"); with ``mode="hybrid"`` a :class:`~fuseseg_geo.hybrid.HybridField`
+            (a spline plus the grid of exact positions). A sample with fewer than 3 usable (non-collinear) control
+            points gets ``field.valid == False``: the module returns zero features for it. ``occlusion="drop"``
+            never removes a sample's nearest correspondence, but it can leave fewer than 3 (then the same rule).
         """
         check_shape(target_xy, "target_xy", ("B", "M", 2))
         check_shape(source_xy, "source_xy", tuple(target_xy.shape))
@@ -119,23 +216,57 @@ class SplineWarp(nn.Module):
         if source_xy.dtype != target_xy.dtype:
             raise TypeError(f"source_xy must have the dtype of target_xy ({target_xy.dtype}), got {source_xy.dtype}")
         check_same_device({"target_xy": target_xy, "source_xy": source_xy})
-        if target_xy.shape[1] == 0:  # no correspondences at all: one masked dummy, so the field is invalid
-            target_xy = target_xy.new_zeros(target_xy.shape[0], 1, 2)
-            source_xy = source_xy.new_zeros(source_xy.shape[0], 1, 2)
-            mask = torch.zeros(target_xy.shape[0], 1, dtype=torch.bool, device=target_xy.device)
-        index, slot_valid = self.select_control_points(target_xy, mask)
+        batch, num, _ = target_xy.shape
+        valid = check_mask(mask, "mask", (batch, num), target_xy.device)
+        for name, extra in (("depth", depth), ("target_range", target_range)):
+            if extra is not None:
+                check_shape(extra, name, (batch, num))
+                check_floating(extra, name)
+                check_same_device({"target_xy": target_xy, name: extra})
+                check_finite(extra, name, valid)
+        if self.occlusion == "drop":
+            if depth is None:
+                raise ValueError("occlusion='drop' needs depth, the (B, M) camera depth of each correspondence")
+            valid = valid & ~self.occluded(source_xy, depth, valid)
+        if num == 0:  # no correspondences at all: one masked dummy, so the field is invalid
+            target_xy = target_xy.new_zeros(batch, 1, 2)
+            source_xy = source_xy.new_zeros(batch, 1, 2)
+            valid = torch.zeros(batch, 1, dtype=torch.bool, device=target_xy.device)
+            target_range = None if target_range is None else target_range.new_zeros(batch, 1)
+        index, slot_valid = self.select_control_points(target_xy, valid, target_range)
         gather = index[..., None].expand(-1, -1, 2)
-        return PolyharmonicSpline.fit(
+        spline = PolyharmonicSpline.fit(
             torch.gather(target_xy, 1, gather),
             torch.gather(source_xy, 1, gather),
             order=self.order,
             regularization=self.regularization,
             mask=slot_valid,
         )
+        if self.mode == "hybrid":
+            return HybridField.from_spline(spline, target_xy, source_xy, valid)
+        return spline
 
     def positions(self, field: PolyharmonicSpline, query_xy: Tensor) -> Tensor:
-        """Source-frame positions ``(B, Q, 2)`` that the fitted warp assigns to target-frame points ``(B, Q, 2)``."""
+        """Source-frame positions ``(B, Q, 2)`` that the fitted warp assigns to target-frame points ``(B, Q, 2)``.
+
+        For a :class:`~fuseseg_geo.hybrid.HybridField`, the input-resolution hybrid: the exact position in target
+        pixels that hold a correspondence, the locally corrected spline elsewhere.
+        """
+        if isinstance(field, HybridField):
+            return field.positions(query_xy)
         return field(query_xy)
+
+    def feature_positions(
+        self, field: PolyharmonicSpline, target_size: tuple[int, int], target_frame_size: tuple[int, int]
+    ) -> Tensor:
+        """Source-frame positions ``(B, H' * W', 2)`` (row-major) at which :meth:`forward` samples a target feature
+        map of size ``target_size`` over a target frame of size ``target_frame_size``."""
+        height, width = _size(target_size, "target_size")
+        frame = _size(target_frame_size, "target_frame_size")
+        if isinstance(field, HybridField):
+            return field.level_positions((height, width), frame)
+        queries = feature_pixel_centres((height, width), frame, field.weights.device, field.weights.dtype)
+        return field(queries.expand(field.centers.shape[0], -1, -1))
 
     def forward(
         self,
@@ -149,7 +280,10 @@ class SplineWarp(nn.Module):
 
         Args:
             source: ``(B, C, h, w)`` features covering the source frame.
-            field: the spline from :meth:`fit` (or rebuilt from its tensors, e.g. in an exported graph).
+            field: the spline from :meth:`fit` (or rebuilt from its tensors, e.g. in an exported graph), or the
+                :class:`~fuseseg_geo.hybrid.HybridField` of ``mode="hybrid"``: then each feature pixel averages the
+                exact positions of the target pixels it covers, blended into the spline where they are missing
+                (a ``target_size`` that does not divide ``target_frame_size`` gets adaptive-pooling footprints).
             target_size: ``(H', W')`` of the target feature map to produce.
             target_frame_size: ``(H_t, W_t)`` of the target frame (FuseSeg: the range image, ``(64, 512)``).
             source_frame_size: ``(H_s, W_s)`` of the source frame (FuseSeg: the camera image, ``(375, 1242)``).
@@ -162,8 +296,7 @@ class SplineWarp(nn.Module):
         check_floating(source, "source")
         height, width = _size(target_size, "target_size")
         batch = source.shape[0]
-        queries = feature_pixel_centres(target_size, target_frame_size, source.device, field.weights.dtype)
-        positions = field(queries.expand(batch, -1, -1))  # (B, H' W', 2) in the source frame
+        positions = self.feature_positions(field, (height, width), target_frame_size)  # (B, H' W', 2), source frame
         src_h, src_w = _size(source_frame_size, "source_frame_size")
         inside = (
             (positions[..., 0] >= 0)

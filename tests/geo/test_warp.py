@@ -175,3 +175,117 @@ class TestBadInput:
             warp(torch.rand(1, 3, 8, 8), field, (0, 8), (8, 8), (8, 8))
         with pytest.raises(ValueError, match="frame_size"):
             warp(torch.rand(1, 3, 8, 8), field, (8, 8), (8,), (8, 8))
+
+
+class TestOptions:
+    """sampler / occlusion / mode: the paper's defaults, what each option needs, and its bad input."""
+
+    @staticmethod
+    def extras(frame):
+        valid = frame.correspondences.valid
+        rows, cols = torch.nonzero(frame.range_image.mask, as_tuple=True)
+        return frame.correspondences.depth[valid][None], frame.range_image.data[3, rows, cols][valid][None]
+
+    def test_defaults_are_the_paper(self, frame):
+        warp = SplineWarp()
+        assert (warp.sampler, warp.occlusion, warp.mode, warp.num_control_points) == ("fps", "keep", "spline", 48)
+        depth, ranges = self.extras(frame)
+        field = warp.fit(frame.target_xy, frame.source_xy)
+        assert type(field) is PolyharmonicSpline  # the export path rebuilds exactly this class
+        with_extras = warp.fit(frame.target_xy, frame.source_xy, depth=depth, target_range=ranges)
+        assert torch.equal(field.centers, with_extras.centers) and torch.equal(field.weights, with_extras.weights)
+        assert "sampler" not in repr(warp) and "mode='hybrid'" in repr(SplineWarp(mode="hybrid"))
+
+    @pytest.mark.parametrize("sampler", ["fps", "edge_aware"])
+    @pytest.mark.parametrize("occlusion", ["keep", "drop"])
+    @pytest.mark.parametrize("mode", ["spline", "hybrid"])
+    def test_every_combination_warps_the_three_levels(self, frames, sampler, occlusion, mode):
+        frame = frames["000001"]
+        depth, ranges = self.extras(frame)
+        warp = SplineWarp(48, sampler=sampler, occlusion=occlusion, mode=mode)
+        field = warp.fit(frame.target_xy, frame.source_xy, depth=depth, target_range=ranges)
+        for rgb_size, level in (((47, 156), (64, 128)), ((24, 78), (64, 64)), ((12, 39), (64, 32))):
+            out = warp(torch.rand(1, 8, *rgb_size), field, level, (64, 512), (375, 1242))
+            assert out.shape == (1, 8, *level) and torch.isfinite(out).all() and out.abs().sum() > 0
+        positions = warp.positions(field, frame.target_xy)
+        error = (positions - frame.source_xy).norm(dim=-1)
+        assert float(error.median()) < (0.01 if mode == "hybrid" and occlusion == "keep" else 5.0)
+
+    def test_drop_leaves_the_occluded_out_of_the_control_points(self, frame):
+        depth, _ = self.extras(frame)
+        warp = SplineWarp(96, occlusion="drop")
+        occluded = warp.occluded(frame.source_xy, depth)
+        assert occluded.sum() > 100
+        field = warp.fit(frame.target_xy, frame.source_xy, depth=depth)
+        kept = SplineWarp(96).fit(frame.target_xy, frame.source_xy, ~occluded)
+        assert torch.equal(field.centers, kept.centers)
+        hybrid = SplineWarp(96, occlusion="drop", mode="hybrid").fit(frame.target_xy, frame.source_xy, depth=depth)
+        assert int(hybrid.coverage.sum()) == frame.target_xy.shape[1] - int(occluded.sum())
+
+    def test_all_but_the_nearest_occluded(self):
+        # a cluster of far points behind one near point: dropping leaves a single control point, an invalid field
+        gen = torch.Generator().manual_seed(0)
+        target = torch.rand(1, 30, 2, generator=gen) * 8
+        # image pixels (20..21, 20..28) around the near point at (21, 24): all within its (1, 4) window
+        source = torch.rand(1, 30, 2, generator=gen) * torch.tensor([2.0, 8.5]) + torch.tensor([20.0, 20.2])
+        source[0, 7] = torch.tensor([21.5, 24.5])
+        depth = torch.full((1, 30), 40.0)
+        depth[0, 7] = 5.0
+        warp = SplineWarp(8, occlusion="drop", mode="hybrid")
+        assert warp.occluded(source, depth).sum() == 29
+        field = warp.fit(target, source, depth=depth)
+        assert not field.valid.any() and int(field.coverage.sum()) == 1
+        assert (warp(torch.ones(1, 2, 8, 8), field, (4, 4), (8, 8), (32, 32)) == 0).all()
+
+    def test_edge_aware_without_discontinuities_is_fps(self, frame):
+        warp = SplineWarp(48, sampler="edge_aware")
+        flat = torch.full(frame.target_xy.shape[:2], 10.0)
+        index, _ = warp.select_control_points(frame.target_xy, target_range=flat)
+        assert torch.equal(index, SplineWarp(48).select_control_points(frame.target_xy)[0])
+
+    def test_edge_aware_with_more_points_than_correspondences(self):
+        target = torch.tensor([[[0.5, 0.5], [1.5, 0.5], [0.5, 1.5], [1.5, 1.5], [3.5, 3.5]]])
+        ranges = torch.tensor([[5.0, 20.0, 5.0, 20.0, 20.0]])
+        warp = SplineWarp(12, sampler="edge_aware", edge_fraction=0.5)
+        index, slot_valid = warp.select_control_points(target, target_range=ranges)
+        assert sorted(index[0, :5].tolist()) == [0, 1, 2, 3, 4] and slot_valid[0].sum() == 5
+        assert warp.fit(target, 2 * target, target_range=ranges).valid.all()
+
+    def test_no_correspondences_in_every_mode(self):
+        for mode in ("spline", "hybrid"):
+            warp = SplineWarp(8, sampler="edge_aware", occlusion="drop", mode=mode)
+            field = warp.fit(torch.zeros(1, 0, 2), torch.zeros(1, 0, 2), depth=torch.zeros(1, 0),
+                             target_range=torch.zeros(1, 0))  # fmt: skip
+            assert not field.valid.any()
+            assert (warp(torch.ones(1, 2, 4, 4), field, (3, 5), (6, 10), (4, 4)) == 0).all()
+
+    def test_bad_input_names_the_argument(self):
+        for kwargs, name in (
+            ({"sampler": "random"}, "sampler"),
+            ({"occlusion": "mask"}, "occlusion"),
+            ({"mode": "exact"}, "mode"),
+            ({"edge_fraction": 2.0}, "edge_fraction"),
+            ({"jump_m": -1.0}, "jump_m"),
+            ({"occlusion_radius_px": (1, 2, 3)}, "occlusion_radius_px"),
+        ):
+            with pytest.raises(ValueError, match=name):
+                SplineWarp(**kwargs)
+        target, source = torch.rand(1, 6, 2) * 8, torch.rand(1, 6, 2) * 8
+        with pytest.raises(ValueError, match="depth"):
+            SplineWarp(4, occlusion="drop").fit(target, source)
+        with pytest.raises(ValueError, match="target_range"):
+            SplineWarp(4, sampler="edge_aware").fit(target, source)
+        with pytest.raises(ValueError, match="depth"):
+            SplineWarp(4, occlusion="drop").fit(target, source, depth=torch.rand(1, 5))
+        with pytest.raises(TypeError, match="target_range"):
+            SplineWarp(4, sampler="edge_aware").fit(target, source, target_range=torch.ones(1, 6, dtype=torch.long))
+        with pytest.raises(ValueError, match="target_range"):
+            SplineWarp(4, sampler="edge_aware").fit(target, source, target_range=torch.full((1, 6), float("nan")))
+
+    def test_target_size_not_dividing_the_frame(self, frame):
+        # spline: any size; hybrid: adaptive-pooling footprints (tests/geo/test_hybrid.py checks their values)
+        for mode in ("spline", "hybrid"):
+            warp = SplineWarp(24, mode=mode)
+            field = warp.fit(frame.target_xy, frame.source_xy)
+            out = warp(torch.rand(1, 3, 12, 39), field, (60, 100), (64, 512), (375, 1242))
+            assert out.shape == (1, 3, 60, 100) and torch.isfinite(out).all()

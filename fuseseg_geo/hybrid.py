@@ -1,0 +1,241 @@
+r"""The exact-where-known warp: the correspondences' own positions where they are dense, the spline elsewhere.
+
+A range pixel's image position depends on its range as well as on its range-frame position (the camera-LiDAR
+parallax, several pixels at a few metres), so no spline of the range-frame position alone can reproduce it: the
+paper's 48-point spline is off by 3.4 px at the median. But every correspondence *is* an exact sample of the warp.
+:class:`HybridField` keeps them in a dense target-frame grid and uses them wherever they are present, with the
+spline as the fallback (holes, outside the image) and as the carrier of the local corrections.
+
+Algorithm, for a target feature map of size ``(h, w)`` over a target frame of size ``(H, W)`` (a FuseSeg level:
+``(64, 512 / s)`` for stride ``s``; the input resolution is ``s = 1``):
+
+1. At fit: every correspondence falls into target pixel ``(floor(y), floor(x))``. ``exact`` ``(B, 2, H, W)`` holds
+   the mean source position of the correspondences in each pixel and ``coverage`` ``(B, 1, H, W)`` is 1 where
+   there is one, 0 elsewhere.
+2. Per level, each feature pixel averages its footprint (``adaptive_avg_pool2d``; the ``s``-wide footprint when
+   ``s`` divides the frame): ``a`` = covered share of its target pixels, ``X`` = mean exact position over the
+   covered ones. With the spline's value ``S`` at the feature pixel's centre, ``a (X - S)`` is its own residual.
+3. Fill: the residuals of the neighbouring feature pixels, averaged with the 3 x 5 kernel :data:`FILL_KERNEL`
+   (normalised convolution, weighted by their ``a``), give ``R_nbr`` and a trust ``b = min(1, support / (FILL_TRUST
+   * sum(FILL_KERNEL)))`` that falls to 0 where the neighbourhood holds no correspondence.
+4. Position: ``P = S + a (X - S) + (1 - a) b R_nbr = a X + (1 - a) (S + b R_nbr)``. Each target pixel of the
+   footprint contributes its exact position if it holds a correspondence, else the spline corrected by the
+   neighbourhood's residual; far from any correspondence ``P = S``. So a fully covered feature pixel gets exactly the
+   mean position of the range pixels it covers, coverage fading out blends into the spline without a seam (the
+   residual decays over one to two feature pixels), and the spline's global smoothness is never imposed where the
+   data say otherwise.
+
+At the input resolution (``s = 1``) a pixel with a correspondence gets its exact position and one without (a
+hole, or a correspondence held out in cross-validation) gets the spline plus its neighbours' residual: a local
+interpolation of the exact positions. :meth:`HybridField.positions` evaluates that map at arbitrary target points
+(the spline at the point plus the residual of the pixel it falls in).
+
+The kernel is wider along the rows because a range image's columns are about twice as dense in the camera image
+as its beams (KITTI: 2.2 px vs 4 to 6 px), and a beam's neighbours along its row lie on the same scan line; the
+rows above and below carry a little weight, so that a gap along a row still gets support.
+
+Compatibility: a :class:`HybridField` *is* a :class:`~fuseseg_geo.PolyharmonicSpline` (its spline part), so code
+that takes a spline keeps working; :meth:`~fuseseg_geo.SplineWarp.forward` and
+:meth:`~fuseseg_geo.SplineWarp.positions` use the hybrid part. Calling the field directly evaluates the spline,
+and an exported graph that rebuilds a spline from the field's tensors (``fuseseg.models.export``) runs the spline
+part only.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from fuseseg_geo._checks import check_shape
+from fuseseg_geo.spline import PolyharmonicSpline
+
+__all__ = ["FILL_KERNEL", "FILL_TRUST", "HybridField"]
+
+#: Neighbour weights of the fill, rows x columns of feature pixels (the centre row's middle entry is the pixel's
+#: own, which only counts for partly covered pixels).
+FILL_KERNEL: tuple[tuple[float, ...], ...] = (
+    (0.1, 0.1, 0.1, 0.1, 0.1),
+    (1.0, 2.0, 2.0, 2.0, 1.0),
+    (0.1, 0.1, 0.1, 0.1, 0.1),
+)
+#: Share of the kernel's weight that must be covered for the fill to be trusted fully (step 3).
+FILL_TRUST = 0.25
+# Both picked on the bundled KITTI frames among six kernels (rows only, up to a third of the weight on the rows
+# above and below) and trusts 0.5 / 0.25 / 0.1: the held-out median at N = 48 spread over 0.33-0.59 px, the strides
+# moved by < 0.05 px (experiments/warp_cross_validation.md).
+
+
+def _size(value: tuple[int, int], name: str) -> tuple[int, int]:
+    if len(value) != 2 or any(not isinstance(v, int) or isinstance(v, bool) or v <= 0 for v in value):
+        raise ValueError(f"{name} must be (H, W) with positive ints, got {value!r}")
+    return int(value[0]), int(value[1])
+
+
+def _fit_to_frame(grid: Tensor, frame_size: tuple[int, int]) -> Tensor:
+    """Crop or zero-pad a ``(B, C, H, W)`` grid at the bottom / right to the frame size."""
+    height, width = frame_size
+    grid = grid[..., :height, :width]
+    return F.pad(grid, (0, width - grid.shape[-1], 0, height - grid.shape[-2]))
+
+
+class HybridField(PolyharmonicSpline):
+    """A fitted spline plus the dense grid of exact source positions of the correspondences (module docstring).
+
+    Build one with :meth:`from_spline` (:class:`~fuseseg_geo.SplineWarp` with ``mode="hybrid"`` does).
+
+    Args:
+        centers, weights, affine, offset, scale, order, valid: the spline's state (:class:`PolyharmonicSpline`).
+        exact: :math:`(B, 2, H, W)` mean source position of the correspondences in each target pixel, 0 elsewhere.
+        coverage: :math:`(B, 1, H, W)` 1 where a target pixel holds a correspondence, 0 elsewhere.
+
+    Example:
+        >>> import torch
+        >>> from fuseseg_geo import SplineWarp
+        >>> target = torch.tensor([[[0.5, 0.5], [3.5, 0.5], [0.5, 3.5], [3.5, 3.5], [1.5, 1.5]]])
+        >>> source = 2 * target
+        >>> source[0, 4] += 1.0  # one position the spline (fitted on the four corners) cannot know
+        >>> warp = SplineWarp(num_control_points=4, mode="hybrid")
+        >>> field = warp.fit(target, source)
+        >>> warp.positions(field, torch.tensor([[[1.5, 1.5]]])).tolist()  # exact where known
+        [[[4.0, 4.0]]]
+        >>> field(torch.tensor([[[1.5, 1.5]]])).round(decimals=3).tolist()  # calling the field: its spline part
+        [[[3.0, 3.0]]]
+    """
+
+    def __init__(
+        self,
+        centers: Tensor,
+        weights: Tensor,
+        affine: Tensor,
+        offset: Tensor,
+        scale: Tensor,
+        order: int = 1,
+        valid: Tensor | None = None,
+        *,
+        exact: Tensor,
+        coverage: Tensor,
+    ) -> None:
+        super().__init__(centers, weights, affine, offset, scale, order=order, valid=valid)
+        batch = centers.shape[0]
+        check_shape(exact, "exact", (batch, 2, "H", "W"))
+        check_shape(coverage, "coverage", (batch, 1, *exact.shape[-2:]))
+        self.exact = exact
+        self.coverage = coverage
+
+    def __repr__(self) -> str:
+        batch, num, _ = self.centers.shape
+        height, width = self.exact.shape[-2:]
+        return f"HybridField(order={self.order}, batch={batch}, centers={num}, grid={height}x{width})"
+
+    @classmethod
+    def fit(cls, *args: object, **kwargs: object) -> PolyharmonicSpline:  # type: ignore[override]
+        raise TypeError("HybridField is built from a fitted spline: use HybridField.from_spline or SplineWarp.fit")
+
+    @classmethod
+    def from_spline(
+        cls, spline: PolyharmonicSpline, target_xy: Tensor, source_xy: Tensor, mask: Tensor | None = None
+    ) -> HybridField:
+        """Add the grid of exact positions of the correspondences to a fitted spline.
+
+        Args:
+            spline: the fitted spline (target frame -> source frame).
+            target_xy: :math:`(B, M, 2)` target-frame positions of the correspondences (e.g. range-pixel centres).
+            source_xy: :math:`(B, M, 2)` their source-frame positions.
+            mask: :math:`(B, M)` bool, false for entries to leave out (padding, dropped occlusions).
+
+        The grid spans ``[0, floor(max x) + 1) x [0, floor(max y) + 1)`` of the valid target positions, shared by
+        the batch; correspondences at negative positions stay out of it (the spline still covers them).
+        """
+        batch, num, _ = target_xy.shape
+        valid = torch.ones(batch, num, dtype=torch.bool, device=target_xy.device) if mask is None else mask.clone()
+        cell = target_xy.detach().floor()
+        valid &= torch.isfinite(cell).all(-1) & (cell >= 0).all(-1)
+        cell = torch.where(valid[..., None], cell, torch.zeros((), dtype=cell.dtype, device=cell.device))
+        if num and bool(valid.any()):
+            width = int(cell[..., 0].max()) + 1
+            height = int(cell[..., 1].max()) + 1
+        else:
+            height = width = 1
+        linear = (cell[..., 1] * width + cell[..., 0]).to(torch.int64)  # (B, M)
+        weight = valid.to(source_xy.dtype)
+        zero = torch.zeros((), dtype=source_xy.dtype, device=source_xy.device)
+        values = torch.where(valid[..., None], source_xy, zero)  # NaN padding must not reach the sums
+        sums = source_xy.new_zeros(batch, 2, height * width).scatter_add(
+            2, linear[:, None].expand(-1, 2, -1), values.transpose(1, 2)
+        )
+        counts = source_xy.new_zeros(batch, 1, height * width).scatter_add(2, linear[:, None], weight[:, None])
+        exact = (sums / counts.clamp_min(1.0)).reshape(batch, 2, height, width)
+        coverage = (counts > 0).to(source_xy.dtype).reshape(batch, 1, height, width)
+        return cls(
+            spline.centers,
+            spline.weights,
+            spline.affine,
+            spline.offset,
+            spline.scale,
+            order=spline.order,
+            valid=spline.valid,
+            exact=exact,
+            coverage=coverage,
+        )
+
+    @property
+    def spline(self) -> PolyharmonicSpline:
+        """The spline part as a plain :class:`PolyharmonicSpline` (shares the tensors)."""
+        return PolyharmonicSpline(
+            self.centers, self.weights, self.affine, self.offset, self.scale, order=self.order, valid=self.valid
+        )
+
+    def _level(self, level_size: tuple[int, int], frame_size: tuple[int, int]) -> tuple[Tensor, Tensor]:
+        """Spline ``S`` at the level's pixel centres and the hybrid residual ``P - S``, both ``(B, 2, h, w)``."""
+        from fuseseg_geo.warp import feature_pixel_centres  # warp imports this module
+
+        height, width = level_size
+        batch = self.centers.shape[0]
+        dtype, device = self.weights.dtype, self.weights.device
+        exact = _fit_to_frame(self.exact, frame_size).to(dtype)
+        coverage = _fit_to_frame(self.coverage, frame_size).to(dtype)
+        pooled = F.adaptive_avg_pool2d(torch.cat([exact, coverage], 1), level_size)  # exact is 0 where uncovered
+        own_sum, share = pooled[:, :2], pooled[:, 2:]  # a X and a of the module docstring
+        queries = feature_pixel_centres(level_size, frame_size, device, dtype).expand(batch, -1, -1)
+        spline = super().__call__(queries).transpose(1, 2).reshape(batch, 2, height, width)
+        own = own_sum - share * spline  # a (X - S)
+        kernel = torch.tensor(FILL_KERNEL, dtype=dtype, device=device)
+        stacked = torch.cat([own, share], 1)
+        support = F.conv2d(stacked, kernel.expand(3, 1, -1, -1), padding=(kernel.shape[0] // 2, kernel.shape[1] // 2),
+                           groups=3)  # fmt: skip
+        neighbours = support[:, :2] / support[:, 2:].clamp_min(torch.finfo(dtype).tiny)
+        trust = (support[:, 2:] / (FILL_TRUST * float(kernel.sum()))).clamp(0.0, 1.0)
+        return spline, own + (1.0 - share) * trust * neighbours
+
+    def level_positions(self, level_size: tuple[int, int], frame_size: tuple[int, int]) -> Tensor:
+        """Source positions ``(B, h * w, 2)`` of the pixel centres of a target feature map, row-major.
+
+        Args:
+            level_size: ``(h, w)`` of the target feature map.
+            frame_size: ``(H, W)`` of the target frame the grid lives in (FuseSeg: ``(64, 512)``). A frame that
+                ``level_size`` does not divide gets adaptive-average-pooling footprints (pixel ``j`` averages
+                target pixels ``floor(j W / w)`` to ``ceil((j + 1) W / w) - 1``); a grid smaller than the frame is
+                zero-padded (no coverage), a larger one cropped.
+        """
+        level_size = _size(level_size, "level_size")
+        frame_size = _size(frame_size, "frame_size")
+        spline, residual = self._level(level_size, frame_size)
+        positions = (spline + residual).flatten(2).transpose(1, 2)
+        return positions * self.valid[:, None, None].to(positions.dtype)
+
+    def positions(self, query_xy: Tensor) -> Tensor:
+        """Source positions ``(B, Q, 2)`` of arbitrary target points ``(B, Q, 2)``: the spline at the point plus the
+        input-resolution residual of the target pixel it falls in (none outside the grid); 0 for invalid samples."""
+        check_shape(query_xy, "query_xy", (self.centers.shape[0], "Q", 2))
+        # The fill reaches half a kernel beyond the last correspondence: extend the grid by that much.
+        height = self.exact.shape[-2] + len(FILL_KERNEL) // 2
+        width = self.exact.shape[-1] + len(FILL_KERNEL[0]) // 2
+        _, residual = self._level((height, width), (height, width))  # (B, 2, H, W)
+        spline = super().__call__(query_xy)
+        cell = query_xy.detach().floor()
+        inside = (cell[..., 0] >= 0) & (cell[..., 0] < width) & (cell[..., 1] >= 0) & (cell[..., 1] < height)
+        linear = torch.where(inside, cell[..., 1] * width + cell[..., 0], 0.0).to(torch.int64)  # (B, Q)
+        picked = residual.flatten(2).gather(2, linear[:, None].expand(-1, 2, -1)).transpose(1, 2)
+        positions = spline + picked * inside[..., None].to(picked.dtype)
+        return positions * self.valid[:, None, None].to(positions.dtype)
