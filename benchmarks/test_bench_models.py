@@ -36,7 +36,7 @@ if os.environ.get("FUSESEG_BENCH_THREADS"):
     torch.set_num_threads(int(os.environ["FUSESEG_BENCH_THREADS"]))
 CONTROL_POINTS = (4, 24, 48, 96, 192, 384)
 INPUTS = ("range_image", "mask", "image", "corr_range_xy", "corr_image_xy", "corr_mask")
-ROUNDS = 10
+ROUNDS = int(os.environ.get("FUSESEG_BENCH_ROUNDS", "10"))
 
 
 def _frame() -> dict[str, torch.Tensor]:

@@ -39,6 +39,10 @@ from torch import Tensor, nn
 __all__ = ["RecurrentCRF", "neighbourhood_offsets"]
 
 
+# Floor of the bilateral kernel's exponent (no denormal floats, see forward()).
+_MIN_EXPONENT = -60.0
+
+
 def neighbourhood_offsets(kernel_size: tuple[int, int] = (3, 5)) -> list[tuple[int, int]]:
     """The ``(dy, dx)`` offsets of a ``kernel_size`` neighbourhood, row-major, without the centre."""
     kh, kw = kernel_size
@@ -157,7 +161,11 @@ class RecurrentCRF(nn.Module):
         ang_exp = self.angular_exponent.to(dtype)  # (K, C)
         diff_sq = ((xyz.unsqueeze(1) - _neighbours(xyz, self.offsets, pad)) ** 2).sum(2, keepdim=True)  # (B,K,1,H,W)
         inv_r = self.inv_two_theta_r_sq.to(dtype)[None, None, :, None, None]  # (1, 1, C, 1, 1)
-        k_bilateral = torch.exp(ang_exp[None, :, :, None, None] - diff_sq * inv_r)  # (B, K, C, H, W), once per call
+        exponent = ang_exp[None, :, :, None, None] - diff_sq * inv_r  # (B, K, C, H, W), once per call
+        # The kernel is floored at exp(-60) ~ 9e-27 (instead of reaching 0): below about exp(-87) float32 exp
+        # yields denormal numbers, which made this one op 45x slower on the CPU here, and most neighbour pairs
+        # across a depth edge land there. The floor is far below float32's resolution of any non-zero message.
+        k_bilateral = torch.exp(exponent.clamp_(min=_MIN_EXPONENT))
         # The angular kernel does not depend on the points: a fixed depthwise convolution (C, 1, kh, kw).
         k_angular = ang_exp.new_zeros(self.num_classes, 1, *self.kernel_size)
         for k, (dy, dx) in enumerate(self.offsets):
