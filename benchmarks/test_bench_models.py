@@ -4,10 +4,13 @@ Input: KITTI object frame 000001 as the data pipeline gives it (range image 64 x
 correspondences). Groups:
 
 - ``models-variants``: sqseg, sqseg_rgb, fuseseg_rrgb, fuseseg (N = 48) end to end (the fit included);
-- ``models-control-points``: fuseseg with N in {4, 24, 48, 96, 192, 384};
+- ``models-control-points``: fuseseg with N in {4, 24, 48, 96, 192, 384}, end to end;
+- ``models-warp-control-points``: the warp alone (fit + three samplings) at each N, the only part that changes;
 - ``models-parts``: fuseseg (N = 48) beside its parts: the warp (fit + three samplings of the squeezed maps),
   the fit alone, MobileNetV2 on the image, SqueezeSeg without the CRF, the CRF alone;
-- ``models-squeeze-before-warp``: fuseseg with the RGB squeeze before the warp (default) and after it (plain).
+- ``models-squeeze-before-warp``: fuseseg with the RGB squeeze before the warp (default) and after it (plain);
+- ``models-interleaved``: sqseg, fuseseg (N = 4, 48, 384), the warp and MobileNetV2 timed round-robin, and the
+  issue's three ratios from them (in ``extra_info``): the robust comparison on a shared machine.
 
     .venv/bin/pytest benchmarks/test_bench_models.py --benchmark-enable --benchmark-only \\
         --benchmark-json=benchmarks/models.json
@@ -22,6 +25,8 @@ here: the 14k-query spline evaluation took 70 ms per level with 2 threads under 
 from __future__ import annotations
 
 import os
+import statistics
+import time
 import warnings
 from collections.abc import Callable
 
@@ -37,6 +42,7 @@ if os.environ.get("FUSESEG_BENCH_THREADS"):
 CONTROL_POINTS = (4, 24, 48, 96, 192, 384)
 INPUTS = ("range_image", "mask", "image", "corr_range_xy", "corr_image_xy", "corr_mask")
 ROUNDS = int(os.environ.get("FUSESEG_BENCH_ROUNDS", "10"))
+WARMUP = 2
 
 
 def _frame() -> dict[str, torch.Tensor]:
@@ -70,7 +76,7 @@ def run(benchmark, fn: Callable[[], object]) -> None:
 
     benchmark.extra_info["device"] = str(DEVICE)
     benchmark.extra_info["torch_threads"] = torch.get_num_threads()
-    benchmark.pedantic(timed, rounds=ROUNDS, warmup_rounds=2, iterations=1)
+    benchmark.pedantic(timed, rounds=ROUNDS, warmup_rounds=WARMUP, iterations=1)
 
 
 @pytest.mark.benchmark(group="models-variants")
@@ -86,6 +92,14 @@ def test_variant(benchmark, name: str) -> None:
 def test_fuseseg_control_points(benchmark, num_control_points: int) -> None:
     net = model("fuseseg", num_control_points=num_control_points)
     run(benchmark, lambda: net(**FRAME))
+
+
+@pytest.mark.benchmark(group="models-warp-control-points")
+@pytest.mark.parametrize("num_control_points", CONTROL_POINTS)
+def test_warp_control_points(benchmark, num_control_points: int) -> None:
+    # Only the warp changes with N, so this group isolates the difference the end-to-end group measures
+    # (whose rounds of 0.5 s each are more exposed to a shared machine's load drifting between tests).
+    run(benchmark, _warp(model("fuseseg", num_control_points=num_control_points)))
 
 
 @pytest.mark.benchmark(group="models-squeeze-before-warp")
@@ -111,25 +125,31 @@ def _squeezed_rgb_maps(net) -> list[tuple[torch.Tensor, tuple[int, int]]]:
     return maps
 
 
-def _part(part: str) -> Callable[[], object]:
-    net = model("fuseseg")
+def _warp(net) -> Callable[[], object]:
+    """What FuseSeg's forward spends on the warp: one fit, three samplings of the squeezed RGB maps."""
     corr = (FRAME["corr_range_xy"], FRAME["corr_image_xy"], FRAME["corr_mask"])
     range_frame, image_frame = tuple(FRAME["range_image"].shape[-2:]), tuple(FRAME["image"].shape[-2:])
-    sq = model("sqseg")
-    sq_plain = model("sqseg", crf=False)
-    with torch.inference_mode():
-        maps = _squeezed_rgb_maps(net)
-        xyz = sq.normalize(FRAME["range_image"])[:, :3]
-        logits = torch.randn(1, 4, *range_frame, device=DEVICE)
+    maps = _squeezed_rgb_maps(net)
 
-    def warp() -> None:  # what FuseSeg's forward spends on the warp: one fit, three samplings
+    def warp() -> None:
         field = net.fit(*corr)
         for source, size in maps:
             net.warp(source, field, size, range_frame, image_frame)
 
+    return warp
+
+
+def _part(part: str) -> Callable[[], object]:
+    net = model("fuseseg")
+    corr = (FRAME["corr_range_xy"], FRAME["corr_image_xy"], FRAME["corr_mask"])
+    sq = model("sqseg")
+    sq_plain = model("sqseg", crf=False)
+    with torch.inference_mode():
+        xyz = sq.normalize(FRAME["range_image"])[:, :3]
+        logits = torch.randn(1, 4, *FRAME["range_image"].shape[-2:], device=DEVICE)
     parts: dict[str, Callable[[], object]] = {
         "fuseseg": lambda: net(**FRAME),
-        "warp": warp,
+        "warp": _warp(net),
         "fit": lambda: net.fit(*corr),
         "mobilenetv2": lambda: net.rgb_branch(FRAME["image"]),
         "squeezeseg_without_crf": lambda: sq_plain(FRAME["range_image"], FRAME["mask"]),
@@ -142,3 +162,39 @@ def _part(part: str) -> Callable[[], object]:
 @pytest.mark.parametrize("part", ["fuseseg", "warp", "fit", "mobilenetv2", "squeezeseg_without_crf", "crf"])
 def test_fuseseg_parts(benchmark, part: str) -> None:
     run(benchmark, _part(part))
+
+
+@pytest.mark.benchmark(group="models-interleaved")
+def test_interleaved_ratios(benchmark) -> None:
+    """Every round times each case once, so a shared machine's drifting load hits all cases alike.
+
+    The timed quantity is one round of all cases; ``extra_info`` holds each case's min and median (ms) and the
+    issue's three ratios computed from the mins.
+    """
+    cases: dict[str, Callable[[], object]] = {
+        "sqseg": lambda: model("sqseg")(**FRAME),
+        "fuseseg": lambda: model("fuseseg")(**FRAME),
+        "fuseseg_n4": lambda: model("fuseseg", num_control_points=4)(**FRAME),
+        "fuseseg_n384": lambda: model("fuseseg", num_control_points=384)(**FRAME),
+        "warp_n48": _warp(model("fuseseg")),
+        "mobilenetv2": lambda: model("fuseseg").rgb_branch(FRAME["image"]),
+    }
+    times: dict[str, list[float]] = {name: [] for name in cases}
+
+    def one_round() -> None:
+        for name, fn in cases.items():
+            start = time.perf_counter()
+            fn()
+            if DEVICE.type == "cuda":
+                torch.cuda.synchronize()
+            times[name].append(time.perf_counter() - start)
+
+    run(benchmark, one_round)
+    times = {name: t[WARMUP:] for name, t in times.items()}  # drop the warm-up rounds
+    best = {name: min(t) for name, t in times.items()}
+    for name, t in times.items():
+        benchmark.extra_info[f"{name}_min_ms"] = round(best[name] * 1000, 2)
+        benchmark.extra_info[f"{name}_median_ms"] = round(statistics.median(t) * 1000, 2)
+    benchmark.extra_info["fuseseg_over_sqseg"] = round(best["fuseseg"] / best["sqseg"], 3)
+    benchmark.extra_info["warp_share_of_fuseseg"] = round(best["warp_n48"] / best["fuseseg"], 4)
+    benchmark.extra_info["n384_over_n4"] = round(best["fuseseg_n384"] / best["fuseseg_n4"], 3)
