@@ -25,6 +25,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import cv2
+import numpy as np
 import torch
 
 __all__ = ["DEMO_VARIANTS", "run_demo"]
@@ -32,6 +34,7 @@ __all__ = ["DEMO_VARIANTS", "run_demo"]
 DEMO_VARIANTS = ("sqseg", "fuseseg")
 # Fractions of the remaining budget: FuseSeg's step costs more than SqueezeSeg's (its MobileNetV2 branch).
 _SHARE = {"sqseg": 0.4, "fuseseg": 1.0}
+_WIDTH = 600  # pictures are enlarged to at least this width
 
 
 def _say(text: str) -> None:
@@ -68,33 +71,41 @@ def _pictures(out: Path, cfg: Any, models: dict[str, torch.nn.Module], count: in
             for name, model in models.items():
                 preds[name] = model.eval()(**model_inputs(batch, torch.device("cpu"))).argmax(1)[0]
         mask = sample["mask"]
-        rows = [viz.caption(viz.range_picture(sample["range_image"][3], mask), "range image (near = red)")]
-        rows.append(viz.caption(viz.label_picture(sample["labels"], mask), "ground truth"))
+        # The miniature's small pictures are enlarged to a readable width: range images across only (their rows are
+        # already repeated), camera images uniformly; nearest neighbour keeps the pixels crisp.
+        cf = max(1, -(-_WIDTH // int(mask.shape[-1])))
+
+        def wide(img: np.ndarray, cf: int = cf) -> np.ndarray:
+            return viz.widen_columns(img, cf)
+
+        rng = wide(viz.range_picture(sample["range_image"][3], mask))
+        rows = [viz.caption(rng, "range image (near = red)")]
+        rows.append(viz.caption(wide(viz.label_picture(sample["labels"], mask)), "ground truth"))
         for name, pred in preds.items():
-            rows.append(viz.caption(viz.label_picture(pred, mask), f"prediction: {name}"))
-        rows.append(viz.legend(rows[0].shape[1]))
+            rows.append(viz.caption(wide(viz.label_picture(pred, mask)), f"prediction: {name}"))
+        rows.append(viz.legend(rng.shape[1]))
         written.append(viz.save_png(out / f"sample_{i}_range.png", viz.stack(rows)))
 
         k = cfg.model.num_control_points
         warped, control = viz.warped_image_picture(sample, k)
-        ctrl_range = viz.control_points_picture(viz.range_picture(sample["range_image"][3], mask), control)
+        ctrl_range = viz.control_points_picture(rng, control * torch.tensor([float(cf), 1.0]))
         # The image positions of the control points: their correspondences.
         rxy = sample["corr_range_xy"]
         match = ((rxy[None] - control[:, None]).abs().sum(-1) == 0).float().argmax(1)
         camera = viz.points_on_image(sample["image"], sample["corr_image_xy"], sample["labels"].new_zeros(len(rxy)))
         for x, y in sample["corr_image_xy"][match].tolist():
-            import cv2
-
             cv2.circle(camera, (int(x), int(y)), 3, (255, 255, 255), 1, cv2.LINE_AA)
         col = rxy.floor().long()
         fused = preds.get("fuseseg", next(iter(preds.values())))
         overlay = viz.points_on_image(sample["image"], sample["corr_image_xy"], fused[col[:, 1], col[:, 0]])
         rows = [
-            viz.caption(camera, f"camera image, projected points and the {len(control)} control points"),
+            viz.caption(
+                viz.widen(camera, _WIDTH), f"camera image, projected points, the {len(control)} control points"
+            ),
             viz.caption(ctrl_range, "the control points in the range image (farthest point sampling)"),
-            viz.caption(warped, "camera image warped into the range view by the order-1 spline"),
-            viz.caption(overlay, "fuseseg's prediction on the camera image"),
-            viz.legend(overlay.shape[1]),
+            viz.caption(wide(warped), "camera image warped into the range view by the order-1 spline"),
+            viz.caption(viz.widen(overlay, _WIDTH), "fuseseg's prediction on the camera image"),
+            viz.legend(_WIDTH),
         ]
         written.append(viz.save_png(out / f"sample_{i}_camera.png", viz.stack(rows)))
     return written

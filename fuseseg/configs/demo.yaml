@@ -15,10 +15,10 @@ model:
 optim:
   name: adamw
   lr: 0.002
-  lr_step: 80
+  lr_step: 60
 train:
   out_dir: demo_out/runs/fuseseg
-  steps: 200
+  steps: 160
   batch_size: 4
   log_every: 5
   checkpoint_every: 50

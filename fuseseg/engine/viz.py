@@ -24,6 +24,8 @@ __all__ = [
     "range_picture",
     "save_png",
     "stack",
+    "widen",
+    "widen_columns",
 ]
 
 #: Colour per class (BGR): unknown dark grey, car blue, pedestrian red, cyclist yellow; empty pixels black.
@@ -111,6 +113,19 @@ def legend(width: int) -> np.ndarray:
         cv2.putText(bar, name, (x + 16, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
         x += 20 + 9 * len(name)
     return bar
+
+
+def widen(img: np.ndarray, width: int) -> np.ndarray:
+    """Enlarge by the integer factor (nearest neighbour: pixels stay crisp) making ``img`` at least ``width`` wide."""
+    factor = max(1, -(-width // img.shape[1]))
+    if factor == 1:
+        return img
+    return cv2.resize(img, (img.shape[1] * factor, img.shape[0] * factor), interpolation=cv2.INTER_NEAREST)
+
+
+def widen_columns(img: np.ndarray, factor: int) -> np.ndarray:
+    """Repeat columns ``factor`` times (a 64-row range image enlarged across only, keeping its rows' scale)."""
+    return np.repeat(img, factor, axis=1) if factor > 1 else img
 
 
 def stack(images: Sequence[np.ndarray], gap: int = 4) -> np.ndarray:
