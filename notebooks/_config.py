@@ -1,9 +1,10 @@
 """The one place the notebooks read their sizes from, and where they save their figures.
 
 ``FUSESEG_NOTEBOOK_SCALE``:
-    ``full`` (the default, what a reader runs; each notebook takes under 3 minutes on 2 CPU cores) or ``small``
+    ``full`` (the default, what a reader runs; each notebook takes under 3 minutes on 2 CPU cores), ``small``
     (what CI runs through ``tests/test_notebooks.py``: the same cells on fewer control-point counts, fewer
-    samples and fewer training steps, under ~40 s per notebook).
+    samples and fewer training steps, under ~40 s per notebook) or ``long`` (``full``, but notebook 03 trains
+    400 steps instead of 80, about 10 minutes: long enough for the camera's effect to show).
 ``FUSESEG_NOTEBOOK_THREADS``:
     torch CPU threads (default 1). On a 2-core machine that others share, two threads are often several times
     *slower* than one (the OpenMP workers wait for a busy core); set 2 on a quiet machine.
@@ -20,6 +21,7 @@ Usage in a notebook (its working directory is ``notebooks/``)::
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import os
 from dataclasses import dataclass
@@ -28,7 +30,7 @@ from typing import Any
 
 __all__ = ["FIGURES_DIR", "MAX_FIGURE_BYTES", "SCALE", "SIZES", "THREADS", "Sizes", "save_figure", "sizes_for"]
 
-SCALES = ("small", "full")
+SCALES = ("small", "full", "long")
 MAX_FIGURE_BYTES = 300_000  # docs/figures stay small enough for the repository
 
 
@@ -57,7 +59,7 @@ _SIZES = {
         spline_orders=(1, 2),
         train_samples=48,
         val_samples=8,
-        train_steps=60,
+        train_steps=80,
         batch_size=4,
         plugin_train_samples=16,
         plugin_train_steps=60,
@@ -76,8 +78,11 @@ _SIZES = {
 }
 
 
+_SIZES["long"] = dataclasses.replace(_SIZES["full"], scale="long", train_steps=400)
+
+
 def sizes_for(scale: str) -> Sizes:
-    """The sizes of ``scale`` (``"small"`` or ``"full"``)."""
+    """The sizes of ``scale`` (``"small"``, ``"full"`` or ``"long"``)."""
     if scale not in _SIZES:
         raise ValueError(f"FUSESEG_NOTEBOOK_SCALE must be one of {SCALES}, got {scale!r}")
     return _SIZES[scale]
