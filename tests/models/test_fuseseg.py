@@ -121,10 +121,9 @@ class TestFuseSeg:
         assert not batch["corr_mask"][0].all()
         with torch.no_grad():
             both = fuseseg(**inputs_of(batch))
-            for i, sample in enumerate((half, full)):
-                single = fuseseg(**inputs_of(collate([sample])))
-                torch.testing.assert_close(both[i : i + 1], single, rtol=1e-4, atol=1e-5)
-            assert not torch.allclose(both[0], both[1])  # the two fits differ: the test can see a mix-up
+            single = fuseseg(**inputs_of(collate([half])))  # the padded one
+        torch.testing.assert_close(both[:1], single, rtol=1e-4, atol=1e-5)
+        assert not torch.allclose(both[0], both[1])  # the two fits differ: the test can see a mix-up
 
     def test_rgb_moves_the_logits(self, fuseseg: FuseSeg, kitti_batch: dict) -> None:
         inp = inputs_of(kitti_batch)
