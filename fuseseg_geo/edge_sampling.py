@@ -72,43 +72,58 @@ def depth_discontinuities(
         >>> partner.tolist(), edge.tolist()
         ([[-1, 2, -1]], [[False, True, True]])
     """
-    valid = _check(range_xy, range_m, mask, jump_m)
+    return _discontinuities(range_xy, range_m, _check(range_xy, range_m, mask, jump_m), float(jump_m))
+
+
+def _discontinuities(range_xy: Tensor, range_m: Tensor, valid: Tensor, jump_m: float) -> tuple[Tensor, Tensor]:
+    """:func:`depth_discontinuities` on checked input."""
     batch, num, _ = range_xy.shape
     device = range_xy.device
     partner = torch.full((batch, num), -1, dtype=torch.int64, device=device)
     edge = torch.zeros(batch, num, dtype=torch.bool, device=device)
     if num == 0 or not bool(valid.any()):
         return partner, edge
+    # Masks and multiplications instead of torch.where with scalars: the latter is 5x slower on CPU here, and this
+    # runs once per batch inside SplineWarp.fit.
     with torch.no_grad():
-        cell = range_xy.detach().floor()
-        zero = torch.zeros((), dtype=cell.dtype, device=device)
-        cell = torch.where(valid[..., None], cell, zero)
-        # The grid spans the valid points' bounding box (shared by the batch), so any frame size works.
-        low = torch.where(valid[..., None], cell, torch.full((), float("inf"), dtype=cell.dtype, device=device))
-        low = low.amin((0, 1))
-        col = (cell[..., 0] - low[0]).clamp_min(0).to(torch.int64)
-        row = (cell[..., 1] - low[1]).clamp_min(0).to(torch.int64)
-        height = int(torch.where(valid, row, 0).max()) + 1
-        width = int(torch.where(valid, col, 0).max()) + 1
+        cell = torch.where(valid[..., None], range_xy.detach().floor(), 0.0)  # masked entries may be NaN
+        # The grid spans [min(0, lowest cell), highest cell] (shared by the batch), so any frame works.
+        low_col = min(0, int(cell[..., 0].min()))
+        low_row = min(0, int(cell[..., 1].min()))
+        col = (cell[..., 0] - low_col).to(torch.int64)
+        row = (cell[..., 1] - low_row).to(torch.int64)
+        height, width = int(row.max()) + 1, int(col.max()) + 1
         index = torch.arange(num, device=device).expand(batch, -1)
+        linear = row * width + col
         # Lowest valid index per pixel: scatter-min over indices (masked points write num, "no point").
         grid = torch.full((batch, height * width), num, dtype=torch.int64, device=device)
-        grid.scatter_reduce_(1, row * width + col, torch.where(valid, index, num), "amin")
-        owner = valid & (grid.gather(1, row * width + col) == index)
-        ranges = range_m.detach()
-        best = torch.zeros(batch, num, dtype=ranges.dtype, device=device)
-        for drow, dcol in _NEIGHBOURS:
-            nrow, ncol = row + drow, col + dcol
-            inside = owner & (nrow >= 0) & (nrow < height) & (ncol >= 0) & (ncol < width)
-            linear = torch.where(inside, nrow * width + ncol, 0)
-            other = torch.where(inside, grid.gather(1, linear), num)
-            inside = inside & (other < num)
-            other = other.clamp_max(num - 1)
-            jump = torch.where(inside, ranges.gather(1, other) - ranges, zero.to(ranges.dtype))
-            farther = inside & (jump > jump_m) & (jump > best)
-            partner = torch.where(farther, other, partner)
-            best = torch.where(farther, jump, best)
-            edge |= inside & (jump.abs() > jump_m)
+        grid.scatter_reduce_(1, linear, torch.where(valid, index, num), "amin")
+        owner = valid & (grid.gather(1, linear) == index)
+        # The neighbour test runs on the dense grid: one range difference per horizontal and vertical pair of cells,
+        # read in both directions, instead of per-point gathers.
+        filled = grid < num
+        ranges = torch.nan_to_num(range_m.detach()).gather(1, grid.clamp_max(num - 1)) * filled
+        filled, ranges = filled.reshape(batch, height, width), ranges.reshape(batch, height, width)
+        across = (ranges[:, :, 1:] - ranges[:, :, :-1]) * (filled[:, :, 1:] & filled[:, :, :-1])  # right - left
+        down = (ranges[:, 1:] - ranges[:, :-1]) * (filled[:, 1:] & filled[:, :-1])  # lower - upper
+        jumps = ranges.new_zeros(len(_NEIGHBOURS), batch, height, width)  # > 0: that neighbour is farther
+        jumps[0, :, :, :-1] = across
+        jumps[1, :, :, 1:] = -across
+        jumps[2, :, :-1] = down
+        jumps[3, :, 1:] = -down
+        # Elementwise maxima over the four directions (a max over the stacked dim is 8x slower on CPU); the
+        # direction is only resolved at the few near-side cells.
+        best = torch.maximum(torch.maximum(jumps[0], jumps[1]), torch.maximum(jumps[2], jumps[3])).reshape(-1)
+        least = torch.minimum(torch.minimum(jumps[0], jumps[1]), torch.minimum(jumps[2], jumps[3])).reshape(-1)
+        near_cells = torch.nonzero(best > jump_m)[:, 0]  # flat (B * H * W) indices
+        direction = jumps.reshape(len(_NEIGHBOURS), -1)[:, near_cells].argmax(0)  # first of equal jumps wins
+        offset = torch.tensor([drow * width + dcol for drow, dcol in _NEIGHBOURS], device=device)
+        partner_grid = torch.full((batch * height * width,), -1, dtype=torch.int64, device=device)
+        partner_grid[near_cells] = grid.reshape(-1)[near_cells + offset[direction]]
+        partner_grid = partner_grid.reshape(batch, -1)
+        edge_grid = ((best > jump_m) | (least < -jump_m)).reshape(batch, -1)
+        partner = (partner_grid.gather(1, linear) + 1) * owner - 1
+        edge = owner & edge_grid.gather(1, linear)
     return partner, edge
 
 
@@ -152,7 +167,7 @@ def edge_aware_sampling(
     num_cover = k - 2 * num_pairs
     if num == 0:
         return torch.zeros(batch, k, dtype=torch.int64, device=device)
-    partner, _ = depth_discontinuities(range_xy, range_m, valid, jump_m)
+    partner, _ = _discontinuities(range_xy, range_m, valid, float(jump_m))
     near = partner >= 0
     if num_pairs == 0 or not bool(near.any()):
         return farthest_point_sampling(range_xy, k, valid)
@@ -162,26 +177,69 @@ def edge_aware_sampling(
         small = valid.sum(1, keepdim=True) < k
         plain = farthest_point_sampling(range_xy, k, valid)
     cover, min_dist = _farthest_point_sampling(range_xy, num_cover, valid)  # min_dist: -1 taken or masked
+    pairs = _pairs(range_xy, valid, partner, near, min_dist, num_pairs)
+    index = torch.cat([cover, pairs], 1)
+    return torch.where(small, plain, index) if small is not None else index
+
+
+def _pairs(range_xy: Tensor, valid: Tensor, partner: Tensor, near: Tensor, min_dist: Tensor, num_pairs: int) -> Tensor:
+    """Step 3 of the module docstring: ``(B, 2 num_pairs)`` picks ``near, far, near, far, ...``.
+
+    FPS over the near-side points runs on their ``(B, C)`` subset (C = the most near-side points of a sample), about
+    ten times fewer than all points; slots it cannot fill (no near-side point left, or a far side taken before)
+    are filled afterwards by plain FPS over all points, in slot order. ``min_dist`` is the FPS state after the
+    coverage picks; it is updated in place.
+    """
+    batch, num = near.shape
+    device = near.device
     columns = [c.contiguous() for c in torch.where(valid[..., None], range_xy.detach(), 0.0).unbind(-1)]
     batch_index = torch.arange(batch, device=device)
+    count = near.sum(1)
+    width = int(count.max())
+    # Candidates in index order, padded: a stable sort puts each sample's near-side points first.
+    candidates = torch.sort((~near).to(torch.int8), dim=1, stable=True).indices[:, :width]  # (B, C)
+    real = torch.arange(width, device=device)[None] < count[:, None]
+    cand_dist = torch.where(real, min_dist.gather(1, candidates), -1.0)  # -1: padding or taken
+    cand_columns = [column.gather(1, candidates) for column in columns]
+    slot_of = torch.full((batch, num), -1, dtype=torch.int64, device=device)  # point -> its candidate slot
+    slot_of.scatter_(1, candidates, torch.where(real, torch.arange(width, device=device)[None], -1))
+    taken = min_dist < 0  # coverage picks and masked points
 
-    def take(pick: Tensor) -> None:  # one FPS update of min_dist with the picks (B,)
-        dist = sum((column - column[batch_index, pick, None]).square() for column in columns)
-        torch.minimum(min_dist, dist, out=min_dist)
-        min_dist[batch_index, pick] = -1.0
+    def take(pick: Tensor, ok: Tensor) -> None:  # FPS update of the candidates' distances with picks (B,)
+        dist = sum((c - column[batch_index, pick, None]).square() for c, column in zip(cand_columns, columns))
+        torch.where(ok[:, None], torch.minimum(cand_dist, dist), cand_dist, out=cand_dist)
+        slot = slot_of[batch_index, pick]
+        cand_dist[batch_index, slot.clamp_min(0)] = torch.where(
+            ok & (slot >= 0), -1.0, cand_dist[batch_index, slot.clamp_min(0)]
+        )
+        taken[batch_index, pick] |= ok
 
-    picks = [cover]
-    for _ in range(num_pairs):
-        best_near, near_pick = torch.where(near, min_dist, -1.0).max(1)
-        has_near = best_near >= 0  # a sample out of near-side points takes plain FPS picks instead
-        first = torch.where(has_near, near_pick, min_dist.argmax(1))
-        take(first)
+    out = torch.full((batch, 2 * num_pairs), -1, dtype=torch.int64, device=device)
+    for step in range(num_pairs):
+        best, slot = cand_dist.max(1)
+        has_near = best >= 0
+        first = candidates.gather(1, slot[:, None])[:, 0]
+        take(first, has_near)
         far_side = partner.gather(1, first[:, None])[:, 0].clamp_min(0)
-        # A far side taken before (by coverage or another pair) would be a wasted duplicate: FPS picks instead.
-        fresh = has_near & (min_dist.gather(1, far_side[:, None])[:, 0] >= 0)
-        second = torch.where(fresh, far_side, min_dist.argmax(1))
-        take(second)
-        near[batch_index, first] = False
-        picks.append(torch.stack([first, second], 1))
-    index = torch.cat(picks, 1)
-    return torch.where(small, plain, index) if small is not None else index
+        # A far side taken before (by coverage or another pair) would be a wasted duplicate: FPS fills that slot.
+        fresh = has_near & ~taken.gather(1, far_side[:, None])[:, 0]
+        take(far_side, fresh)
+        out[:, 2 * step] = torch.where(has_near, first, -1)
+        out[:, 2 * step + 1] = torch.where(fresh, far_side, -1)
+
+    missing = out < 0
+    if bool(missing.any()):
+        for column in range(out.shape[1]):  # the full FPS state learns every pair pick
+            pick, ok = out[:, column].clamp_min(0), out[:, column] >= 0
+            dist = sum((column_ - column_[batch_index, pick, None]).square() for column_ in columns)
+            torch.where(ok[:, None], torch.minimum(min_dist, dist), min_dist, out=min_dist)
+            min_dist[batch_index, pick] = torch.where(ok, -1.0, min_dist[batch_index, pick])
+        rank = missing.cumsum(1) - 1
+        for step in range(int(missing.sum(1).max())):
+            pick = min_dist.argmax(1)
+            needs = missing.sum(1) > step
+            dist = sum((column_ - column_[batch_index, pick, None]).square() for column_ in columns)
+            torch.where(needs[:, None], torch.minimum(min_dist, dist), min_dist, out=min_dist)
+            min_dist[batch_index, pick] = torch.where(needs, -1.0, min_dist[batch_index, pick])
+            out = torch.where(missing & (rank == step), pick[:, None], out)
+    return out

@@ -79,6 +79,14 @@ def _fit_to_frame(grid: Tensor, frame_size: tuple[int, int]) -> Tensor:
     return F.pad(grid, (0, width - grid.shape[-1], 0, height - grid.shape[-2]))
 
 
+def _pool(grid: Tensor, level_size: tuple[int, int]) -> Tensor:
+    """Footprint means: ``avg_pool2d`` for integer strides (the same bins as adaptive pooling, and faster)."""
+    (height, width), (rows, cols) = grid.shape[-2:], level_size
+    if height % rows == 0 and width % cols == 0:
+        return F.avg_pool2d(grid, (height // rows, width // cols))
+    return F.adaptive_avg_pool2d(grid, level_size)
+
+
 class HybridField(PolyharmonicSpline):
     """A fitted spline plus the dense grid of exact source positions of the correspondences (module docstring).
 
@@ -122,6 +130,8 @@ class HybridField(PolyharmonicSpline):
         check_shape(coverage, "coverage", (batch, 1, *exact.shape[-2:]))
         self.exact = exact
         self.coverage = coverage
+        self._stacked: Tensor | None = None  # [exact; coverage] as one tensor when from_spline built them
+        self._grids: dict[tuple[tuple[int, int], torch.dtype], dict[tuple[int, int], Tensor]] = {}
 
     def __repr__(self) -> str:
         batch, num, _ = self.centers.shape
@@ -148,26 +158,30 @@ class HybridField(PolyharmonicSpline):
         the batch; correspondences at negative positions stay out of it (the spline still covers them).
         """
         batch, num, _ = target_xy.shape
-        valid = torch.ones(batch, num, dtype=torch.bool, device=target_xy.device) if mask is None else mask.clone()
         cell = target_xy.detach().floor()
-        valid &= torch.isfinite(cell).all(-1) & (cell >= 0).all(-1)
-        cell = torch.where(valid[..., None], cell, torch.zeros((), dtype=cell.dtype, device=cell.device))
+        # minimum() propagates NaN and NaN >= 0 is false: one test drops non-finite and negative positions.
+        valid = torch.minimum(cell[..., 0], cell[..., 1]) >= 0
+        valid = valid if mask is None else valid & mask
+        cell = torch.where(valid[..., None], cell, 0.0)
         if num and bool(valid.any()):
             width = int(cell[..., 0].max()) + 1
             height = int(cell[..., 1].max()) + 1
         else:
             height = width = 1
         linear = (cell[..., 1] * width + cell[..., 0]).to(torch.int64)  # (B, M)
-        weight = valid.to(source_xy.dtype)
-        zero = torch.zeros((), dtype=source_xy.dtype, device=source_xy.device)
-        values = torch.where(valid[..., None], source_xy, zero)  # NaN padding must not reach the sums
-        sums = source_xy.new_zeros(batch, 2, height * width).scatter_add(
-            2, linear[:, None].expand(-1, 2, -1), values.transpose(1, 2)
+        # One scatter into a 3-channel buffer: position sums and counts, so the pooling reads one tensor later.
+        rows = torch.cat([source_xy, torch.ones_like(source_xy[..., :1])], -1)
+        if not bool(valid.all()):
+            rows = torch.where(valid[..., None], rows, 0.0)  # NaN padding must not reach the sums
+        stacked = source_xy.new_zeros(batch, 3, height * width).scatter_add(
+            2, linear[:, None].expand(-1, 3, -1), rows.transpose(1, 2)
         )
-        counts = source_xy.new_zeros(batch, 1, height * width).scatter_add(2, linear[:, None], weight[:, None])
-        exact = (sums / counts.clamp_min(1.0)).reshape(batch, 2, height, width)
-        coverage = (counts > 0).to(source_xy.dtype).reshape(batch, 1, height, width)
-        return cls(
+        counts = stacked[:, 2:]
+        # mean position and coverage (1 where a pixel holds a correspondence); out of place, for autograd
+        stacked = torch.cat([stacked[:, :2] / counts.clamp_min(1.0), counts.clamp_max(1.0)], 1)
+        stacked = stacked.reshape(batch, 3, height, width)
+        exact, coverage = stacked[:, :2], stacked[:, 2:]
+        field = cls(
             spline.centers,
             spline.weights,
             spline.affine,
@@ -178,6 +192,28 @@ class HybridField(PolyharmonicSpline):
             exact=exact,
             coverage=coverage,
         )
+        field._stacked = stacked
+        return field
+
+    def _pooled(self, level_size: tuple[int, int], frame_size: tuple[int, int], dtype: torch.dtype) -> Tensor:
+        """``[exact; coverage]`` averaged over the level's footprints, ``(B, 3, h, w)``.
+
+        Cached per frame size and level (the levels of one forward pass share the grid), and pooled from the
+        smallest cached map whose size the level divides: the mean of equal-sized bins' means is the bins' mean.
+        The field's tensors are not expected to change after the fit.
+        """
+        key = (frame_size, dtype)
+        cache = self._grids.setdefault(key, {})
+        if not cache:
+            stacked = self._stacked if self._stacked is not None else torch.cat([self.exact, self.coverage], 1)
+            cache[frame_size] = _fit_to_frame(stacked.to(dtype), frame_size)
+        if level_size not in cache:
+            divisible = [
+                size for size in cache if size[0] % level_size[0] == 0 and size[1] % level_size[1] == 0
+            ]  # always holds the frame itself when the level divides it
+            source = min(divisible, key=lambda size: size[0] * size[1]) if divisible else frame_size
+            cache[level_size] = _pool(cache[source], level_size)
+        return cache[level_size]
 
     @property
     def spline(self) -> PolyharmonicSpline:
@@ -193,9 +229,7 @@ class HybridField(PolyharmonicSpline):
         height, width = level_size
         batch = self.centers.shape[0]
         dtype, device = self.weights.dtype, self.weights.device
-        exact = _fit_to_frame(self.exact, frame_size).to(dtype)
-        coverage = _fit_to_frame(self.coverage, frame_size).to(dtype)
-        pooled = F.adaptive_avg_pool2d(torch.cat([exact, coverage], 1), level_size)  # exact is 0 where uncovered
+        pooled = self._pooled(level_size, frame_size, dtype)  # a X and a; exact is 0 where uncovered
         own_sum, share = pooled[:, :2], pooled[:, 2:]  # a X and a of the module docstring
         queries = feature_pixel_centres(level_size, frame_size, device, dtype).expand(batch, -1, -1)
         spline = super().__call__(queries).transpose(1, 2).reshape(batch, 2, height, width)

@@ -109,13 +109,26 @@ def camera_occlusion_mask(
         col, row = xy[..., 0].floor(), xy[..., 1].floor()
         # NaN positions or depths fail every comparison, so they drop out here.
         inside = valid & (z > 0) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
-        pixel = torch.where(inside, row * width + col, torch.zeros_like(col)).to(torch.int64)
-        far = torch.full((), float("inf"), dtype=z.dtype, device=z.device)
-        zbuffer = torch.full((batch, height * width), float("inf"), dtype=z.dtype, device=z.device)
-        zbuffer.scatter_reduce_(1, pixel, torch.where(inside, z, far), "amin")
-        # Window minimum = max-pool of the negated buffer; inf padding never wins.
-        nearest = -F.max_pool2d(
-            -zbuffer.reshape(batch, 1, height, width), (2 * ry + 1, 2 * rx + 1), stride=1, padding=(ry, rx)
-        )
-        nearest = nearest.reshape(batch, height * width).gather(1, pixel)
+        if not bool(inside.any()):
+            return inside
+        # The buffer covers the rows and columns the points occupy (a LiDAR fills the lower half of a KITTI image).
+        col = torch.where(inside, col, 0.0).to(torch.int64)
+        row = torch.where(inside, row, 0.0).to(torch.int64)
+        top, left = int(row[inside].min()), int(col[inside].min())
+        rows, cols = int(row.max()) - top + 1, int(col.max()) - left + 1
+        row, col = (row - top).clamp_min(0), (col - left).clamp_min(0)
+        pixel = row * cols + col
+        zbuffer = torch.full((batch, rows * cols), float("inf"), dtype=z.dtype, device=z.device)
+        zbuffer.scatter_reduce_(1, pixel, torch.where(inside, z, float("inf")), "amin")
+        # The window minimum is separable: a minimum along each row over 2 rx + 1 shifted views (max_pool2d is 4x
+        # slower on this single-channel shape on CPU), then the minimum of 2 ry + 1 rows, read at the points only.
+        padded = F.pad(zbuffer.reshape(batch, rows, cols), (rx, rx), value=float("inf"))
+        along = padded[..., :cols].clone()
+        for dx in range(1, 2 * rx + 1):
+            torch.minimum(along, padded[..., dx : dx + cols], out=along)
+        # ry rows of inf above and below: the row reads need no bounds test.
+        along = F.pad(along, (0, 0, ry, ry), value=float("inf")).reshape(batch, (rows + 2 * ry) * cols)
+        nearest = along.gather(1, pixel)  # dy = -ry: row - ry + ry
+        for dy in range(1, 2 * ry + 1):
+            torch.minimum(nearest, along.gather(1, pixel + dy * cols), out=nearest)
         return inside & (z > nearest * (1.0 + float(rel_tolerance)) + float(abs_tolerance_m))
