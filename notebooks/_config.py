@@ -97,25 +97,36 @@ FIGURES_DIR = Path(os.environ["FUSESEG_FIGURES_DIR"]) if os.environ.get("FUSESEG
 def save_figure(fig: Any, name: str, dpi: int = 100) -> Path | None:
     """Write ``fig`` (a matplotlib figure) to ``FIGURES_DIR/<name>.png`` if ``FUSESEG_FIGURES_DIR`` is set.
 
-    The PNG is re-encoded with an adaptive 256-colour palette when it would exceed :data:`MAX_FIGURE_BYTES`.
+    A PNG that would exceed :data:`MAX_FIGURE_BYTES` is re-encoded with an adaptive 256-colour palette, then, if
+    still too large, rendered at lower resolutions until it fits.
 
     Returns:
         the path written, or ``None`` when no figure folder is set.
     """
     if FIGURES_DIR is None:
         return None
-    from PIL import Image  # matplotlib's own dependency
-
     FIGURES_DIR.mkdir(parents=True, exist_ok=True)
     path = FIGURES_DIR / f"{name}.png"
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=dpi, bbox_inches="tight")
-    data = buffer.getvalue()
-    if len(data) > MAX_FIGURE_BYTES:
-        buffer.seek(0)
-        image = Image.open(buffer).convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT)
-        out = io.BytesIO()
-        image.save(out, format="png", optimize=True)
-        data = out.getvalue()
+    data = b""
+    for resolution in (dpi, int(dpi * 0.8), int(dpi * 0.64), int(dpi * 0.5)):
+        data = _png(fig, resolution, palette=False)
+        if len(data) > MAX_FIGURE_BYTES:
+            data = _png(fig, resolution, palette=True)
+        if len(data) <= MAX_FIGURE_BYTES:
+            break
     path.write_bytes(data)
     return path
+
+
+def _png(fig: Any, dpi: int, palette: bool) -> bytes:
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=dpi, bbox_inches="tight")
+    if not palette:
+        return buffer.getvalue()
+    from PIL import Image  # matplotlib's own dependency
+
+    buffer.seek(0)
+    image = Image.open(buffer).convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT)
+    out = io.BytesIO()
+    image.save(out, format="png", optimize=True)
+    return out.getvalue()
