@@ -24,6 +24,9 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m pytest benchmarks --benchmark-enable --benchmark-only --benchmark-json=benchmarks/latest.json
 
+figures: $(STAMP)
+	$(PY) scripts/make_figures.py
+
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
