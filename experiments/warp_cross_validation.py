@@ -293,7 +293,7 @@ def figure(frames: list[Frame], table: dict, path: Path) -> None:
         axis.grid(True, which="both", alpha=0.3)
     ax2.legend(fontsize=7, ncol=2)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    fig.savefig(path, dpi=72)  # a photo in a PNG: keep the committed file small
 
 
 def markdown(
