@@ -188,8 +188,8 @@ def main() -> None:
         mini_args = ["--range-width", "32", "--image-scale", "0.125", "--repeats", "1", "--warmup", "0"]
         full_args = ["--range-width", "32", "--image-scale", "0.125", "--repeats", "1", "--warmup", "0"]
     else:
-        mini_args = ["--range-width", "128", "--image-scale", "0.25", "--no-crf", "--repeats", "10", "--warmup", "2"]
-        full_args = ["--repeats", "5", "--warmup", "1"]
+        mini_args = ["--range-width", "128", "--image-scale", "0.5", "--no-crf", "--repeats", "10", "--warmup", "2"]
+        full_args = ["--repeats", "7", "--warmup", "1"]
     bench_mini = bench(f"{tag}_bench_small", [*mini_args, "--threads", "1"], logs)
     bench_full = bench(f"{tag}_bench_full", [*full_args, "--threads", "2"], logs)
 
@@ -308,7 +308,7 @@ def write_report(
         "## Runtime",
         "",
         f"`fuseseg bench` on the bundled KITTI frame 000000, median of the timed forward passes: small = "
-        f"{bench_small['device']}, 64 x 128 range image, 1/4 image, no CRF (the miniature's models); full = "
+        f"{bench_small['device']}, 64 x 128 range image, 1/2 image, no CRF (the miniature's models); full = "
         f"{bench_full['device']}, 64 x 512, full 375 x 1242 image, with the CRF (the paper's models). A CPU shared "
         "with other jobs: the numbers are noisy, and they are not comparable with the paper's GPU milliseconds "
         "except in their ratios.",

@@ -9,7 +9,7 @@ data:
   synthetic_val_samples: 12
   synthetic_options: {azimuth_steps: 1044, pedestrians: [2, 6], cyclists: [2, 5], mannequins: [2, 6]}
   range_width: 128
-  image_scale: 0.25
+  image_scale: 0.5
 model:
   crf: false
 optim:

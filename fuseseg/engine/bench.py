@@ -2,7 +2,7 @@
 
 The input is a real frame: the bundled KITTI object frame 000000 (its range image, camera image and the ~19k
 correspondences), replicated to the batch size. Each configuration runs ``warmup`` forward passes, then
-``repeats`` timed ones; on CUDA every timing is bracketed by ``torch.cuda.synchronize()`` so that it measures the
+``repeats`` timed ones, interleaved over the configurations (round by round); on CUDA every timing is bracketed by ``torch.cuda.synchronize()`` so that it measures the
 kernels, not their launch. The time covers the whole forward pass of the model, FuseSeg's per-frame spline fit
 (control point selection and the linear solve) included; data loading and the projection are not included.
 """
@@ -44,6 +44,27 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+def _stats(times: list[float]) -> dict[str, float]:
+    times = sorted(times)
+    return {
+        "median_ms": statistics.median(times),
+        "p90_ms": times[min(len(times) - 1, round(0.9 * (len(times) - 1)))],
+        "mean_ms": statistics.fmean(times),
+        "min_ms": times[0],
+        "repeats": len(times),
+    }
+
+
+@torch.no_grad()
+def _time_once(model: torch.nn.Module, inputs: dict[str, Any], device: torch.device, amp: torch.dtype | None) -> float:
+    _sync(device)
+    start = time.perf_counter()
+    with amp_context(amp, device):
+        model(**inputs)
+    _sync(device)
+    return 1000.0 * (time.perf_counter() - start)
+
+
 @torch.no_grad()
 def time_model(
     model: torch.nn.Module,
@@ -57,26 +78,8 @@ def time_model(
     model = model.to(device).eval()
     inputs = model_inputs(batch, device)
     for _ in range(warmup):
-        with amp_context(amp, device):
-            model(**inputs)
-    _sync(device)
-    times = []
-    for _ in range(repeats):
-        _sync(device)
-        start = time.perf_counter()
-        with amp_context(amp, device):
-            model(**inputs)
-        _sync(device)
-        times.append(1000.0 * (time.perf_counter() - start))
-    times.sort()
-    p90 = times[min(len(times) - 1, round(0.9 * (len(times) - 1)))]
-    return {
-        "median_ms": statistics.median(times),
-        "p90_ms": p90,
-        "mean_ms": statistics.fmean(times),
-        "min_ms": times[0],
-        "repeats": repeats,
-    }
+        _time_once(model, inputs, device, amp)
+    return _stats([_time_once(model, inputs, device, amp) for _ in range(repeats)])
 
 
 def benchmark(
@@ -95,21 +98,33 @@ def benchmark(
 ) -> list[dict[str, Any]]:
     """Time every variant (FuseSeg variants with 48 control points), then ``fuseseg`` per control-point count.
 
+    The timed repeats are interleaved: each round times every configuration once, so that a slow spell of a
+    shared machine (another job starting) slows every configuration alike instead of one of them.
+
     Returns:
-        One row per measurement: ``method``, ``variant``, ``num_control_points`` and the latency figures.
+        One row per configuration: ``method``, ``variant``, ``num_control_points`` and the latency figures.
     """
     batch = bench_input(range_width, image_scale, batch_size)
+    inputs = model_inputs(batch, device)
     runs: list[tuple[str, str, int | None]] = [(v, v, 48 if v.startswith("fuseseg") else None) for v in variants]
     runs += [(f"fuseseg, {k} control points", "fuseseg", k) for k in control_points]
-    rows = []
-    for method, variant, k in runs:
+    models = []
+    for _, variant, k in runs:
         seed_everything(0)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             model = build_from_config(ModelConfig(variant=variant, crf=crf, num_control_points=k or 48))
-        timing = time_model(model, batch, device, repeats, warmup, amp)
-        row = {"method": method, "variant": variant, "num_control_points": k, **timing}
-        rows.append(row)
+        models.append(model.to(device).eval())
+        for _ in range(warmup):
+            _time_once(models[-1], inputs, device, amp)
+    times: list[list[float]] = [[] for _ in runs]
+    for _ in range(repeats):
+        for i, model in enumerate(models):
+            times[i].append(_time_once(model, inputs, device, amp))
+    rows = []
+    for (method, variant, k), t in zip(runs, times):
+        timing = _stats(t)
+        rows.append({"method": method, "variant": variant, "num_control_points": k, **timing})
         if progress:
             print(f"{method:32s} median {timing['median_ms']:8.1f} ms   p90 {timing['p90_ms']:8.1f} ms", flush=True)
     return rows
