@@ -228,7 +228,7 @@ def write_report(
     lines = [
         "# FuseSeg experiments in miniature (synthetic scenes, 2 CPU cores)",
         "",
-        f"Made by `{cmd}` (wall time {wall / 60:.0f} min on 2 shared CPU cores), preset "
+        f"Made by `{cmd}` (wall time {wall / 60:.0f} min on 2 shared CPU cores; code as of this file's commit), preset "
         "`fuseseg/configs/miniature.yaml`: "
         f"{d.synthetic_train_samples} training / {d.synthetic_val_samples} validation synthetic scenes, range image "
         f"64 x {d.range_width}, camera image at {d.image_scale:g} scale, no CRF, AdamW {cfg.optim.lr:g} halved every "

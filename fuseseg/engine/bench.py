@@ -2,9 +2,10 @@
 
 The input is a real frame: the bundled KITTI object frame 000000 (its range image, camera image and the ~19k
 correspondences), replicated to the batch size. Each configuration runs ``warmup`` forward passes, then
-``repeats`` timed ones, interleaved over the configurations (round by round); on CUDA every timing is bracketed by ``torch.cuda.synchronize()`` so that it measures the
-kernels, not their launch. The time covers the whole forward pass of the model, FuseSeg's per-frame spline fit
-(control point selection and the linear solve) included; data loading and the projection are not included.
+``repeats`` timed ones, interleaved over the configurations (round by round); on CUDA every timing is bracketed
+by ``torch.cuda.synchronize()`` so that it measures the kernels, not their launch. The time covers the whole
+forward pass of the model, FuseSeg's per-frame spline fit (control point selection and the linear solve)
+included; data loading and the projection are not included.
 """
 
 from __future__ import annotations
