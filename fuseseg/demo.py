@@ -135,8 +135,8 @@ def run_demo(out: str | Path = "demo_out", budget_min: float = 9.0, quick: bool 
     out.mkdir(parents=True, exist_ok=True)
     _say(
         f"fuseseg demo: trains sqseg and fuseseg on generated street scenes on the CPU and compares them.\n"
-        f"It finishes in under 10 minutes on 2 CPU cores (hard budget {budget_min:g} min; measured about 9 min on "
-        f"2 shared cores). Output: {out.resolve()}"
+        f"It finishes in under 10 minutes on 2 CPU cores (measured: 4.5 min on 2 shared cores; each training run is "
+        f"capped so that the whole demo stays within {budget_min:g} min). Output: {out.resolve()}"
     )
     overrides = [f"data.cache_dir={out / 'cache'}"] + (_quick_overrides() if quick else [])
     base = load_config("demo", overrides)

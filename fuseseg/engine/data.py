@@ -1,7 +1,9 @@
 """Data sets from a :class:`~fuseseg.config.DataConfig`: source, split, image scaling, caching, augmentation.
 
 The pipeline of one sample is ``source -> prepare (image scaling, point lists dropped) -> [cache] -> augment``.
-Everything before the augmentation is deterministic, so it may be cached in memory or on disk; the augmentation
+Everything before the augmentation is deterministic, so it may be cached in memory or on disk (the disk cache is
+keyed by the data settings and by a hash of the code that makes the samples, so an updated loader or generator
+never serves stale frames); the augmentation
 (:class:`fuseseg.data.PairedAugmentation`, seeded by seed, epoch and frame name) runs afresh every epoch.
 
 Training and evaluation count range-image pixels (SqueezeSeg's definition), so the per-point lists (``points``,
@@ -245,15 +247,28 @@ def source_dataset(cfg: DataConfig, split: str) -> Dataset:
     raise ValueError(f"unknown data source {cfg.source!r}")
 
 
-def _cache_key(cfg: DataConfig, split: str) -> str:
-    from fuseseg import __version__
+def _code_fingerprint() -> str:
+    """Hash of the code that makes a sample (loaders, generator, geometry, preparation): new code misses the cache."""
+    import fuseseg.data
+    import fuseseg_geo
 
+    digest = hashlib.sha1()
+    for package in (fuseseg.data, fuseseg_geo):
+        root = Path(package.__file__).parent
+        for path in sorted(root.rglob("*.py")):
+            digest.update(str(path.relative_to(root)).encode())
+            digest.update(path.read_bytes())
+    digest.update(Path(__file__).read_bytes())  # the preparation (image scaling, point dropping) is defined here
+    return digest.hexdigest()
+
+
+def _cache_key(cfg: DataConfig, split: str) -> str:
     relevant = {
         k: v
         for k, v in vars(cfg).items()
         if k not in ("augment", "flip_p", "color_jitter", "num_workers", "cache", "cache_dir")
     }
-    text = json.dumps({"split": split, "cfg": relevant, "version": __version__}, sort_keys=True, default=str)
+    text = json.dumps({"split": split, "cfg": relevant, "code": _code_fingerprint()}, sort_keys=True, default=str)
     return hashlib.sha1(text.encode()).hexdigest()[:12]
 
 
