@@ -24,7 +24,7 @@ import torch
 from torch import Tensor
 
 from fuseseg_geo._checks import as_tensor
-from fuseseg_geo.beams import beam_ids_from_scan_order
+from fuseseg_geo.beams import beam_ids_from_scan_order, median_beam_elevations
 from fuseseg_geo.sensors import SensorSpec
 
 __all__ = ["RangeImage", "RangeProjector"]
@@ -260,11 +260,8 @@ class RangeProjector:
                 f"{self.height}. For shuffled or ego-motion corrected points pass beam_ids, or use "
                 "RangeProjector(..., beam_source='table')."
             )
-        xyz = points[:, :3].to(torch.float64)
-        elevation = torch.atan2(xyz[:, 2], xyz[:, :2].norm(dim=1))
-        finite = torch.isfinite(elevation)
-        medians = torch.stack([elevation[(ids == b) & finite].median() for b in range(found)])
-        if not bool((medians[1:] < medians[:-1]).all()):
+        medians = median_beam_elevations(points, ids)
+        if not bool(np.all(medians[1:] < medians[:-1])):
             raise ValueError(
                 "points do not look like a sweep in scan order: the median elevations of the recovered beams do "
                 "not decrease from beam 0 (top) down. Pass beam_ids or use beam_source='table'."
