@@ -10,6 +10,11 @@ FuseSeg graph cannot contain the warp's fit. The deployment recipe splits the mo
 2. inside the graph (:class:`FuseSegGraph`): rebuild the spline from those tensors, evaluate it at the range
    feature pixels, ``grid_sample`` the RGB features, and run both branches and the CRF.
 
+The warp options ``warp_sampler="edge_aware"`` and ``warp_occlusion="drop"`` change only the fit (pass the batch's
+``calibration`` to :func:`graph_inputs` for the latter), so they export like the paper's warp. ``warp_mode="hybrid"``
+does not: its field carries a per-pixel grid of exact positions that the graph's rebuilt spline would drop, so
+:func:`inference_graph` and :func:`graph_inputs` refuse it.
+
 SqueezeSeg needs no split: :class:`SqueezeSegGraph` takes ``(range_image, mask)`` (plus image and correspondences
 for ``sqseg_rgb``). Shapes are static: export once per frame size.
 
@@ -102,10 +107,19 @@ class FuseSegGraph(nn.Module):
         return self.model.forward_fitted(range_image, mask, image, field)
 
 
+def _check_exportable(model: FuseSeg) -> None:
+    if model.warp.mode != "spline":
+        raise ValueError(
+            f"FuseSeg with warp_mode={model.warp.mode!r} does not export: the graph rebuilds the spline from its "
+            "tensors, without the hybrid's per-pixel exact positions (export a warp_mode='spline' model)"
+        )
+
+
 def inference_graph(model: nn.Module) -> nn.Module:
     """Wrap a model of :func:`~fuseseg.models.factory.build_model` for export (the wrapper shares its weights)."""
     # The wrapper takes the model's mode: a fresh nn.Module starts in training mode, which exporters warn about.
     if isinstance(model, FuseSeg):
+        _check_exportable(model)
         return FuseSegGraph(model).train(model.training)
     if isinstance(model, SqueezeSeg):
         return SqueezeSegGraph(model).train(model.training)
@@ -130,22 +144,27 @@ def graph_inputs(
     corr_range_xy: Tensor | None = None,
     corr_image_xy: Tensor | None = None,
     corr_mask: Tensor | None = None,
+    *,
+    calibration: Tensor | None = None,
 ) -> tuple[Tensor, ...]:
     """The positional inputs of ``inference_graph(model)`` for one batch; does the fit for FuseSeg.
 
     Args:
         model: a SqueezeSeg or FuseSeg.
         range_image, mask, image, corr_range_xy, corr_image_xy, corr_mask: the model contract's tensors.
+        calibration: ``(B, 3, 4)`` LiDAR -> image projection, needed by a FuseSeg with ``warp_occlusion="drop"``
+            (see :meth:`~fuseseg.models.fuseseg.FuseSeg.fit`); ignored otherwise.
 
     Returns:
         ``(range_image, mask)`` for SqueezeSeg; for FuseSeg ``(range_image, mask, image, *spline_tensors(fit))``.
     """
     if isinstance(model, FuseSeg):
+        _check_exportable(model)
         if image is None or corr_range_xy is None or corr_image_xy is None:
             raise ValueError("FuseSeg's graph inputs need image, corr_range_xy and corr_image_xy")
         if corr_mask is None:
             corr_mask = torch.ones(corr_range_xy.shape[:2], dtype=torch.bool, device=corr_range_xy.device)
-        field = model.fit(corr_range_xy, corr_image_xy, corr_mask)
+        field = model.fit(corr_range_xy, corr_image_xy, corr_mask, range_image=range_image, calibration=calibration)
         return (range_image, mask, image, *spline_tensors(field))
     if isinstance(model, SqueezeSeg):
         if model.point_colors:

@@ -33,6 +33,16 @@ MobileNetV2 (``features[0, 2, 4, 7, 14]``):
 
 Keeping all 64 rows in every stage would cost 6.1 GMAC in the RGB branch; this mapping costs 2.6 GMAC, close to
 FuseSeg's MobileNetV2 on the 375 x 1242 image (2.8 GMAC), as the paper's equal runtimes (20 ms each) suggest.
+
+Warp options beyond the paper (``warp_sampler``, ``warp_occlusion``, ``warp_mode``; defaults the paper's, see
+:class:`fuseseg_geo.SplineWarp`): what they need, :meth:`FuseSeg.fit` derives from the model's inputs. Each
+correspondence's range-frame position ``corr_range_xy`` lies in range pixel ``(floor(y), floor(x))``, whose channels
+hold its point (:func:`correspondence_channels`): ``warp_sampler="edge_aware"`` takes the LiDAR range there
+(channel 3, :func:`correspondence_range`), ``warp_occlusion="drop"`` the camera depth, the third row of the sample's
+``calibration`` ``P`` applied to ``[x, y, z, 1]`` (:func:`correspondence_depth`, the depth
+:meth:`fuseseg_geo.LidarCameraCalibration.correspondences` computes). The calibration is not one of the six
+forward tensors of the model contract: pass it as ``calibration=`` (or in the batch mapping); the application
+does so for the models whose :attr:`FuseSeg.needs_calibration` is true.
 """
 
 from __future__ import annotations
@@ -51,12 +61,90 @@ from fuseseg.models.mobilenetv2 import LAYER_CHANNELS, MobileNetV2
 from fuseseg.models.squeezeseg import FUSABLE_LAYERS, SqueezeSeg
 from fuseseg_geo import PolyharmonicSpline, SplineWarp
 
-__all__ = ["PAPER_FUSED_LAYERS", "RANGE_VIEW_STRIDES", "FuseSeg"]
+__all__ = [
+    "PAPER_FUSED_LAYERS",
+    "RANGE_VIEW_STRIDES",
+    "WARP_MODES",
+    "WARP_OCCLUSIONS",
+    "WARP_SAMPLERS",
+    "FuseSeg",
+    "correspondence_channels",
+    "correspondence_depth",
+    "correspondence_range",
+]
 
 #: The paper's fusion: range-branch layer -> MobileNetV2 ``features`` index whose output is concatenated after it.
 PAPER_FUSED_LAYERS: dict[str, int] = {"fire2": 6, "fire4": 13, "fire7": 18}
 #: MobileNetV2 strides of FuseSeg R-RGB (see the module docstring).
 RANGE_VIEW_STRIDES: tuple[tuple[int, int], ...] = ((1, 1), (1, 2), (1, 2), (2, 2), (2, 2))
+#: Values of the warp options, the paper's first (:class:`fuseseg_geo.SplineWarp`'s ``sampler``, ``occlusion``,
+#: ``mode``).
+WARP_SAMPLERS: tuple[str, ...] = ("fps", "edge_aware")
+WARP_OCCLUSIONS: tuple[str, ...] = ("keep", "drop")
+WARP_MODES: tuple[str, ...] = ("spline", "hybrid")
+#: Channel of the LiDAR range in the range image (x, y, z, range, intensity).
+RANGE_CHANNEL = 3
+
+
+def correspondence_channels(range_image: Tensor, corr_range_xy: Tensor) -> Tensor:
+    """The range image's channels at each correspondence's range pixel ``(floor(y), floor(x))``.
+
+    Args:
+        range_image: ``(B, C, H, W)``.
+        corr_range_xy: ``(B, M, 2)`` range-frame positions (corner convention); positions outside the frame
+            (e.g. padding) are clamped to its border pixels, non-finite ones read pixel ``(0, 0)``.
+
+    Returns:
+        ``(B, C, M)``.
+    """
+    if range_image.ndim != 4:
+        raise ValueError(f"Invalid shape for range_image, expected BxCxHxW. Got {tuple(range_image.shape)}")
+    if corr_range_xy.ndim != 3 or corr_range_xy.shape[-1] != 2 or corr_range_xy.shape[0] != range_image.shape[0]:
+        raise ValueError(
+            f"Invalid shape for corr_range_xy, expected {range_image.shape[0]}xMx2. Got {tuple(corr_range_xy.shape)}"
+        )
+    batch, channels, height, width = range_image.shape
+    xy = torch.nan_to_num(corr_range_xy.detach(), nan=0.0, posinf=0.0, neginf=0.0)
+    cols = xy[..., 0].clamp(0, width - 1).floor().long()
+    rows = xy[..., 1].clamp(0, height - 1).floor().long()
+    flat = (rows * width + cols)[:, None, :].expand(-1, channels, -1)
+    return torch.gather(range_image.reshape(batch, channels, height * width), 2, flat)
+
+
+def correspondence_range(range_image: Tensor, corr_range_xy: Tensor) -> Tensor:
+    """``(B, M)`` LiDAR range of each correspondence: the range channel at its range pixel."""
+    return correspondence_channels(range_image, corr_range_xy)[:, RANGE_CHANNEL]
+
+
+def correspondence_depth(range_image: Tensor, corr_range_xy: Tensor, calibration: Tensor) -> Tensor:
+    """``(B, M)`` camera depth of each correspondence's point: ``P[2] @ [x, y, z, 1]``.
+
+    Args:
+        range_image: ``(B, 5, H, W)`` raw x, y, z, range, intensity.
+        corr_range_xy: ``(B, M, 2)`` range-frame positions.
+        calibration: ``(B, 3, 4)`` LiDAR -> image projection of each sample (the batch's ``calibration``); its
+            image scaling and flips leave the third row, the depth, as it is.
+
+    Returns:
+        the depth in ``range_image``'s dtype, computed in float64 as
+        :meth:`fuseseg_geo.LidarCameraCalibration.project` does.
+    """
+    batch = range_image.shape[0]
+    if not isinstance(calibration, Tensor):
+        raise TypeError(f"calibration must be a torch.Tensor, got {type(calibration).__name__}")
+    if tuple(calibration.shape) != (batch, 3, 4):
+        raise ValueError(
+            f"Invalid shape for calibration, expected {batch}x3x4 (the LiDAR -> image projection of each sample). "
+            f"Got {tuple(calibration.shape)}"
+        )
+    if not calibration.is_floating_point():
+        raise TypeError(f"calibration must be a floating point tensor, got dtype {calibration.dtype}")
+    if calibration.device != range_image.device:
+        raise ValueError(f"calibration is on {calibration.device}, expected {range_image.device} (that of range_image)")
+    xyz = correspondence_channels(range_image[:, :3], corr_range_xy).to(torch.float64)  # (B, 3, M)
+    row = calibration[:, 2].to(torch.float64)  # (B, 4)
+    depth = (xyz * row[:, :3, None]).sum(1) + row[:, 3:]
+    return depth.to(range_image.dtype)
 
 
 class FuseSeg(nn.Module):
@@ -77,12 +165,19 @@ class FuseSeg(nn.Module):
         crf: apply the recurrent CRF.
         crf_iterations: mean-field iterations (FACTS: 3).
         dropout: drop probability before conv14 (FACTS: keep 0.5).
+        warp_sampler: control points of the warp: ``"fps"`` (the paper) or ``"edge_aware"`` (on both sides of
+            range discontinuities; :meth:`fit` takes the range from ``range_image``).
+        warp_occlusion: ``"keep"`` (the paper) or ``"drop"`` (correspondences hidden from the camera take no part
+            in the fit; :meth:`fit` needs ``range_image`` and ``calibration`` for their camera depth).
+        warp_mode: ``"spline"`` (the paper) or ``"hybrid"`` (the correspondences' exact positions where they are
+            dense, the spline elsewhere; not exportable, see :mod:`fuseseg.models.export`).
 
     Shape:
         - range_image: ``(B, 5, 64, W)`` raw x, y, z, range, intensity, ``W`` a multiple of 16
         - mask: ``(B, 64, W)`` bool
         - image: ``(B, 3, Hi, Wi)`` RGB in [0, 1], ``Hi, Wi >= 32`` for ``rgb_input="image"``
         - corr_range_xy, corr_image_xy: ``(B, M, 2)``; corr_mask: ``(B, M)`` bool (padding false)
+        - calibration (keyword, only for ``warp_occlusion="drop"``): ``(B, 3, 4)``
         - Output: ``(B, num_classes, 64, W)`` logits
 
     Example:
@@ -109,8 +204,18 @@ class FuseSeg(nn.Module):
         crf: bool = True,
         crf_iterations: int = 3,
         dropout: float = 0.5,
+        warp_sampler: Literal["fps", "edge_aware"] = "fps",
+        warp_occlusion: Literal["keep", "drop"] = "keep",
+        warp_mode: Literal["spline", "hybrid"] = "spline",
     ) -> None:
         super().__init__()
+        for name, value, allowed in (
+            ("warp_sampler", warp_sampler, WARP_SAMPLERS),
+            ("warp_occlusion", warp_occlusion, WARP_OCCLUSIONS),
+            ("warp_mode", warp_mode, WARP_MODES),
+        ):
+            if value not in allowed:
+                raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}. Got {value!r}")
         if isinstance(fused_layers, Mapping):
             fusion = {str(k): int(v) for k, v in fused_layers.items()}
         else:
@@ -148,20 +253,53 @@ class FuseSeg(nn.Module):
             include_classifier=False,
             strides=(2, 2, 2, 2, 2) if rgb_input == "image" else RANGE_VIEW_STRIDES,
         )
-        self.warp = SplineWarp(num_control_points=num_control_points, order=order, regularization=regularization)
+        self.warp = SplineWarp(
+            num_control_points=num_control_points,
+            order=order,
+            regularization=regularization,
+            sampler=warp_sampler,
+            occlusion=warp_occlusion,
+            mode=warp_mode,
+        )
         self.num_control_points = num_control_points
         self.order = order
 
-    def fit(self, corr_range_xy: Tensor, corr_image_xy: Tensor, corr_mask: Tensor | None = None) -> PolyharmonicSpline:
+    @property
+    def needs_calibration(self) -> bool:
+        """Whether :meth:`fit` needs the batch's ``calibration`` (``warp_occlusion="drop"``: the camera depth)."""
+        return self.warp.occlusion == "drop"
+
+    @property
+    def needs_range_image(self) -> bool:
+        """Whether :meth:`fit` needs ``range_image`` (the range or the points of the correspondences)."""
+        return self.warp.sampler == "edge_aware" or self.warp.occlusion == "drop"
+
+    def fit(
+        self,
+        corr_range_xy: Tensor,
+        corr_image_xy: Tensor,
+        corr_mask: Tensor | None = None,
+        *,
+        range_image: Tensor | None = None,
+        calibration: Tensor | None = None,
+    ) -> PolyharmonicSpline:
         """Fit the warp range frame -> image frame once for the batch (FACTS "The feature warp").
 
         Args:
             corr_range_xy: ``(B, M, 2)`` range-frame positions (target).
             corr_image_xy: ``(B, M, 2)`` image-frame positions (source).
             corr_mask: ``(B, M)`` bool.
+            range_image: ``(B, 5, 64, W)`` raw; needed by ``warp_sampler="edge_aware"`` (the range of each
+                correspondence) and ``warp_occlusion="drop"`` (its point), ignored otherwise.
+            calibration: ``(B, 3, 4)`` LiDAR -> image projection of each sample (the batch's ``calibration``);
+                needed by ``warp_occlusion="drop"`` (the camera depth of each correspondence), ignored otherwise.
 
         Returns:
-            The fitted spline; pass it as ``field=`` to :meth:`forward` or to :meth:`forward_fitted`.
+            The fitted spline (a :class:`fuseseg_geo.hybrid.HybridField` with ``warp_mode="hybrid"``); pass it as
+            ``field=`` to :meth:`forward` or to :meth:`forward_fitted`.
+
+        Raises:
+            ValueError: an option's input is missing, naming it and the option.
         """
         if corr_range_xy.shape[1] == 0:
             # A batch without any correspondence (e.g. SqueezeSeg .npy frames, which carry no camera): one masked
@@ -171,7 +309,26 @@ class FuseSeg(nn.Module):
             corr_range_xy = corr_range_xy.new_zeros(batch, 1, 2)
             corr_image_xy = corr_image_xy.new_zeros(batch, 1, 2)
             corr_mask = torch.zeros(batch, 1, dtype=torch.bool, device=corr_range_xy.device)
-        return self.warp.fit(corr_range_xy, corr_image_xy, corr_mask)
+        if not self.needs_range_image:  # the paper's configuration: the correspondences alone
+            return self.warp.fit(corr_range_xy, corr_image_xy, corr_mask)
+        options = f"warp_sampler={self.warp.sampler!r}, warp_occlusion={self.warp.occlusion!r}"
+        if range_image is None:
+            raise ValueError(
+                f"FuseSeg.fit with {options} needs range_image (B, 5, H, W): the range and the point of each "
+                "correspondence are read at its range pixel"
+            )
+        target_range = depth = None
+        if self.warp.sampler == "edge_aware":
+            target_range = correspondence_range(range_image, corr_range_xy).to(corr_range_xy.dtype)
+        if self.warp.occlusion == "drop":
+            if calibration is None:
+                raise ValueError(
+                    "warp_occlusion='drop' needs the camera depth of each correspondence: pass calibration, the "
+                    "(B, 3, 4) LiDAR -> image projection of each sample (the batch's 'calibration' entry), to "
+                    "FuseSeg.fit / forward"
+                )
+            depth = correspondence_depth(range_image, corr_range_xy, calibration).to(corr_range_xy.dtype)
+        return self.warp.fit(corr_range_xy, corr_image_xy, corr_mask, depth=depth, target_range=target_range)
 
     def _rgb_features(self, image: Tensor, field: PolyharmonicSpline, range_size: tuple[int, int]) -> list[Tensor]:
         if self.rgb_input == "range_view":
@@ -223,6 +380,7 @@ class FuseSeg(nn.Module):
         corr_mask: Tensor | None = None,
         *,
         field: PolyharmonicSpline | None = None,
+        calibration: Tensor | None = None,
     ) -> Tensor:
         """Segment a range image with the RGB image fused in.
 
@@ -234,10 +392,14 @@ class FuseSeg(nn.Module):
             corr_image_xy: ``(B, M, 2)`` image-frame positions.
             corr_mask: ``(B, M)`` bool (``None``: all valid).
             field: a spline fitted beforehand by :meth:`fit` (then the correspondences are not needed).
+            calibration: ``(B, 3, 4)`` LiDAR -> image projection, for ``warp_occlusion="drop"`` (see :meth:`fit`);
+                a batch mapping's ``calibration`` entry is used when this is not given.
 
         Returns:
             ``(B, num_classes, 64, W)`` logits.
         """
+        if isinstance(range_image, Mapping) and calibration is None:
+            calibration = range_image.get("calibration")
         args = unpack_batch(range_image, mask, image, corr_range_xy, corr_image_xy, corr_mask)
         sh, sw = self.rgb_branch.total_stride if self.rgb_input == "image" else (1, 1)
         inp = check_inputs(
@@ -249,7 +411,13 @@ class FuseSeg(nn.Module):
         assert inp.image is not None  # for the type checker: needs_image guarantees it
         if field is None:
             assert inp.corr_range_xy is not None and inp.corr_image_xy is not None
-            field = self.fit(inp.corr_range_xy, inp.corr_image_xy, inp.corr_mask)
+            field = self.fit(
+                inp.corr_range_xy,
+                inp.corr_image_xy,
+                inp.corr_mask,
+                range_image=inp.range_image,
+                calibration=calibration,
+            )
         elif not isinstance(field, PolyharmonicSpline):
             raise TypeError(
                 f"field must be a fuseseg_geo.PolyharmonicSpline (from FuseSeg.fit), got {type(field).__name__}"

@@ -86,3 +86,26 @@ def test_export_errors(models: dict, graph_args: dict, tmp_path: Path) -> None:
         inference_graph(torch.nn.Linear(2, 2))
     with pytest.raises(ValueError, match="need image"):
         graph_inputs(models["fuseseg"], *graph_args["sqseg"])
+
+
+def test_warp_options_export(kitti_batch: dict, calibrate) -> None:
+    """The edge-aware sampler and occlusion dropping change only the fit: their graph equals the eager model (and
+    its fit is not the paper's); the hybrid's field does not fit in the graph, so it is refused."""
+    inputs = {k: kitti_batch[k] for k in INPUTS}
+    calibration = kitti_batch["calibration"]
+    model = calibrate(build_model("fuseseg", warp_sampler="edge_aware", warp_occlusion="drop"), **inputs,
+                      calibration=calibration)  # fmt: skip
+    args = graph_inputs(model, *inputs.values(), calibration=calibration)
+    with torch.no_grad():
+        eager = model(**inputs, calibration=calibration)
+        graph = inference_graph(model)(*args)
+    torch.testing.assert_close(graph, eager, rtol=0, atol=0)
+    paper = graph_inputs(build_model("fuseseg").eval(), *inputs.values())
+    assert not torch.equal(args[3], paper[3])  # the control points (centers) differ from the paper's
+    with pytest.raises(ValueError, match="warp_occlusion='drop' needs the camera depth"):
+        graph_inputs(model, *inputs.values())
+    hybrid = build_model("fuseseg", warp_mode="hybrid").eval()
+    with pytest.raises(ValueError, match="warp_mode='hybrid' does not export"):
+        graph_inputs(hybrid, *inputs.values())
+    with pytest.raises(ValueError, match="warp_mode='hybrid' does not export"):
+        inference_graph(hybrid)

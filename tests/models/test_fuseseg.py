@@ -1,5 +1,6 @@
 """FuseSeg and FuseSeg R-RGB: shapes and parameter counts on the real KITTI frame, the one fit per batch, squeeze
-before warp, gradients through the warp, other widths and sensors, bad input."""
+before warp, gradients through the warp, other widths and sensors, the warp options and what their fit derives from
+the inputs, bad input."""
 
 from __future__ import annotations
 
@@ -10,7 +11,8 @@ import torch
 
 from fuseseg.models import FuseSeg, MobileNetV2, SqueezeSeg, build_model
 from fuseseg.models.export import spline_tensors
-from fuseseg_geo import LidarCameraCalibration, RangeProjector, samples
+from fuseseg.models.fuseseg import correspondence_depth, correspondence_range
+from fuseseg_geo import HybridField, LidarCameraCalibration, PolyharmonicSpline, RangeProjector, SplineWarp, samples
 
 INPUTS = ("range_image", "mask", "image", "corr_range_xy", "corr_image_xy", "corr_mask")
 SQUEEZESEG = 906_340
@@ -281,3 +283,167 @@ class TestFactory:
             build_model("sqseg", num_control_points=48)
         with pytest.raises(TypeError, match="rgb_input"):
             build_model("fuseseg_rrgb", rgb_input="image")
+
+
+def kitti_reference(sample: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """Range and camera depth of a sample's correspondences, from the raw sweep and the calibration file.
+
+    Independent of the range image's channels: the point shown in each range pixel (``index``), its distance
+    from the sensor, and ``LidarCameraCalibration.project`` of it.
+    """
+    calib = LidarCameraCalibration.from_kitti_object(
+        samples.kitti_object_root() / "training" / "calib" / f"{sample['name']}.txt"
+    )
+    rows, cols = torch.nonzero(sample["mask"], as_tuple=True)  # row-major, as the correspondences are ordered
+    points = sample["points"][sample["index"][rows, cols], :3].double()
+    uv, depth = calib.project(points)
+    image_xy = uv + 0.5
+    size = torch.tensor([sample["image"].shape[2], sample["image"].shape[1]], dtype=torch.float64)
+    inside = (depth > 0) & (image_xy >= 0).all(1) & (image_xy < size).all(1)
+    # The sample's correspondences are exactly these pixels: then the i-th reference is the i-th correspondence.
+    expected_xy = torch.stack([cols, rows], 1)[inside].float() + 0.5
+    assert torch.equal(sample["corr_range_xy"], expected_xy)
+    return points[inside].norm(dim=1), depth[inside]
+
+
+class TestWarpOptions:
+    """warp_sampler / warp_occlusion / warp_mode (beyond the paper): they reach SplineWarp, the fit gets the
+    range and the camera depth of every correspondence, and the defaults are the paper's warp, bit for bit."""
+
+    OPTIONS = {"warp_sampler": "edge_aware", "warp_occlusion": "drop", "warp_mode": "hybrid"}
+
+    @pytest.mark.parametrize("name", ["fuseseg", "fuseseg_rrgb"])
+    def test_options_reach_the_warp(self, name: str) -> None:
+        model = build_model(name, num_control_points=24, **self.OPTIONS)
+        assert (model.warp.sampler, model.warp.occlusion, model.warp.mode) == ("edge_aware", "drop", "hybrid")
+        assert model.needs_calibration and model.needs_range_image
+        default = build_model(name)
+        assert (default.warp.sampler, default.warp.occlusion, default.warp.mode) == ("fps", "keep", "spline")
+        assert not default.needs_calibration and not default.needs_range_image
+
+    def test_default_is_the_papers_warp(self, fuseseg: FuseSeg, kitti_batch: dict) -> None:
+        inp = inputs_of(kitti_batch)
+        paper = SplineWarp(num_control_points=48, order=1, regularization=0.0)
+        with torch.no_grad():
+            field = paper.fit(inp["corr_range_xy"], inp["corr_image_xy"], inp["corr_mask"])
+            expected = fuseseg(inp["range_image"], inp["mask"], inp["image"], field=field)
+            got = fuseseg(**inp, calibration=kitti_batch["calibration"])  # an unneeded calibration changes nothing
+        torch.testing.assert_close(got, expected, rtol=0, atol=0)
+        assert type(fuseseg.fit(inp["corr_range_xy"], inp["corr_image_xy"], inp["corr_mask"])) is type(field)
+
+    def test_derived_range_and_depth_on_kitti(self, kitti_samples: list[dict]) -> None:
+        from fuseseg.data import collate
+
+        for sample in kitti_samples:
+            ref_range, ref_depth = kitti_reference(sample)
+            batch = collate([sample])
+            got_range = correspondence_range(batch["range_image"], batch["corr_range_xy"])[0]
+            got_depth = correspondence_depth(batch["range_image"], batch["corr_range_xy"], batch["calibration"])[0]
+            assert got_range.dtype == got_depth.dtype == torch.float32 and got_depth.shape == ref_depth.shape
+            torch.testing.assert_close(got_range.double(), ref_range, rtol=1e-6, atol=1e-5)
+            torch.testing.assert_close(got_depth.double(), ref_depth, rtol=1e-6, atol=1e-5)
+            assert float(ref_depth.min()) > 0 and float(ref_depth.max()) > 30  # real depths, not a degenerate frame
+
+    def test_depth_follows_image_scaling_and_flips(self, kitti_samples: list[dict]) -> None:
+        from fuseseg.data import collate
+        from fuseseg.data.transforms import hflip_sample
+        from fuseseg.engine.data import scale_sample_image
+
+        def depth(sample: dict) -> torch.Tensor:
+            batch = collate([sample])
+            return correspondence_depth(batch["range_image"], batch["corr_range_xy"], batch["calibration"])[0]
+
+        sample = kitti_samples[1]
+        _, ref_depth = kitti_reference(sample)
+        changed = hflip_sample(scale_sample_image(sample, 0.5))  # the calibration tensor follows both
+        assert not torch.equal(changed["calibration"], sample["calibration"])
+        # The flip re-sorts the correspondences (row-major of the mirrored frame): the same points, reordered.
+        torch.testing.assert_close(depth(changed).double().sort().values, ref_depth.sort().values, rtol=1e-6,
+                                   atol=1e-5)  # fmt: skip
+
+    def test_fit_receives_what_the_options_need(
+        self, kitti_samples: list[dict], kitti_batch: dict, monkeypatch: pytest.MonkeyPatch
+    ) -> None:
+        ref_range, ref_depth = kitti_reference(kitti_samples[1])  # the frame of kitti_batch
+        for options, expected in (
+            ({}, {"depth": None, "target_range": None}),
+            ({"warp_sampler": "edge_aware"}, {"depth": None, "target_range": ref_range}),
+            ({"warp_occlusion": "drop"}, {"depth": ref_depth, "target_range": None}),
+            ({"warp_sampler": "edge_aware", "warp_occlusion": "drop"}, {"depth": ref_depth, "target_range": ref_range}),
+        ):
+            model = build_model("fuseseg", crf=False, **options).eval()
+            seen: dict = {}
+            fit = model.warp.fit
+
+            def recording_fit(*args, seen=seen, fit=fit, **kwargs):
+                seen.update(kwargs)
+                return fit(*args, **kwargs)
+
+            monkeypatch.setattr(model.warp, "fit", recording_fit)
+            with torch.no_grad():
+                model(kitti_batch)  # the batch mapping carries the calibration
+            for key, value in expected.items():
+                if value is None:
+                    assert seen.get(key) is None, (options, key)
+                else:
+                    torch.testing.assert_close(seen[key][0].double(), value, rtol=1e-6, atol=1e-5)
+
+    def test_options_change_the_fit(self, kitti_batch: dict) -> None:
+        inp = inputs_of(kitti_batch)
+        corr = (inp["corr_range_xy"], inp["corr_image_xy"], inp["corr_mask"])
+        extra = {"range_image": inp["range_image"], "calibration": kitti_batch["calibration"]}
+        paper = build_model("fuseseg", crf=False).fit(*corr)
+        edge = build_model("fuseseg", crf=False, warp_sampler="edge_aware").fit(*corr, **extra)
+        drop = build_model("fuseseg", crf=False, warp_occlusion="drop")  # its occlusion test
+        hybrid = build_model("fuseseg", crf=False, warp_mode="hybrid").fit(*corr)
+        assert not torch.equal(edge.centers, paper.centers)
+        occluded = drop.warp.occluded(inp["corr_image_xy"], correspondence_depth(inp["range_image"],
+                                      inp["corr_range_xy"], kitti_batch["calibration"]), inp["corr_mask"])  # fmt: skip
+        assert 0 < int(occluded.sum()) < 0.2 * inp["corr_mask"].sum()  # the frame has points hidden from the camera
+
+        def on_occluded(field: PolyharmonicSpline) -> int:  # control points at an occluded correspondence
+            hidden = inp["corr_range_xy"][occluded]  # (K, 2)
+            return int((field.centers[0][:, None] == hidden[None]).all(-1).any(1).sum())
+
+        many = {"num_control_points": 384, "crf": False}
+        assert on_occluded(build_model("fuseseg", **many).fit(*corr)) > 0
+        assert on_occluded(build_model("fuseseg", warp_occlusion="drop", **many).fit(*corr, **extra)) == 0
+        assert isinstance(hybrid, HybridField) and torch.equal(hybrid.centers, paper.centers)
+
+    @pytest.mark.parametrize("options", [{"warp_sampler": "edge_aware"}, {"warp_occlusion": "drop"},
+                                         {"warp_mode": "hybrid"}])  # fmt: skip
+    def test_gradients_reach_the_rgb_branch(self, options: dict) -> None:
+        model = build_model("fuseseg", num_control_points=24, dropout=0.0, crf=False, **options)
+        inp = small_inputs(width=64, image_hw=(96, 320))
+        # A calibration whose third row gives every point the depth z + 10 (the synthetic range image's z channel).
+        calibration = torch.zeros(1, 3, 4, dtype=torch.float64)
+        calibration[:, 2, 2], calibration[:, 2, 3] = 1.0, 10.0
+        model(**inp, calibration=calibration).square().mean().backward()
+        assert all(p.grad is not None for p in model.rgb_branch.parameters())
+        assert any(bool(p.grad.any()) for p in model.rgb_branch.parameters())
+
+    def test_no_correspondence_with_the_options(self) -> None:
+        model = build_model("fuseseg", num_control_points=24, **self.OPTIONS).eval()
+        empty = small_inputs(m=0)
+        with torch.no_grad():
+            assert torch.isfinite(model(**empty, calibration=torch.zeros(1, 3, 4, dtype=torch.float64))).all()
+
+    def test_errors(self) -> None:
+        inp = small_inputs()
+        corr = (inp["corr_range_xy"], inp["corr_image_xy"], inp["corr_mask"])
+        for name, value in (("warp_sampler", "random"), ("warp_occlusion", "hide"), ("warp_mode", "exact")):
+            with pytest.raises(ValueError, match=rf"{name} must be one of .*Got '{value}'"):
+                build_model("fuseseg", **{name: value})
+        drop = build_model("fuseseg", warp_occlusion="drop")
+        with pytest.raises(ValueError, match=r"warp_occlusion='drop' needs the camera depth .* pass calibration"):
+            drop(**inp)
+        with pytest.raises(ValueError, match=r"warp_occlusion='drop' needs the camera depth"):
+            drop.fit(*corr, range_image=inp["range_image"])
+        with pytest.raises(ValueError, match=r"warp_occlusion='drop'.* needs range_image"):
+            drop.fit(*corr, calibration=torch.zeros(1, 3, 4, dtype=torch.float64))
+        with pytest.raises(ValueError, match=r"warp_sampler='edge_aware'.* needs range_image"):
+            build_model("fuseseg", warp_sampler="edge_aware").fit(*corr)
+        with pytest.raises(ValueError, match=r"Invalid shape for calibration, expected 1x3x4"):
+            drop(**inp, calibration=torch.zeros(3, 4, dtype=torch.float64))
+        with pytest.raises(TypeError, match="calibration must be a floating point tensor"):
+            drop(**inp, calibration=torch.zeros(1, 3, 4, dtype=torch.int64))
