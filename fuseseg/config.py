@@ -50,6 +50,13 @@ __all__ = [
 
 DATA_SOURCES = ("synthetic", "kitti-raw", "kitti-object", "squeezeseg-npy")
 VARIANTS = ("sqseg", "sqseg_rgb", "fuseseg_rrgb", "fuseseg")
+# The warp options of fuseseg.models.FuseSeg (fuseseg_geo.SplineWarp), the paper's first; kept equal to
+# fuseseg.models.fuseseg.WARP_* by a test (this module does not import torch).
+WARP_SAMPLERS = ("fps", "edge_aware")
+WARP_OCCLUSIONS = ("keep", "drop")
+WARP_MODES = ("spline", "hybrid")
+#: The ``model`` keys of the warp options.
+WARP_KEYS = ("warp_sampler", "warp_occlusion", "warp_mode")
 
 
 class ConfigError(ValueError):
@@ -136,6 +143,24 @@ class ModelConfig:
     )
     num_control_points: int = _field(48, "FuseSeg: control points of the spline warp (the paper's choice: 48).")
     spline_order: int = _field(1, "FuseSeg: order of the polyharmonic spline (the paper: first order).")
+    warp_sampler: str = _field(
+        "fps",
+        "FuseSeg: control points of the warp: fps (the paper: farthest point sampling) or edge_aware (a share of "
+        "them in pairs across range discontinuities; beyond the paper).",
+        WARP_SAMPLERS,
+    )
+    warp_occlusion: str = _field(
+        "keep",
+        "FuseSeg: keep (the paper) or drop (correspondences whose point the camera cannot see take no part in the "
+        "warp's fit; the depth comes from each frame's calibration; beyond the paper).",
+        WARP_OCCLUSIONS,
+    )
+    warp_mode: str = _field(
+        "spline",
+        "FuseSeg: spline (the paper) or hybrid (the correspondences' exact image positions where they are dense, the "
+        "spline elsewhere; beyond the paper; does not export to ONNX).",
+        WARP_MODES,
+    )
     crf: bool = _field(True, "Apply SqueezeSeg's recurrent CRF after conv14.")
     crf_iterations: int = _field(3, "Mean-field iterations of the CRF (FACTS: 3).")
     dropout: float = _field(0.5, "Drop probability before conv14 (FACTS: keep 0.5).")

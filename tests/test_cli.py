@@ -34,7 +34,8 @@ def test_every_subcommand_help_shows_defaults(name: str, capsys: pytest.CaptureF
 def test_train_help_lists_the_configuration_with_paper_defaults(capsys: pytest.CaptureFixture[str]) -> None:
     out = _help(["train", "--help"], capsys)
     for line in ("optim.lr = 0.01", "optim.momentum = 0.9", "optim.weight_decay = 0.0001", "optim.lr_step = 10000",
-                 "optim.grad_clip = 1.0", "train.batch_size = 32", "model.num_control_points = 48"):  # fmt: skip
+                 "optim.grad_clip = 1.0", "train.batch_size = 32", "model.num_control_points = 48",
+                 "model.warp_sampler = fps", "model.warp_occlusion = keep", "model.warp_mode = spline"):  # fmt: skip
         assert line in out
 
 
@@ -59,3 +60,20 @@ def test_a_subcommand_is_required() -> None:
 def test_python_dash_m_entry_point() -> None:
     proc = subprocess.run([sys.executable, "-m", "fuseseg", "--version"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0 and proc.stdout.startswith("fuseseg ")
+
+
+def test_warp_options_on_the_command_line(capsys: pytest.CaptureFixture[str]) -> None:
+    import yaml
+
+    values = ("model.warp_mode=hybrid", "model.warp_occlusion=drop", "model.warp_sampler=edge_aware")
+    sets = [a for v in values for a in ("--set", v)]
+    assert main(["train", "--print-config", *sets]) == 0
+    printed = capsys.readouterr().out
+    model = yaml.safe_load(printed)["model"]
+    assert (model["warp_sampler"], model["warp_occlusion"], model["warp_mode"]) == ("edge_aware", "drop", "hybrid")
+    assert "One of: spline, hybrid." in printed  # the key's documentation names its values
+    assert main(["train", "--set", "model.warp_mode=exact"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (
+        "fuseseg train: error: model.warp_mode (in --set model.warp_mode=exact): 'exact' is not one of spline, hybrid"
+    )

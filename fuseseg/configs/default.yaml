@@ -61,6 +61,15 @@ model:
   num_control_points: 48
   # FuseSeg: order of the polyharmonic spline (the paper: first order).
   spline_order: 1
+  # FuseSeg: control points of the warp: fps (the paper: farthest point sampling) or edge_aware (a share of them
+  # in pairs across range discontinuities; beyond the paper). One of: fps, edge_aware.
+  warp_sampler: fps
+  # FuseSeg: keep (the paper) or drop (correspondences whose point the camera cannot see take no part in the
+  # warp's fit; the depth comes from each frame's calibration; beyond the paper). One of: keep, drop.
+  warp_occlusion: keep
+  # FuseSeg: spline (the paper) or hybrid (the correspondences' exact image positions where they are dense, the
+  # spline elsewhere; beyond the paper; does not export to ONNX). One of: spline, hybrid.
+  warp_mode: spline
   # Apply SqueezeSeg's recurrent CRF after conv14.
   crf: true
   # Mean-field iterations of the CRF (FACTS: 3).

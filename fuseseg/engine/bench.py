@@ -77,7 +77,7 @@ def time_model(
 ) -> dict[str, float]:
     """Median, p90, mean and minimum latency in milliseconds of ``model`` on ``batch``."""
     model = model.to(device).eval()
-    inputs = model_inputs(batch, device)
+    inputs = model_inputs(batch, device, model)
     for _ in range(warmup):
         _time_once(model, inputs, device, amp)
     return _stats([_time_once(model, inputs, device, amp) for _ in range(repeats)])

@@ -82,7 +82,7 @@ def evaluate_model(
         loader = tqdm(loader, desc="evaluate", leave=False)  # type: ignore[assignment]
     try:
         for batch in loader:
-            inputs = model_inputs(batch, device)
+            inputs = model_inputs(batch, device, model)
             start = time.perf_counter()
             with amp_context(amp, device):
                 logits = model(**inputs)

@@ -142,7 +142,7 @@ def predict(model: nn.Module, sample: dict[str, Any], device: torch.device) -> t
     from fuseseg.data import collate
 
     batch = collate([drop_points(sample)])  # type: ignore[arg-type]
-    logits = model(**model_inputs(batch, device))
+    logits = model(**model_inputs(batch, device, model))
     pixels = logits.argmax(1)[0].cpu()
     pixel = sample["point_pixel"]
     has = pixel[:, 0] >= 0

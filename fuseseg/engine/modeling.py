@@ -40,7 +40,14 @@ def build_from_config(cfg: ModelConfig) -> nn.Module:
 
     kwargs: dict[str, Any] = {"crf": cfg.crf, "crf_iterations": cfg.crf_iterations, "dropout": cfg.dropout}
     if cfg.variant in ("fuseseg", "fuseseg_rrgb"):
-        kwargs.update(num_control_points=cfg.num_control_points, order=cfg.spline_order, rgb_weights=cfg.rgb_weights)
+        kwargs.update(
+            num_control_points=cfg.num_control_points,
+            order=cfg.spline_order,
+            rgb_weights=cfg.rgb_weights,
+            warp_sampler=cfg.warp_sampler,
+            warp_occlusion=cfg.warp_occlusion,
+            warp_mode=cfg.warp_mode,
+        )
     elif cfg.rgb_weights is not None:
         raise ValueError(f"model.rgb_weights is set but {cfg.variant} has no RGB branch")
     if cfg.rgb_weights is not None and not os.path.isfile(cfg.rgb_weights):
@@ -50,9 +57,21 @@ def build_from_config(cfg: ModelConfig) -> nn.Module:
         return build_model(cfg.variant, **kwargs)
 
 
-def model_inputs(batch: Mapping[str, Any], device: torch.device) -> dict[str, Tensor]:
-    """The model's keyword arguments from a collated batch, moved to ``device``."""
-    return {k: batch[k].to(device, non_blocking=True) for k in INPUT_KEYS}
+def model_inputs(batch: Mapping[str, Any], device: torch.device, model: nn.Module | None = None) -> dict[str, Tensor]:
+    """The model's keyword arguments from a collated batch, moved to ``device``.
+
+    Args:
+        batch: a collated batch (:func:`fuseseg.data.collate`).
+        device: where the model runs.
+        model: the model (or its DistributedDataParallel wrapper) that takes them: a FuseSeg whose warp needs the
+            frames' calibration (``model.warp_occlusion=drop``) gets the batch's ``calibration`` too. ``None``:
+            the six tensors of the model contract only.
+    """
+    inputs = {k: batch[k].to(device, non_blocking=True) for k in INPUT_KEYS}
+    inner = getattr(model, "module", model)  # DistributedDataParallel keeps the model as .module
+    if getattr(inner, "needs_calibration", False):
+        inputs["calibration"] = batch["calibration"].to(device, non_blocking=True)
+    return inputs
 
 
 def seed_everything(seed: int) -> None:

@@ -32,7 +32,7 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
-from fuseseg.config import Config, config_to_dict, dump_yaml
+from fuseseg.config import WARP_KEYS, Config, ModelConfig, config_to_dict, dump_yaml
 from fuseseg.engine.checkpoint import CheckpointError, capture_rng, load_checkpoint, restore_rng, save_checkpoint
 from fuseseg.engine.data import build_dataset
 from fuseseg.engine.distributed import World, all_reduce_sum
@@ -103,10 +103,13 @@ def check_compatible(checkpoint: dict[str, Any], cfg: Config, path: Path) -> Non
             f"checkpoint {path} holds a {checkpoint['variant']!r} model but the configuration asks for "
             f"{cfg.model.variant!r}: set model.variant={checkpoint['variant']} or start a new run (another out_dir)"
         )
-    for key in ("num_control_points", "spline_order", "crf", "crf_iterations"):
-        if stored.get(key) != getattr(cfg.model, key):
+    defaults = ModelConfig()
+    for key in ("num_control_points", "spline_order", "crf", "crf_iterations", *WARP_KEYS):
+        # A checkpoint written before a key existed was trained with its default (the warp options: the paper's).
+        value = stored.get(key, getattr(defaults, key)) if key in WARP_KEYS else stored.get(key)
+        if value != getattr(cfg.model, key):
             raise CheckpointError(
-                f"checkpoint {path} was trained with model.{key}={stored.get(key)!r}, the configuration says "
+                f"checkpoint {path} was trained with model.{key}={value!r}, the configuration says "
                 f"{getattr(cfg.model, key)!r}"
             )
 
@@ -292,7 +295,7 @@ class Trainer:
         )
 
     def _train_step(self, batch: dict[str, Any]) -> float:
-        inputs = model_inputs(batch, self.device)
+        inputs = model_inputs(batch, self.device, self.model)
         labels = batch["labels"].to(self.device)
         mask = inputs["mask"] & (labels >= 0)
         with amp_context(self.amp, self.device):

@@ -28,6 +28,7 @@ def test_defaults_are_the_papers() -> None:
     assert cfg.loss.class_weights == pytest.approx([1 / 15, 1, 10, 10]) and cfg.loss.coefficient == 15
     assert (cfg.model.variant, cfg.model.num_control_points, cfg.model.spline_order) == ("fuseseg", 48, 1)
     assert cfg.model.crf and cfg.model.crf_iterations == 3 and cfg.model.dropout == 0.5
+    assert (cfg.model.warp_sampler, cfg.model.warp_occlusion, cfg.model.warp_mode) == ("fps", "keep", "spline")
     assert (cfg.data.range_width, cfg.data.fov_deg, cfg.data.image_scale) == (512, [-45.0, 45.0], 1.0)
     assert cfg.data.augment and cfg.data.flip_p == 0.5
 
@@ -103,6 +104,14 @@ def test_unknown_key_names_it_and_suggests(tmp_path: Path) -> None:
         ("data.range_width=100", r"multiple of 16"),
         ("train", r"not of the form key=value"),
         ("model=3", r"model.*expected a mapping"),
+        (
+            "model.warp_sampler=random",
+            r"model.warp_sampler \(in --set model.warp_sampler=random\): 'random' is not "
+            r"one of fps, edge_aware",
+        ),
+        ("model.warp_occlusion=hide", r"model.warp_occlusion .*'hide' is not one of keep, drop"),
+        ("model.warp_mode=exact", r"model.warp_mode .*'exact' is not one of spline, hybrid"),
+        ("model.warp_mode=1", r"model.warp_mode: expected str, got 1"),
     ],
 )
 def test_wrong_values_are_clear_errors(override: str, message: str) -> None:
@@ -121,3 +130,39 @@ def test_missing_and_malformed_files(tmp_path: Path) -> None:
     scalar.write_text("3\n")
     with pytest.raises(ConfigError, match="expected a mapping"):
         load_config(scalar)
+
+
+def test_warp_options_in_files_and_overrides(tmp_path: Path) -> None:
+    path = tmp_path / "c.yaml"
+    path.write_text("model:\n  warp_mode: hybrid\n  warp_sampler: edge_aware\n")
+    cfg = load_config(path, ["model.warp_occlusion=drop", "model.warp_sampler=fps"])  # --set wins over the file
+    assert (cfg.model.warp_sampler, cfg.model.warp_occlusion, cfg.model.warp_mode) == ("fps", "drop", "hybrid")
+    path.write_text("model:\n  warp_mode: exact\n")
+    with pytest.raises(ConfigError, match=r"model.warp_mode \(in .*c.yaml\): 'exact' is not one of spline, hybrid"):
+        load_config(path)
+
+
+def test_warp_choices_are_the_models() -> None:
+    from fuseseg import config
+    from fuseseg.models import fuseseg
+
+    assert config.WARP_SAMPLERS == fuseseg.WARP_SAMPLERS
+    assert config.WARP_OCCLUSIONS == fuseseg.WARP_OCCLUSIONS
+    assert config.WARP_MODES == fuseseg.WARP_MODES
+    fields = {f.name: f for f in dataclasses.fields(config.ModelConfig)}
+    for key, choices in zip(config.WARP_KEYS, (config.WARP_SAMPLERS, config.WARP_OCCLUSIONS, config.WARP_MODES)):
+        assert fields[key].metadata["choices"] == choices and fields[key].default == choices[0]  # the paper's first
+
+
+@pytest.mark.parametrize("variant", ["fuseseg", "fuseseg_rrgb", "sqseg"])
+def test_builder_passes_the_warp_options(variant: str) -> None:
+    from fuseseg.engine.modeling import build_from_config
+
+    sets = ["model.warp_sampler=edge_aware", "model.warp_occlusion=drop", "model.warp_mode=hybrid", "model.crf=false"]
+    model = build_from_config(load_config(overrides=[f"model.variant={variant}", *sets]).model)
+    if variant == "sqseg":  # no warp: the options do not apply (as num_control_points)
+        assert not hasattr(model, "warp")
+        return
+    assert (model.warp.sampler, model.warp.occlusion, model.warp.mode) == ("edge_aware", "drop", "hybrid")
+    default = build_from_config(load_config(overrides=[f"model.variant={variant}"]).model)
+    assert (default.warp.sampler, default.warp.occlusion, default.warp.mode) == ("fps", "keep", "spline")

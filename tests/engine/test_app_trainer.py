@@ -1,9 +1,10 @@
-"""The training loop: bit-exact resume, logs, the time limit, the data order, bad data paths."""
+"""The training loop: bit-exact resume, logs, the time limit, the data order, bad data paths, the warp options."""
 
 from __future__ import annotations
 
 import csv
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -118,3 +119,40 @@ def test_mixed_precision_settings(tiny_config: Path) -> None:
         amp_dtype("fp16", cpu)
     cfg = load_config(tiny_config, ["train.amp=bf16", "train.steps=1", "model.variant=sqseg"])
     assert Trainer(cfg).fit().step == 1
+
+
+@pytest.mark.parametrize(
+    "option", ["model.warp_sampler=edge_aware", "model.warp_occlusion=drop", "model.warp_mode=hybrid"]
+)
+def test_a_train_step_with_each_warp_option(tiny_config: Path, option: str) -> None:
+    """Training and the final evaluation run with each warp option (occlusion dropping needs the frames'
+    calibration: the trainer and the evaluation pass it, else the fit would stop)."""
+    cfg = load_config(tiny_config, [option, "train.steps=2"])
+    trainer = Trainer(cfg)
+    init = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    key, value = option.removeprefix("model.").split("=")
+    assert getattr(trainer.model.warp, key.removeprefix("warp_")) == value
+    result = trainer.fit()
+    assert result.status == "finished" and result.step == 2
+    records = [json.loads(line) for line in (Path(cfg.train.out_dir) / "steps.jsonl").read_text().splitlines()]
+    assert all(math.isfinite(r["loss"]) for r in records) and len(records) == 2
+    assert 0.0 <= result.val["val_mean_iou"] <= 1.0
+    changed = trainer.model.state_dict()
+    assert any(not torch.equal(init[k], changed[k]) for k in init if k.startswith("rgb_branch."))
+    assert load_checkpoint(Path(cfg.train.out_dir) / "last.pt")["config"]["model"][key] == value
+
+
+def test_checkpoints_remember_the_warp_options(tiny_config: Path) -> None:
+    from fuseseg.engine.checkpoint import CheckpointError
+    from fuseseg.engine.trainer import check_compatible
+
+    model = {"variant": "fuseseg", "num_control_points": 48, "spline_order": 1, "crf": False, "crf_iterations": 3}
+    old = {"variant": "fuseseg", "config": {"model": model}}  # written before the warp options existed
+    check_compatible(old, load_config(tiny_config), Path("old.pt"))  # it was trained with the paper's warp
+    with pytest.raises(
+        CheckpointError, match=r"trained with model.warp_mode='spline', the configuration says 'hybrid'"
+    ):
+        check_compatible(old, load_config(tiny_config, ["model.warp_mode=hybrid"]), Path("old.pt"))
+    new = {"variant": "fuseseg", "config": {"model": {**model, "warp_occlusion": "drop"}}}
+    with pytest.raises(CheckpointError, match=r"model.warp_occlusion='drop', the configuration says 'keep'"):
+        check_compatible(new, load_config(tiny_config), Path("new.pt"))
