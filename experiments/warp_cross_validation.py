@@ -205,17 +205,45 @@ def fit_on_all(frames: list[Frame]) -> dict[int, tuple[float, float]]:
     return out
 
 
-def synthetic_occlusion(num_frames: int, seed: int) -> dict[str, float]:
-    """Precision / recall of ``camera_occlusion_mask`` (defaults) against the generator's true visibility.
+#: The rules compared on the synthetic scenes: name -> ``camera_occlusion_mask`` keyword arguments.
+OCCLUSION_RULES: dict[str, dict] = {
+    "defaults (footprint (1, 2) + bracket (8, 10), x1.2 + 0.3 m)": {},
+    "footprint alone, the first default ((1, 4), x1.3 + 0.3 m)": {
+        "radius_px": (1, 4),
+        "rel_tolerance": 0.3,
+        "span_px": 0,
+    },
+}
+#: The scene sets: name -> (seed, frames, camera-LiDAR offset factor). The defaults were tuned on seed 11.
+SYNTHETIC_SETS: dict[str, tuple[int, int, float]] = {
+    "seed 11 (tuning set)": (11, 8, 1.0),
+    "seed 23 (held out)": (23, 8, 1.0),
+    "seed 23, camera-LiDAR offset x3": (23, 4, 3.0),
+}
+
+
+def synthetic_occlusion(seed: int, num_frames: int, offset_factor: float = 1.0) -> dict[str, dict[str, float]]:
+    """Precision / recall of ``camera_occlusion_mask`` (each of :data:`OCCLUSION_RULES`) against the generator's
+    true visibility, on ``num_frames`` frames of ``SyntheticScenes(seed)``.
 
     Also the recall over the occlusions whose occluder the LiDAR can return from (material dropout < 0.8; bicycle
-    tubes and tyres drop 80-90% of the returns by design), found by casting each occluded point's camera ray.
+    tubes and tyres drop 80-90% of the returns by design), found by casting each occluded point's camera ray, and
+    for the defaults' misses among those, the image distance (Chebyshev, px) to the nearest point that hides them.
+    ``offset_factor`` scales the camera-LiDAR translation of the KITTI calibration (more parallax, same sampling).
     """
+    from scipy.spatial import cKDTree
+
     from fuseseg.data import SyntheticScenes
+    from fuseseg.data.synthetic.dataset import KITTI_000000_CALIBRATION
     from fuseseg.data.synthetic.raycast import cast
 
-    data = SyntheticScenes(num_frames, seed=seed)
-    tp = fp = fn = fn_seen = occluded_total = 0
+    c = KITTI_000000_CALIBRATION
+    velo_to_cam = np.reshape(c["Tr_velo_to_cam"], (3, 4)).copy()
+    velo_to_cam[:, 3] *= offset_factor
+    calibration = LidarCameraCalibration(np.reshape(c["P2"], (3, 4)), np.reshape(c["R0_rect"], (3, 3)), velo_to_cam)
+    data = SyntheticScenes(num_frames, seed=seed, calibration=calibration)
+    counts = {rule: np.zeros(4, dtype=np.int64) for rule in OCCLUSION_RULES}  # tp, fp, fn, fn (seen occluder)
+    occluded_total, seen_total, miss_distance = 0, 0, []
     for index in range(num_frames):
         sample, frame = data[index], data.frame(index)
         rows, cols = sample["corr_range_xy"][:, 1].long(), sample["corr_range_xy"][:, 0].long()
@@ -224,7 +252,6 @@ def synthetic_occlusion(num_frames: int, seed: int) -> dict[str, float]:
         xyz = sample["points"][point, :3].double()
         depth = (xyz @ projection[:, :3].T + projection[:, 3])[:, 2].float()
         truth = ~sample["point_camera_visible"][point]
-        found = camera_occlusion_mask(sample["corr_image_xy"][None], depth[None], IMAGE_SIZE)[0]
         hidden = torch.nonzero(truth)[:, 0].numpy()
         surface = frame.sweep.surface[point.numpy()[hidden]]
         origin = frame.camera.center[None]
@@ -232,19 +259,41 @@ def synthetic_occlusion(num_frames: int, seed: int) -> dict[str, float]:
         seen = torch.zeros_like(truth)
         dropout = np.array([frame.scene.parts[p].material.dropout if p >= 0 else 1.0 for p in part])
         seen[torch.from_numpy(hidden[dropout < 0.8])] = True
-        tp += int((found & truth).sum())
-        fp += int((found & ~truth).sum())
-        fn += int((~found & truth).sum())
-        fn_seen += int((~found & seen).sum())
         occluded_total += int(truth.sum())
-    return {
-        "frames": num_frames,
+        seen_total += int(seen.sum())
+        for rule, options in OCCLUSION_RULES.items():
+            found = camera_occlusion_mask(sample["corr_image_xy"][None], depth[None], IMAGE_SIZE, **options)[0]
+            counts[rule] += [
+                int((found & truth).sum()),
+                int((found & ~truth).sum()),
+                int((~found & truth).sum()),
+                int((~found & seen).sum()),
+            ]
+            if not options:
+                xy, z = sample["corr_image_xy"].numpy(), depth.numpy()
+                tree = cKDTree(xy)
+                for i in torch.nonzero(~found & seen)[:, 0].tolist():
+                    near = [j for j in tree.query_ball_point(xy[i], 16.0, p=np.inf) if z[i] > z[j] * 1.2 + 0.3]
+                    gaps = np.abs(xy[near] - xy[i]).max(axis=1) if near else [np.inf]
+                    miss_distance.append(float(np.min(gaps)))
+    out: dict[str, dict[str, float]] = {}
+    for rule, (tp, fp, fn, fn_seen) in counts.items():
+        out[rule] = {
+            "precision": tp / max(1, tp + fp),
+            "recall": tp / max(1, tp + fn),
+            "recall_lidar_visible_occluders": tp / max(1, tp + fn_seen),
+        }
+    distance = np.asarray(miss_distance)
+    out["summary"] = {
         "seed": seed,
+        "frames": num_frames,
+        "offset_factor": offset_factor,
         "occluded_per_frame": occluded_total / num_frames,
-        "precision": tp / max(1, tp + fp),
-        "recall": tp / max(1, tp + fn),
-        "recall_lidar_visible_occluders": tp / max(1, tp + fn_seen),
+        "share_lidar_invisible_occluders": 1.0 - seen_total / max(1, occluded_total),
+        "misses_seen_median_distance_px": float(np.median(distance)) if distance.size else float("nan"),
+        "misses_seen_within_6px": float(np.mean(distance <= 6.0)) if distance.size else float("nan"),
     }
+    return out
 
 
 def figure(frames: list[Frame], table: dict, path: Path) -> None:
@@ -403,8 +452,8 @@ def markdown(
         lines.append(f"| {num} | {median:.2f} | {p90:.2f} | {facts_median[num]} |")
     lines += [
         "",
-        "## Occluded correspondences (`camera_occlusion_mask`, defaults: window (rx, ry) = (1, 4) px, "
-        "hidden when > 1.3 x nearer + 0.3 m)",
+        "## Occluded correspondences (`camera_occlusion_mask`, defaults: footprint (rx, ry) = (1, 2) px, bracket "
+        "(sx, sy) = (8, 10) px, hidden when > 1.2 x nearer + 0.3 m)",
         "",
         "| frame | correspondences | occluded |",
         "|---|---|---|",
@@ -416,15 +465,30 @@ def markdown(
         "Figure: `experiments/warp_cross_validation.png` (occluded correspondences in red on both frames; held-out "
         "error against N for every configuration).",
         "",
-        f"## `camera_occlusion_mask` on synthetic scenes ({synthetic['frames']} frames of "
-        f"`SyntheticScenes(seed={synthetic['seed']})`, true visibility from the generator)",
+        "## `camera_occlusion_mask` on synthetic scenes (true visibility from the generator)",
         "",
-        f"- occluded correspondences per frame: {synthetic['occluded_per_frame']:.0f}",
-        f"- precision {synthetic['precision']:.3f}, recall {synthetic['recall']:.3f}",
-        f"- recall over occlusions by surfaces the LiDAR returns from (material dropout < 0.8): "
-        f"{synthetic['recall_lidar_visible_occluders']:.3f}",
+        "| scenes | occluded per frame | rule | precision | recall | recall, occluders the LiDAR returns from |",
+        "|---|---|---|---|---|---|",
+    ]
+    for set_name, result in synthetic.items():
+        summary = result["summary"]
+        for rule in OCCLUSION_RULES:
+            r = result[rule]
+            lines.append(
+                f"| {set_name}, {summary['frames']} frames | {summary['occluded_per_frame']:.0f} | {rule} | "
+                f"{r['precision']:.3f} | {r['recall']:.3f} | {r['recall_lidar_visible_occluders']:.3f} |"
+            )
+    held_out = synthetic["seed 23 (held out)"]["summary"]
+    lines += [
         "",
-        "The defaults were chosen on `SyntheticScenes(seed=3)` (8 frames) and are reported here on another seed.",
+        '"Occluders the LiDAR returns from": material dropout < 0.8; the others are bicycle tubes and tyres '
+        f"({100 * held_out['share_lidar_invisible_occluders']:.0f}% of the occluded correspondences on the held-out "
+        "set), which leave almost no LiDAR trace. The defaults' misses among the rest lie at a median "
+        f"{held_out['misses_seen_median_distance_px']:.1f} px (Chebyshev) from the nearest point that hides them, "
+        f"{100 * held_out['misses_seen_within_6px']:.0f}% within 6 px, one beam spacing: in the band between the "
+        "last foreground sample and the first background one, where the samples cannot tell where the silhouette "
+        "falls. Tripling the camera-LiDAR offset (three times the parallax, the same sampling) raises both figures; "
+        "the target of 0.9 for both is not reached on the KITTI geometry.",
     ]
     return "\n".join(lines) + "\n"
 
@@ -552,7 +616,6 @@ def _collate():
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--splits", type=int, default=3, help="random 80/20 splits per frame")
-    parser.add_argument("--synthetic-frames", type=int, default=8)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", type=Path, default=HERE / "warp_cross_validation")
     parser.add_argument("--benchmark-json", type=Path, help="add the cost table of benchmarks/test_bench_warp_modes.py")
@@ -570,7 +633,7 @@ def main() -> None:
     facts = fit_on_all(frames)
     warp = SplineWarp(occlusion="drop")
     occluded = {f.name: (f.target_xy.shape[1], int(warp.occluded(f.source_xy, f.depth).sum())) for f in frames}
-    synthetic = synthetic_occlusion(args.synthetic_frames, seed=11)
+    synthetic = {name: synthetic_occlusion(*spec) for name, spec in SYNTHETIC_SETS.items()}
     figure(frames, table, args.out.with_suffix(".png"))
     seconds = time.perf_counter() - start
     command = "python experiments/warp_cross_validation.py" + (f" --splits {args.splits}" if args.splits != 3 else "")

@@ -6,24 +6,41 @@ image they project onto the foreground object. Their projected positions are geo
 features there belong to the occluder, and as spline control points they sit where the range-to-image mapping
 folds over.
 
-The test (z-buffer style): every point writes its depth into the image pixel it falls in (the nearest wins); a
-point is occluded when some pixel of the window of ``(2 rx + 1) x (2 ry + 1)`` pixels around its own holds a
-point nearer than ``depth / (1 + rel_tolerance) - abs_tolerance_m``. LiDAR points are samples, not surfaces: the
-window stands for the patch of surface each nearer sample represents, about half the sample spacing on either
-side. On KITTI (f = 707 px) an HDL-64E's columns are 0.18 deg apart (2.2 px in the image, more towards the image
-sides) and its beams 0.33 to 0.5 deg (4 to 6 px), so the default ``radius_px = (1, 4)`` reaches the next sample
-across and the next beam up or down. The tolerances keep continuous surfaces from hiding themselves: across a
-window, the ground seen at a grazing angle or a car body can get 20% nearer without occluding anything.
+The test (z-buffer style): every point writes its depth into the image pixel it falls in (the nearest wins). A
+point of depth ``d`` is hidden by a nearer depth ``d'`` when ``d > (1 + rel_tolerance) d' + abs_tolerance_m``, and
+it is occluded when
+
+1. *footprint*: a hidden-by depth lies in the window of ``(2 rx + 1) x (2 ry + 1)`` pixels around its own pixel
+   (``radius_px = (rx, ry)``), or
+2. *bracket*: hidden-by depths of one surface (the two nearest agree within the same tolerances) lie on both sides
+   of it, left and right within ``span_px[0]`` pixels (in the rows of the footprint window), or above and below
+   within ``span_px[1]`` pixels (in its columns).
+
+LiDAR points are samples, not surfaces. The footprint stands for the patch of surface each nearer sample
+represents, about half the sample spacing on either side: on KITTI (f = 707 px) an HDL-64E's columns are 0.17 deg
+apart (2.2 px in the image, more towards the image sides) and its beams 0.33 to 0.5 deg (4 to 6 px), hence the
+default ``(1, 2)``. A wider footprint finds more of the hidden points next to silhouettes but flags as many
+visible ones; on the synthetic scenes (below) no window does better than about 0.8 for both precision and recall.
+The bracket finds what the footprint misses inside an occluder: where its own returns are missing (dark glass,
+tyres, the camera seeing a part of it between two beams) the points behind show through, and the occluder's
+returns around them give them away. One surface on both sides keeps the gap between two objects from counting.
+The tolerances keep continuous surfaces from hiding themselves: across a window, the ground seen at a grazing
+angle or a car body can get 20% nearer without occluding anything.
 
 Convention:
     Image positions use the corner convention of :mod:`fuseseg_geo.calibration`: a point at ``(x, y)`` falls in
     pixel ``(floor(y), floor(x))`` of an image of size ``(H, W)``; points outside ``[0, W) x [0, H)`` or at a
-    depth <= 0 neither occlude nor are occluded.
+    depth <= 0 (or NaN) neither occlude nor are occluded.
 
 Accuracy on the synthetic scenes, whose generator knows the true visibility (``tests/geo/test_occlusion.py``,
-``experiments/warp_cross_validation.md``): precision about 0.8, recall about 0.75. Misses come from occluders the
-LiDAR barely returns from (bicycle tubes and tyres drop 80-90% of the returns) and from the sub-sample band along
-every silhouette, where the samples cannot tell whether the occluder's edge covers a point or not.
+``experiments/warp_cross_validation.md``): precision 0.82 to 0.86 and recall 0.79 to 0.80 on two sets of 8 frames
+(the footprint alone: 0.78 to 0.82 and 0.74). What limits both is the sampling, not the rule: a silhouette lies
+somewhere between the last foreground sample and the first background one, so at every silhouette row the first
+background sample is hidden or not depending on where in that gap the edge falls, which no sample tells; and
+occluders the LiDAR barely returns from (bicycle tubes and tyres lose 80-90% of the returns) leave no trace.
+With the camera-LiDAR offset tripled (three times the parallax for the same sample spacing) the same rule
+reaches precision 0.89 and recall 0.82 (4 frames), so the 0.9 an application may want needs a denser sensor or
+the image itself.
 """
 
 from __future__ import annotations
@@ -34,10 +51,12 @@ from torch import Tensor
 
 from fuseseg_geo._checks import check_floating, check_mask, check_same_device, check_shape
 
-__all__ = ["DEFAULT_OCCLUSION_RADIUS_PX", "camera_occlusion_mask", "occlusion_radius"]
+__all__ = ["DEFAULT_OCCLUSION_RADIUS_PX", "DEFAULT_OCCLUSION_SPAN_PX", "camera_occlusion_mask", "occlusion_radius"]
 
-#: ``(rx, ry)`` half-size of the z-buffer window in image pixels (see the module docstring).
-DEFAULT_OCCLUSION_RADIUS_PX: tuple[int, int] = (1, 4)
+#: ``(rx, ry)`` half-size of the footprint window in image pixels (see the module docstring).
+DEFAULT_OCCLUSION_RADIUS_PX: tuple[int, int] = (1, 2)
+#: ``(sx, sy)`` reach of the bracket test in image pixels, left/right and up/down (see the module docstring).
+DEFAULT_OCCLUSION_SPAN_PX: tuple[int, int] = (8, 10)
 
 
 def occlusion_radius(radius_px: int | tuple[int, int], name: str = "radius_px") -> tuple[int, int]:
@@ -52,28 +71,56 @@ def occlusion_radius(radius_px: int | tuple[int, int], name: str = "radius_px") 
     return int(values[0]), int(values[1])
 
 
+def _column_min(buffer: Tensor, lo: int, hi: int, pad: int) -> Tensor:
+    """Minimum over the columns ``j + lo ... j + hi`` of a buffer padded by ``pad`` inf columns on both sides.
+
+    Shifted views and ``torch.minimum`` (``max_pool2d`` is 4x slower on this single-channel shape on CPU).
+    """
+    width = buffer.shape[-1] - 2 * pad
+    out = buffer[..., pad + lo : pad + lo + width].clone()
+    for dx in range(lo + 1, hi + 1):
+        torch.minimum(out, buffer[..., pad + dx : pad + dx + width], out=out)
+    return out
+
+
+def _row_min_at(columns: Tensor, pixel: Tensor, lo: int, hi: int, width: int) -> Tensor:
+    """Minimum over the rows ``i + lo ... i + hi`` of ``columns`` (B, R * width, flattened rows padded by inf rows
+    on both sides), read at the flat pixel indices ``pixel`` (already offset by the padding)."""
+    out = columns.gather(1, pixel + lo * width)
+    for dy in range(lo + 1, hi + 1):
+        torch.minimum(out, columns.gather(1, pixel + dy * width), out=out)
+    return out
+
+
 def camera_occlusion_mask(
     image_xy: Tensor,
     depth: Tensor,
     image_size: tuple[int, int],
     mask: Tensor | None = None,
     radius_px: int | tuple[int, int] = DEFAULT_OCCLUSION_RADIUS_PX,
-    rel_tolerance: float = 0.3,
+    rel_tolerance: float = 0.2,
     abs_tolerance_m: float = 0.3,
+    span_px: int | tuple[int, int] = DEFAULT_OCCLUSION_SPAN_PX,
 ) -> Tensor:
     r"""Correspondences whose LiDAR point is hidden from the camera by a nearer point projecting close to it.
 
-    A point of depth :math:`d` is occluded when a valid point of depth :math:`d'` falls within ``radius_px`` of
-    its pixel (Chebyshev distance in pixels, per axis) with :math:`d > (1 + \text{rel}) d' + \text{abs}`.
+    A point of depth :math:`d` is hidden by a depth :math:`d'` when :math:`d > (1 + \text{rel}) d' + \text{abs}`.
+    It is occluded when a valid point that hides it falls within ``radius_px`` of its pixel (Chebyshev distance in
+    pixels, per axis), or when such points of one surface (their depths :math:`a \le b` agree:
+    :math:`b \le (1 + \text{rel}) a + \text{abs}`) lie on both sides of it: left and right within ``span_px[0]``
+    columns (and ``radius_px[1]`` rows), or above and below within ``span_px[1]`` rows (and ``radius_px[0]``
+    columns). See the module docstring for why.
 
     Args:
         image_xy: :math:`(B, M, 2)` image positions ``(x, y)`` of the correspondences (corner convention).
         depth: :math:`(B, M)` their camera depths (the third homogeneous coordinate of the projection).
         image_size: ``(H, W)`` of the camera image.
         mask: :math:`(B, M)` bool, false for padding: such entries neither occlude nor are occluded.
-        radius_px: half-size of the window, ``r`` or ``(rx, ry)`` in pixels; 0 tests the point's own pixel only.
+        radius_px: footprint half-size, ``r`` or ``(rx, ry)`` in pixels; 0 tests the point's own pixel only.
         rel_tolerance: how much farther, relative to the nearer point, a point must be to count as hidden.
         abs_tolerance_m: and by how much more, in the unit of ``depth`` (metres).
+        span_px: reach of the bracket test, ``s`` or ``(sx, sy)`` in pixels; 0 turns it off along that axis
+            (``span_px=0`` is the footprint test alone).
 
     Returns:
         :math:`(B, M)` bool, true for occluded correspondences. The nearest valid point of a sample is never
@@ -84,6 +131,9 @@ def camera_occlusion_mask(
         >>> depth = torch.tensor([[5.0, 20.0, 20.0]])
         >>> camera_occlusion_mask(xy, depth, (32, 64)).tolist()
         [[False, True, False]]
+        >>> xy = torch.tensor([[[10.5, 10.5], [16.5, 10.5], [22.5, 10.5]]])  # a gap of 6 px in a near surface
+        >>> camera_occlusion_mask(xy, torch.tensor([[5.0, 20.0, 5.5]]), (32, 64)).tolist()
+        [[False, True, False]]
     """
     check_shape(image_xy, "image_xy", ("B", "M", 2))
     check_floating(image_xy, "image_xy")
@@ -93,6 +143,7 @@ def camera_occlusion_mask(
     if len(image_size) != 2 or any(not isinstance(v, int) or isinstance(v, bool) or v <= 0 for v in image_size):
         raise ValueError(f"image_size must be (H, W) with positive ints, got {image_size!r}")
     rx, ry = occlusion_radius(radius_px)
+    sx, sy = occlusion_radius(span_px, "span_px")
     if not float(rel_tolerance) >= 0.0:
         raise ValueError(f"rel_tolerance must be >= 0, got {rel_tolerance!r}")
     if not float(abs_tolerance_m) >= 0.0:
@@ -111,24 +162,37 @@ def camera_occlusion_mask(
         inside = valid & (z > 0) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
         if not bool(inside.any()):
             return inside
-        # The buffer covers the rows and columns the points occupy (a LiDAR fills the lower half of a KITTI image).
+        # The buffer covers the rows and columns the points occupy (a LiDAR fills the lower half of a KITTI image),
+        # padded with inf so that no window read needs a bounds test.
         col = torch.where(inside, col, 0.0).to(torch.int64)
         row = torch.where(inside, row, 0.0).to(torch.int64)
         top, left = int(row[inside].min()), int(col[inside].min())
         rows, cols = int(row.max()) - top + 1, int(col.max()) - left + 1
-        row, col = (row - top).clamp_min(0), (col - left).clamp_min(0)
-        pixel = row * cols + col
-        zbuffer = torch.full((batch, rows * cols), float("inf"), dtype=z.dtype, device=z.device)
+        pad_x, pad_y = max(rx, sx), max(ry, sy)
+        wide = cols + 2 * pad_x
+        row, col = (row - top).clamp_min(0) + pad_y, (col - left).clamp_min(0) + pad_x
+        pixel = row * wide + col
+        zbuffer = torch.full((batch, (rows + 2 * pad_y) * wide), float("inf"), dtype=z.dtype, device=z.device)
         zbuffer.scatter_reduce_(1, pixel, torch.where(inside, z, float("inf")), "amin")
-        # The window minimum is separable: a minimum along each row over 2 rx + 1 shifted views (max_pool2d is 4x
-        # slower on this single-channel shape on CPU), then the minimum of 2 ry + 1 rows, read at the points only.
-        padded = F.pad(zbuffer.reshape(batch, rows, cols), (rx, rx), value=float("inf"))
-        along = padded[..., :cols].clone()
-        for dx in range(1, 2 * rx + 1):
-            torch.minimum(along, padded[..., dx : dx + cols], out=along)
-        # ry rows of inf above and below: the row reads need no bounds test.
-        along = F.pad(along, (0, 0, ry, ry), value=float("inf")).reshape(batch, (rows + 2 * ry) * cols)
-        nearest = along.gather(1, pixel)  # dy = -ry: row - ry + ry
-        for dy in range(1, 2 * ry + 1):
-            torch.minimum(nearest, along.gather(1, pixel + dy * cols), out=nearest)
-        return inside & (z > nearest * (1.0 + float(rel_tolerance)) + float(abs_tolerance_m))
+        zbuffer = zbuffer.reshape(batch, rows + 2 * pad_y, wide)
+
+        # Window minima are separable: a minimum over a range of columns (dense), then over a range of rows read
+        # at the points only. The results are re-padded to the buffer's width, so that `pixel` indexes them.
+        def columns(lo: int, hi: int) -> Tensor:
+            return F.pad(_column_min(zbuffer, lo, hi, pad_x), (pad_x, pad_x), value=float("inf")).flatten(1)
+
+        def hidden_by(nearer: Tensor) -> Tensor:
+            return z > nearer * (1.0 + float(rel_tolerance)) + float(abs_tolerance_m)
+
+        def bracket(a: Tensor, b: Tensor) -> Tensor:
+            near, far = torch.minimum(a, b), torch.maximum(a, b)
+            return hidden_by(far) & (far <= near * (1.0 + float(rel_tolerance)) + float(abs_tolerance_m))
+
+        centre = columns(-rx, rx)
+        occluded = hidden_by(_row_min_at(centre, pixel, -ry, ry, wide))
+        if sx > 0:
+            left_min = _row_min_at(columns(-sx, -1), pixel, -ry, ry, wide)
+            occluded |= bracket(left_min, _row_min_at(columns(1, sx), pixel, -ry, ry, wide))
+        if sy > 0:
+            occluded |= bracket(_row_min_at(centre, pixel, -sy, -1, wide), _row_min_at(centre, pixel, 1, sy, wide))
+        return inside & occluded

@@ -1,5 +1,5 @@
-"""camera_occlusion_mask: the documented z-buffer rule against a brute-force reference, window and tolerance edges,
-masking, bad input, the real KITTI frames and the synthetic scenes' true visibility."""
+"""camera_occlusion_mask: the documented rule (footprint and bracket) against a brute-force reference, window, span
+and tolerance edges, masking, bad input, the real KITTI frames and the synthetic scenes' true visibility."""
 
 from __future__ import annotations
 
@@ -13,22 +13,39 @@ import fuseseg_geo.occlusion
 from fuseseg_geo import SplineWarp, camera_occlusion_mask
 
 DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA"))]
-# Measured with the defaults on 3 frames of SyntheticScenes(seed=11) (experiments/warp_cross_validation.md has 8
-# frames): the test guards against regressions; the issue's target (> 0.9 both) is not reached, see the module doc.
-SYNTHETIC_MIN_PRECISION = 0.72
-SYNTHETIC_MIN_RECALL = 0.68
+# Measured with the defaults on 3 frames of SyntheticScenes(seed=11): precision 0.789, recall 0.805 (the footprint
+# test alone, the former default: 0.775 / 0.735); experiments/warp_cross_validation.md has 2 x 8 frames. The test
+# guards against regressions; the issue's target (> 0.9 both) is not reached, see the module docstring.
+SYNTHETIC_MIN_PRECISION = 0.76
+SYNTHETIC_MIN_RECALL = 0.77
 
 
-def reference(xy: np.ndarray, depth: np.ndarray, size, valid, rx, ry, rel, tol) -> np.ndarray:
-    """The rule of the docstring, point pair by point pair."""
+def reference(xy: np.ndarray, depth: np.ndarray, size, valid, rx, ry, rel, tol, sx=0, sy=0) -> np.ndarray:
+    """The rule of the docstring, point pair by point pair (brackets: the nearest point on each side)."""
     height, width = size
     col, row = np.floor(xy[..., 0]), np.floor(xy[..., 1])
     inside = valid & (depth > 0) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
     out = np.zeros(depth.shape, dtype=bool)
+
+    def nearest(b: int, where: np.ndarray) -> float:
+        return float(depth[b][where].min()) if where.any() else np.inf
+
     for b in range(depth.shape[0]):
         for i in np.flatnonzero(inside[b]):
-            near = inside[b] & (np.abs(col[b] - col[b, i]) <= rx) & (np.abs(row[b] - row[b, i]) <= ry)
-            out[b, i] = bool(np.any(depth[b, i] > depth[b][near] * (1 + rel) + tol))
+            dx, dy, d = col[b] - col[b, i], row[b] - row[b, i], depth[b, i]
+            near = inside[b] & (np.abs(dx) <= rx) & (np.abs(dy) <= ry)
+            hidden = bool(np.any(d > depth[b][near] * (1 + rel) + tol))
+            sides = []
+            if sx > 0:
+                band = inside[b] & (np.abs(dy) <= ry)
+                sides.append((nearest(b, band & (dx < 0) & (dx >= -sx)), nearest(b, band & (dx > 0) & (dx <= sx))))
+            if sy > 0:
+                band = inside[b] & (np.abs(dx) <= rx)
+                sides.append((nearest(b, band & (dy < 0) & (dy >= -sy)), nearest(b, band & (dy > 0) & (dy <= sy))))
+            for one, other in sides:
+                lo, hi = min(one, other), max(one, other)
+                hidden |= bool(np.isfinite(hi) and d > hi * (1 + rel) + tol and hi <= lo * (1 + rel) + tol)
+            out[b, i] = hidden
     return out
 
 
@@ -47,27 +64,59 @@ class TestCameraOcclusionMask:
         assert out.dtype == torch.bool and out.tolist() == [[False, True, False]]
 
     @pytest.mark.parametrize(
-        ("radius", "rel", "tol"), [((1, 4), 0.3, 0.3), (0, 0.0, 0.0), (2, 0.1, 1.0), ((3, 1), 0.5, 0)]
+        ("radius", "span", "rel", "tol"),
+        [
+            ((1, 2), (8, 10), 0.2, 0.3),
+            ((1, 4), 0, 0.3, 0.3),
+            (0, 0, 0.0, 0.0),
+            (0, 3, 0.0, 0.0),
+            (2, (5, 0), 0.1, 1.0),
+            ((3, 1), (0, 4), 0.5, 0),
+        ],
     )
-    def test_against_reference(self, radius, rel, tol):
+    def test_against_reference(self, radius, span, rel, tol):
         xy, depth, mask = random_points(0)
-        got = camera_occlusion_mask(xy, depth, (30, 50), mask, radius_px=radius, rel_tolerance=rel, abs_tolerance_m=tol)
+        got = camera_occlusion_mask(
+            xy, depth, (30, 50), mask, radius_px=radius, rel_tolerance=rel, abs_tolerance_m=tol, span_px=span
+        )
         rx, ry = (radius, radius) if isinstance(radius, int) else radius
-        expected = reference(xy.numpy(), depth.numpy(), (30, 50), mask.numpy(), rx, ry, rel, tol)
+        sx, sy = (span, span) if isinstance(span, int) else span
+        expected = reference(xy.numpy(), depth.numpy(), (30, 50), mask.numpy(), rx, ry, rel, tol, sx, sy)
         assert got.any() and np.array_equal(got.numpy(), expected)
 
+    def test_bracket_adds_to_the_footprint(self):
+        # sparse points: the brackets must find points that the footprint alone does not
+        xy, depth, mask = random_points(5, num=120)
+        footprint = camera_occlusion_mask(xy, depth, (30, 50), mask, span_px=0)
+        both = camera_occlusion_mask(xy, depth, (30, 50), mask)
+        assert bool((footprint <= both).all()) and int(both.sum()) > int(footprint.sum())
+
     def test_window_edges(self):
-        # the nearer point at (10, 10); the far point 1 px right and 4 down occludes, 2 right or 5 down does not
+        # the nearer point at (10, 10); the far point 1 px right and 2 down occludes, 2 right or 3 down does not
         def hidden(dx: float, dy: float) -> bool:
             xy = torch.tensor([[[10.5, 10.5], [10.5 + dx, 10.5 + dy]]])
             return bool(camera_occlusion_mask(xy, torch.tensor([[4.0, 40.0]]), (32, 32))[0, 1])
 
-        assert hidden(1, 4) and hidden(-1, -4) and not hidden(2, 0) and not hidden(0, 5)
-        assert hidden(0.99 - 0.5, 4.49)  # pixels count, not sub-pixel distances: floor(10.99) = 10, floor(14.99) = 14
+        assert hidden(1, 2) and hidden(-1, -2) and not hidden(2, 0) and not hidden(0, 3)
+        assert hidden(0.99 - 0.5, 2.49)  # pixels count, not sub-pixel distances: floor(10.99) = 10, floor(12.99) = 12
+
+    @pytest.mark.parametrize("vertical", [False, True])
+    def test_bracket_edges(self, vertical):
+        # a far point between two near ones of one surface, `gap` px from each, along a row or a column
+        def hidden(gap: int, other_depth: float = 5.5, offset: int = 0) -> bool:
+            steps = [(-gap, offset), (0, 0), (gap, offset)]
+            xy = torch.tensor([[[20.5 + (b if vertical else a), 20.5 + (a if vertical else b)] for a, b in steps]])
+            return bool(camera_occlusion_mask(xy, torch.tensor([[5.0, 30.0, other_depth]]), (48, 48))[0, 1])
+
+        reach, band = (10, 1) if vertical else (8, 2)  # DEFAULT_OCCLUSION_SPAN_PX, DEFAULT_OCCLUSION_RADIUS_PX
+        assert hidden(reach) and not hidden(reach + 1)
+        assert hidden(reach, offset=band) and not hidden(reach, offset=band + 1)  # the band across the span
+        assert not hidden(reach, other_depth=15.0)  # two different surfaces: a gap between objects, not a hole
+        assert not hidden(reach, other_depth=29.0)  # one side does not hide the point
 
     def test_tolerances(self):
         xy = torch.tensor([[[5.5, 5.5], [5.5, 6.5]]])
-        for far, expected in ((10.0 * 1.3 + 0.3 + 1e-3, True), (10.0 * 1.3 + 0.3 - 1e-3, False)):
+        for far, expected in ((10.0 * 1.2 + 0.3 + 1e-3, True), (10.0 * 1.2 + 0.3 - 1e-3, False)):
             got = camera_occlusion_mask(xy.double(), torch.tensor([[10.0, far]], dtype=torch.float64), (16, 16))
             assert bool(got[0, 1]) is expected
 
@@ -127,6 +176,8 @@ class TestCameraOcclusionMask:
             camera_occlusion_mask(xy, depth, (4, 4), radius_px=(1, -1))
         with pytest.raises(ValueError, match="radius_px"):
             camera_occlusion_mask(xy, depth, (4, 4), radius_px=1.5)  # type: ignore[arg-type]
+        with pytest.raises(ValueError, match="span_px"):
+            camera_occlusion_mask(xy, depth, (4, 4), span_px=(8, -1))
         with pytest.raises(ValueError, match="rel_tolerance"):
             camera_occlusion_mask(xy, depth, (4, 4), rel_tolerance=-0.1)
         with pytest.raises(ValueError, match="abs_tolerance_m"):
