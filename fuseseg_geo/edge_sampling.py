@@ -25,6 +25,8 @@ equals it exactly; a sample with fewer than ``k`` valid points returns all of th
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 from torch import Tensor
 
@@ -32,8 +34,6 @@ from fuseseg_geo._checks import check_finite, check_floating, check_mask, check_
 from fuseseg_geo.sampling import _farthest_point_sampling, farthest_point_sampling
 
 __all__ = ["depth_discontinuities", "edge_aware_sampling"]
-
-_NEIGHBOURS = ((0, 1), (0, -1), (1, 0), (-1, 0))  # (drow, dcol): the 4-neighbourhood
 
 
 def _check(range_xy: Tensor, range_m: Tensor, mask: Tensor | None, jump_m: float) -> Tensor:
@@ -72,59 +72,99 @@ def depth_discontinuities(
         >>> partner.tolist(), edge.tolist()
         ([[-1, 2, -1]], [[False, True, True]])
     """
-    return _discontinuities(range_xy, range_m, _check(range_xy, range_m, mask, jump_m), float(jump_m))
+    valid = _check(range_xy, range_m, mask, jump_m)
+    near = _near_side(range_xy, range_m, valid, float(jump_m), with_edge=True)
+    partner = torch.full(range_m.shape, -1, dtype=torch.int64, device=range_m.device)
+    partner.view(-1).index_copy_(0, near.flat, near.partner)
+    assert near.edge is not None
+    return partner, near.edge
 
 
-def _discontinuities(range_xy: Tensor, range_m: Tensor, valid: Tensor, jump_m: float) -> tuple[Tensor, Tensor]:
-    """:func:`depth_discontinuities` on checked input."""
+class _NearSide(NamedTuple):
+    """The near-side points of a batch, row-major (sample, then index), and optionally every point's edge flag."""
+
+    sample: Tensor  # (P,) sample of each near-side point
+    flat: Tensor  # (P,) its index into the flattened (B * M) points
+    partner: Tensor  # (P,) the index into M of its far-side partner
+    edge: Tensor | None  # (B, M) bool, when asked for
+
+
+# Directions in the order the partner rule prefers on equal jumps, (drow, dcol).
+_OFFSETS = ((0, 1), (0, -1), (1, 0), (-1, 0))
+
+
+def _neighbour_max(grid: Tensor, width: int) -> Tensor:
+    """Largest 4-neighbour of each interior cell of a flattened ``(B, H * width)`` grid with a one-cell rim.
+
+    Contiguous shifted slices of the flat grid and maxima in place: half the time of 2-D slices copied into a padded
+    grid. The first and last rows are left uninitialised and the rim cells get wrapped-around values; nothing reads
+    either.
+    """
+    stop = grid.shape[1] - width
+    out = torch.empty_like(grid)
+    rows = out[:, width:stop]
+    torch.maximum(grid[:, width - 1 : stop - 1], grid[:, width + 1 : stop + 1], out=rows)
+    torch.maximum(rows, grid[:, : stop - width], out=rows)
+    torch.maximum(rows, grid[:, 2 * width :], out=rows)
+    return out
+
+
+def _near_side(range_xy: Tensor, range_m: Tensor, valid: Tensor, jump_m: float, with_edge: bool = False) -> _NearSide:
+    """:func:`depth_discontinuities` on checked input, in the compact form the sampler uses.
+
+    The points are binned into a dense grid with a one-cell rim (so every cell has four neighbour cells) holding, per
+    cell, the lowest valid index (its *owner*) and the owner's range, -inf where empty. A point's largest jump is then
+    the largest neighbour range minus its own (the rounding of a difference is monotonic, so this equals the largest
+    of the four differences); only the few near-side points resolve which neighbour that is.
+    """
     batch, num, _ = range_xy.shape
     device = range_xy.device
-    partner = torch.full((batch, num), -1, dtype=torch.int64, device=device)
-    edge = torch.zeros(batch, num, dtype=torch.bool, device=device)
-    if num == 0 or not bool(valid.any()):
-        return partner, edge
-    # Masks and multiplications instead of torch.where with scalars: the latter is 5x slower on CPU here, and this
-    # runs once per batch inside SplineWarp.fit.
+    empty = range_xy.new_zeros(0, dtype=torch.int64)
+    all_valid = bool(valid.all())
+    if num == 0 or not (all_valid or bool(valid.any())):
+        edge = torch.zeros(batch, num, dtype=torch.bool, device=device) if with_edge else None
+        return _NearSide(empty, empty, empty, edge)
     with torch.no_grad():
-        cell = torch.where(valid[..., None], range_xy.detach().floor(), 0.0)  # masked entries may be NaN
-        # The grid spans [min(0, lowest cell), highest cell] (shared by the batch), so any frame works.
-        low_col = min(0, int(cell[..., 0].min()))
-        low_row = min(0, int(cell[..., 1].min()))
-        col = (cell[..., 0] - low_col).to(torch.int64)
-        row = (cell[..., 1] - low_row).to(torch.int64)
-        height, width = int(row.max()) + 1, int(col.max()) + 1
+        cell = range_xy.detach().floor()
         index = torch.arange(num, device=device).expand(batch, -1)
-        linear = row * width + col
-        # Lowest valid index per pixel: scatter-min over indices (masked points write num, "no point").
+        if not all_valid:
+            cell = torch.where(valid[..., None], cell, 0.0)  # masked entries may be NaN
+            index = torch.where(valid, index, num)  # and write "no point" into the grid
+        x, y = cell[..., 0], cell[..., 1]
+        # Per-column reductions: over (B, M, 2) with dims (0, 1) they are 5x slower on CPU.
+        (low_x, high_x), (low_y, high_y) = (torch.aminmax(c) for c in (x, y))
+        # The grid spans [min(0, lowest cell), highest cell] plus the rim (shared by the batch), so any frame works.
+        low_col, low_row = min(0, int(low_x)), min(0, int(low_y))
+        height, width = int(high_y) - low_row + 3, int(high_x) - low_col + 3
+        # Linear index with the rim, in floating point (whole numbers are exact below 2^24 in float32): one conversion.
+        if cell.dtype != torch.float64 and (cell.dtype != torch.float32 or height * width >= 2**24):
+            x, y = x.double(), y.double()
+        linear = torch.add(x, y, alpha=width).add_((1 - low_row) * width + 1 - low_col).to(torch.int64)
         grid = torch.full((batch, height * width), num, dtype=torch.int64, device=device)
-        grid.scatter_reduce_(1, linear, torch.where(valid, index, num), "amin")
-        owner = valid & (grid.gather(1, linear) == index)
-        # The neighbour test runs on the dense grid: one range difference per horizontal and vertical pair of cells,
-        # read in both directions, instead of per-point gathers.
-        filled = grid < num
-        ranges = torch.nan_to_num(range_m.detach()).gather(1, grid.clamp_max(num - 1)) * filled
-        filled, ranges = filled.reshape(batch, height, width), ranges.reshape(batch, height, width)
-        across = (ranges[:, :, 1:] - ranges[:, :, :-1]) * (filled[:, :, 1:] & filled[:, :, :-1])  # right - left
-        down = (ranges[:, 1:] - ranges[:, :-1]) * (filled[:, 1:] & filled[:, :-1])  # lower - upper
-        jumps = ranges.new_zeros(len(_NEIGHBOURS), batch, height, width)  # > 0: that neighbour is farther
-        jumps[0, :, :, :-1] = across
-        jumps[1, :, :, 1:] = -across
-        jumps[2, :, :-1] = down
-        jumps[3, :, 1:] = -down
-        # Elementwise maxima over the four directions (a max over the stacked dim is 8x slower on CPU); the
-        # direction is only resolved at the few near-side cells.
-        best = torch.maximum(torch.maximum(jumps[0], jumps[1]), torch.maximum(jumps[2], jumps[3])).reshape(-1)
-        least = torch.minimum(torch.minimum(jumps[0], jumps[1]), torch.minimum(jumps[2], jumps[3])).reshape(-1)
-        near_cells = torch.nonzero(best > jump_m)[:, 0]  # flat (B * H * W) indices
-        direction = jumps.reshape(len(_NEIGHBOURS), -1)[:, near_cells].argmax(0)  # first of equal jumps wins
-        offset = torch.tensor([drow * width + dcol for drow, dcol in _NEIGHBOURS], device=device)
-        partner_grid = torch.full((batch * height * width,), -1, dtype=torch.int64, device=device)
-        partner_grid[near_cells] = grid.reshape(-1)[near_cells + offset[direction]]
-        partner_grid = partner_grid.reshape(batch, -1)
-        edge_grid = ((best > jump_m) | (least < -jump_m)).reshape(batch, -1)
-        partner = (partner_grid.gather(1, linear) + 1) * owner - 1
-        edge = owner & edge_grid.gather(1, linear)
-    return partner, edge
+        grid.scatter_reduce_(1, linear, index, "amin")
+        # Every valid point owns its cell unless two share one. Correspondences usually come row-major from the range
+        # image: strictly increasing cells prove it at half the cost of counting the filled cells.
+        distinct = bool((linear[:, 1:] > linear[:, :-1]).all()) or torch.equal((grid < num).sum(1), valid.sum(1))
+        owner = valid if distinct else valid & (grid.gather(1, linear) == index)
+        # The owners' ranges; the appended -inf is what the empty cells (owner index num) read.
+        ranges = torch.cat([range_m.detach(), range_m.new_full((batch, 1), float("-inf"))], 1).gather(1, grid)
+        own = range_m.detach()
+        near = owner & (_neighbour_max(ranges, width).gather(1, linear) - own > jump_m)
+        edge = None
+        if with_edge:  # the far side: a neighbour nearer by more than jump_m (-inf for the empty cells again)
+            negated = torch.nan_to_num(-ranges, posinf=float("-inf"))
+            edge = near | (owner & (_neighbour_max(negated, width).gather(1, linear) + own > jump_m))
+        flat = torch.nonzero(near.view(-1))[:, 0]
+        sample = flat.div(num, rounding_mode="floor")
+        # Flat (B * cells) positions of the near-side cells and their four neighbours.
+        offsets = torch.tensor([drow * width + dcol for drow, dcol in _OFFSETS], device=device)
+        cells = (linear.view(-1).index_select(0, flat) + sample * (height * width))[:, None] + offsets
+        # The jumps themselves at the near-side points: max(dim) returns the first of equal ones, as the rule says.
+        jumps = (
+            ranges.view(-1).index_select(0, cells.view(-1)).view(-1, 4) - own.view(-1).index_select(0, flat)[:, None]
+        )
+        partner = grid.view(-1).index_select(0, cells.gather(1, jumps.max(1, keepdim=True).indices)[:, 0])
+    return _NearSide(sample, flat, partner, edge)
 
 
 def edge_aware_sampling(
@@ -167,9 +207,8 @@ def edge_aware_sampling(
     num_cover = k - 2 * num_pairs
     if num == 0:
         return torch.zeros(batch, k, dtype=torch.int64, device=device)
-    partner, _ = _discontinuities(range_xy, range_m, valid, float(jump_m))
-    near = partner >= 0
-    if num_pairs == 0 or not bool(near.any()):
+    near = _near_side(range_xy, range_m, valid, float(jump_m)) if num_pairs else None
+    if near is None or near.flat.numel() == 0:
         return farthest_point_sampling(range_xy, k, valid)
 
     small: Tensor | None = None
@@ -177,58 +216,69 @@ def edge_aware_sampling(
         small = valid.sum(1, keepdim=True) < k
         plain = farthest_point_sampling(range_xy, k, valid)
     cover, min_dist = _farthest_point_sampling(range_xy, num_cover, valid)  # min_dist: -1 taken or masked
-    pairs = _pairs(range_xy, valid, partner, near, min_dist, num_pairs)
+    pairs = _pairs(range_xy, valid, near, min_dist, num_pairs)
     index = torch.cat([cover, pairs], 1)
     return torch.where(small, plain, index) if small is not None else index
 
 
-def _pairs(range_xy: Tensor, valid: Tensor, partner: Tensor, near: Tensor, min_dist: Tensor, num_pairs: int) -> Tensor:
+def _pairs(range_xy: Tensor, valid: Tensor, near: _NearSide, min_dist: Tensor, num_pairs: int) -> Tensor:
     """Step 3 of the module docstring: ``(B, 2 num_pairs)`` picks ``near, far, near, far, ...``.
 
-    FPS over the near-side points runs on their ``(B, C)`` subset (C = the most near-side points of a sample), about
-    ten times fewer than all points; slots it cannot fill (no near-side point left, or a far side taken before)
-    are filled afterwards by plain FPS over all points, in slot order. ``min_dist`` is the FPS state after the
-    coverage picks; it is updated in place.
+    FPS over the near-side points runs on their ``(B, C)`` subset (C = the most near-side points of a sample, about
+    ten times fewer than all points), one step per pair: the near-side pick and its partner update the distances
+    together. Per candidate slot, one float table holds the coordinates of the candidate and of its partner and one
+    int table their indices, the partner's slot and whether it was taken before the pairs, so a step reads its pick
+    with two gathers. Column C is a trash slot (distance -1) that absent slots write to. Slots it cannot fill (no
+    near-side point left, or a far side taken before) are filled afterwards by plain FPS over all points, in slot
+    order. ``min_dist`` is the FPS state after the coverage picks; it is updated in place.
     """
-    batch, num = near.shape
-    device = near.device
-    columns = [c.contiguous() for c in torch.where(valid[..., None], range_xy.detach(), 0.0).unbind(-1)]
-    batch_index = torch.arange(batch, device=device)
-    count = near.sum(1)
+    batch, num = min_dist.shape
+    device, dtype = min_dist.device, min_dist.dtype
+    count = torch.bincount(near.sample, minlength=batch)
     width = int(count.max())
-    # Candidates in index order, padded: a stable sort puts each sample's near-side points first.
-    candidates = torch.sort((~near).to(torch.int8), dim=1, stable=True).indices[:, :width]  # (B, C)
-    real = torch.arange(width, device=device)[None] < count[:, None]
-    cand_dist = torch.where(real, min_dist.gather(1, candidates), -1.0)  # -1: padding or taken
-    cand_columns = [column.gather(1, candidates) for column in columns]
-    slot_of = torch.full((batch, num), -1, dtype=torch.int64, device=device)  # point -> its candidate slot
-    slot_of.scatter_(1, candidates, torch.where(real, torch.arange(width, device=device)[None], -1))
-    taken = min_dist < 0  # coverage picks and masked points
-
-    def take(pick: Tensor, ok: Tensor) -> None:  # FPS update of the candidates' distances with picks (B,)
-        dist = sum((c - column[batch_index, pick, None]).square() for c, column in zip(cand_columns, columns))
-        torch.where(ok[:, None], torch.minimum(cand_dist, dist), cand_dist, out=cand_dist)
-        slot = slot_of[batch_index, pick]
-        cand_dist[batch_index, slot.clamp_min(0)] = torch.where(
-            ok & (slot >= 0), -1.0, cand_dist[batch_index, slot.clamp_min(0)]
-        )
-        taken[batch_index, pick] |= ok
-
+    # Flat indices and index_select / index_copy_ throughout: 2-D advanced indexing costs several times more on CPU.
+    # The list is row-major, so a point's slot is its rank after its sample's start.
+    slot = torch.arange(near.flat.shape[0], device=device) - (count.cumsum(0) - count).index_select(0, near.sample)
+    row = near.sample * (width + 1) + slot  # the slot's entry in the flattened (B, C + 1) tables
+    far = near.sample * num + near.partner
+    slot_of = torch.full((batch * num,), width, dtype=torch.int64, device=device)  # point -> its slot, or the trash
+    slot_of.index_copy_(0, near.flat, slot)
+    pair = torch.stack([near.flat, far], 1).view(-1)  # near, far, near, far, ... flat indices
+    dist = min_dist.view(-1).index_select(0, pair).view(-1, 2)
+    coords = torch.zeros(batch * (width + 1), 4, dtype=dtype, device=device)  # candidate x, y, partner x, y
+    coords.index_copy_(0, row, range_xy.detach().to(dtype).reshape(-1, 2).index_select(0, pair).view(-1, 4))
+    ids = torch.zeros(batch * (width + 1), 4, dtype=torch.int64, device=device)  # candidate, partner, slot, taken
+    # taken: the partner is a coverage pick (partners are valid, so -1 means taken)
+    taken = (dist[:, 1] < 0).long()
+    ids.index_copy_(
+        0, row, torch.stack([near.flat - near.sample * num, near.partner, slot_of.index_select(0, far), taken], -1)
+    )
+    cand_dist = torch.full((batch * (width + 1),), -1.0, dtype=dtype, device=device)  # -1: padding, trash or taken
+    cand_dist.index_copy_(0, row, dist[:, 0])
+    coords, ids, cand_dist = coords.view(batch, -1, 4), ids.view(batch, -1, 4), cand_dist.view(batch, -1)
+    cand_x, cand_y = (c[:, None] for c in coords[..., :2].unbind(-1))  # (B, 1, C + 1)
+    trash = torch.full((batch, 2), width, dtype=torch.int64, device=device)
     out = torch.full((batch, 2 * num_pairs), -1, dtype=torch.int64, device=device)
     for step in range(num_pairs):
-        best, slot = cand_dist.max(1)
+        best, pick = cand_dist.max(1)  # the first of equal distances, as FPS
+        at = pick[:, None, None].expand(-1, 1, 4)
+        picked_xy = coords.gather(1, at).view(batch, 2, 2)  # (B, pick, coordinate): the near side, then the far
+        first, far_side, far_slot, far_taken = ids.gather(1, at)[:, 0].unbind(1)
         has_near = best >= 0
-        first = candidates.gather(1, slot[:, None])[:, 0]
-        take(first, has_near)
-        far_side = partner.gather(1, first[:, None])[:, 0].clamp_min(0)
         # A far side taken before (by coverage or another pair) would be a wasted duplicate: FPS fills that slot.
-        fresh = has_near & ~taken.gather(1, far_side[:, None])[:, 0]
-        take(far_side, fresh)
-        out[:, 2 * step] = torch.where(has_near, first, -1)
-        out[:, 2 * step + 1] = torch.where(fresh, far_side, -1)
+        fresh = has_near & (far_taken == 0) & (out != far_side[:, None]).all(1)
+        ok = torch.stack([has_near, fresh], 1)
+        # Distances to both picks at once; a pick that is not taken sits at infinity and changes nothing.
+        picked_xy = torch.where(ok[..., None], picked_xy, float("inf"))
+        dist = (cand_x - picked_xy[..., :1]).square_() + (cand_y - picked_xy[..., 1:]).square_()  # (B, 2, C + 1)
+        torch.minimum(cand_dist, dist.amin(1), out=cand_dist)
+        cand_dist.scatter_(1, torch.where(ok, torch.stack([pick, far_slot], 1), trash), -1.0)
+        out[:, 2 * step : 2 * step + 2] = torch.where(ok, torch.stack([first, far_side], 1), -1)
 
     missing = out < 0
     if bool(missing.any()):
+        columns = [c.contiguous() for c in torch.where(valid[..., None], range_xy.detach(), 0.0).unbind(-1)]
+        batch_index = torch.arange(batch, device=device)
         for column in range(out.shape[1]):  # the full FPS state learns every pair pick
             pick, ok = out[:, column].clamp_min(0), out[:, column] >= 0
             dist = sum((column_ - column_[batch_index, pick, None]).square() for column_ in columns)
