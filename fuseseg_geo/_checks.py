@@ -19,6 +19,7 @@ __all__ = [
     "check_mask",
     "check_same_device",
     "check_shape",
+    "numpy_xyz",
 ]
 
 
@@ -30,6 +31,19 @@ def as_tensor(value: Tensor | np.ndarray, name: str, dtype: torch.dtype | None =
         tensor = torch.from_numpy(np.ascontiguousarray(value))
         return tensor if dtype is None else tensor.to(dtype)
     raise TypeError(f"{name} must be a torch.Tensor or numpy.ndarray, got {type(value).__name__}")
+
+
+def numpy_xyz(points: Tensor | np.ndarray, name: str = "points") -> np.ndarray:
+    """The x, y, z columns of an ``(N, C >= 3)`` tensor or array as a float64 numpy array (for numpy-side fits)."""
+    if isinstance(points, Tensor):
+        array = points.detach().cpu().numpy()
+    elif isinstance(points, np.ndarray):
+        array = points
+    else:
+        raise TypeError(f"{name} must be a torch.Tensor or numpy.ndarray, got {type(points).__name__}")
+    if array.ndim != 2 or array.shape[1] < 3:
+        raise ValueError(f"Invalid shape for {name}, expected Nx3 or wider (x, y, z, ...). Got {array.shape}")
+    return np.asarray(array[:, :3], dtype=np.float64)
 
 
 def check_shape(tensor: Tensor, name: str, shape: Sequence[int | str | None]) -> None:

@@ -18,19 +18,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from fuseseg_geo._checks import numpy_xyz
+
 __all__ = ["beam_ids_from_scan_order", "median_beam_elevations"]
-
-
-def _as_numpy_xyz(points: Tensor | np.ndarray, name: str = "points") -> np.ndarray:
-    if isinstance(points, Tensor):
-        array = points.detach().cpu().numpy()
-    elif isinstance(points, np.ndarray):
-        array = points
-    else:
-        raise TypeError(f"{name} must be a torch.Tensor or numpy.ndarray, got {type(points).__name__}")
-    if array.ndim != 2 or array.shape[1] < 3:
-        raise ValueError(f"Invalid shape for {name}, expected Nx3 or wider (x, y, z, ...). Got {array.shape}")
-    return np.asarray(array[:, :3], dtype=np.float64)
 
 
 def beam_ids_from_scan_order(points: Tensor | np.ndarray) -> Tensor | np.ndarray:
@@ -53,7 +43,7 @@ def beam_ids_from_scan_order(points: Tensor | np.ndarray) -> Tensor | np.ndarray
         >>> beam_ids_from_scan_order(xyz).tolist()
         [0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1]
     """
-    xyz = _as_numpy_xyz(points)
+    xyz = numpy_xyz(points)
     num = xyz.shape[0]
     ids = np.zeros(num, dtype=np.int64)
     if num > 1:
@@ -80,7 +70,7 @@ def beam_ids_from_scan_order(points: Tensor | np.ndarray) -> Tensor | np.ndarray
 
 def median_beam_elevations(points: Tensor | np.ndarray, beam_ids: Tensor | np.ndarray) -> np.ndarray:
     """Median elevation ``atan2(z, hypot(x, y))`` in degrees of each beam, ``(num_beams,)`` (NaN for empty)."""
-    xyz = _as_numpy_xyz(points)
+    xyz = numpy_xyz(points)
     ids = beam_ids.detach().cpu().numpy() if isinstance(beam_ids, Tensor) else np.asarray(beam_ids)
     if ids.shape != (xyz.shape[0],):
         raise ValueError(f"Invalid shape for beam_ids, expected ({xyz.shape[0]},). Got {ids.shape}")

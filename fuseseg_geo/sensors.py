@@ -17,6 +17,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from fuseseg_geo._checks import numpy_xyz
+
 __all__ = ["SensorSpec"]
 
 # Fitted on the two bundled KITTI object frames (000000, 000001) with `SensorSpec.fit` on the scan-order beam ids
@@ -147,7 +149,8 @@ class SensorSpec:
         Raises:
             ValueError: a beam has fewer than 2 finite points, or the fitted inclinations are not decreasing.
         """
-        xyz = _numpy_xyz(points, "points")
+        # Lists are welcome here (a table typed by hand): numpy_xyz itself takes tensors and arrays only.
+        xyz = numpy_xyz(points if isinstance(points, (Tensor, np.ndarray)) else np.asarray(points))
         ids = beam_ids.detach().cpu().numpy() if isinstance(beam_ids, Tensor) else np.asarray(beam_ids)
         if ids.shape != (xyz.shape[0],):
             raise ValueError(f"Invalid shape for beam_ids, expected ({xyz.shape[0]},). Got {ids.shape}")
@@ -192,13 +195,6 @@ class SensorSpec:
             ids[start : start + chunk] = (elevation - incl).abs().argmin(1)
         ids[~torch.isfinite(xyz).all(1)] = -1
         return ids if is_tensor else ids.numpy()
-
-
-def _numpy_xyz(points: Tensor | np.ndarray, name: str) -> np.ndarray:
-    array = points.detach().cpu().numpy() if isinstance(points, Tensor) else np.asarray(points)
-    if array.ndim != 2 or array.shape[1] < 3:
-        raise ValueError(f"Invalid shape for {name}, expected Nx3 or wider (x, y, z, ...). Got {array.shape}")
-    return array[:, :3].astype(np.float64)
 
 
 def _torch_xyz(points: Tensor | np.ndarray | Sequence[Sequence[float]], name: str) -> Tensor:
