@@ -39,9 +39,19 @@ that takes a spline keeps working; :meth:`~fuseseg_geo.SplineWarp.forward` and
 :meth:`~fuseseg_geo.SplineWarp.positions` use the hybrid part. Calling the field directly evaluates the spline,
 and an exported graph that rebuilds a spline from the field's tensors (``fuseseg.models.export``) runs the spline
 part only.
+
+Cost (the algorithm is unchanged, only where the work happens): the fit stores the correspondences, and a level's
+footprint means come straight from them, without the dense grid: each correspondence adds its source position and 1,
+weighted by one over the correspondences in its target pixel, to its footprint's bin (a FuseSeg level's footprint is
+found from the pixel's linear index by a shift), and the coarser levels of a chain sum the finer one's blocks. The
+fill's 3 x 5 correlation runs as shifted slices. ``exact`` and ``coverage`` are built on first access, and levels
+that do not divide the frame pool them adaptively. On the real KITTI frame at B = 8 this is about four times
+cheaper than the dense grid (``benchmarks/test_bench_warp_modes.py``).
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -79,12 +89,81 @@ def _fit_to_frame(grid: Tensor, frame_size: tuple[int, int]) -> Tensor:
     return F.pad(grid, (0, width - grid.shape[-1], 0, height - grid.shape[-2]))
 
 
-def _pool(grid: Tensor, level_size: tuple[int, int]) -> Tensor:
-    """Footprint means: ``avg_pool2d`` for integer strides (the same bins as adaptive pooling, and faster)."""
+def _block_mean(grid: Tensor, level_size: tuple[int, int]) -> Tensor:
+    """Means of a ``(B, C, H, W)`` grid over the equal blocks of a level that divides it.
+
+    Strided slices added up: for the small factors of a level chain several times faster on CPU than
+    ``avg_pool2d`` or a reshaped mean.
+    """
     (height, width), (rows, cols) = grid.shape[-2:], level_size
-    if height % rows == 0 and width % cols == 0:
-        return F.avg_pool2d(grid, (height // rows, width // cols))
-    return F.adaptive_avg_pool2d(grid, level_size)
+    step_r, step_c = height // rows, width // cols
+    if step_r == step_c == 1:
+        return grid
+    parts = [grid[..., i::step_r, j::step_c] for i in range(step_r) for j in range(step_c)]
+    total = parts[0] + parts[1]
+    for part in parts[2:]:
+        total = total.add_(part)
+    return total.div_(step_r * step_c)
+
+
+def _floor_div(values: Tensor, divisor: int) -> Tensor:
+    """``values // divisor`` for non-negative integers; a shift for powers of two (6x faster on CPU)."""
+    if divisor & (divisor - 1) == 0:
+        return values >> (divisor.bit_length() - 1)
+    return torch.div(values, divisor, rounding_mode="floor")
+
+
+def _fill_sums(stacked: Tensor) -> Tensor:
+    """Zero-padded correlation of every channel of ``(B, C, h, w)`` with :data:`FILL_KERNEL`.
+
+    As shifted slices: one horizontal pass per distinct kernel row, then the rows added with their vertical offsets
+    (2x faster on CPU than a grouped ``conv2d``, whose kernels are not made for 3 x 5 filters on 3 channels).
+    """
+    kernel_h, kernel_w = len(FILL_KERNEL), len(FILL_KERNEL[0])
+    height, width = stacked.shape[-2:]
+    padded = F.pad(stacked, (kernel_w // 2, kernel_w // 2, kernel_h // 2, kernel_h // 2))
+    passes: dict[tuple[float, ...], Tensor] = {}
+    for weights in FILL_KERNEL:
+        if weights not in passes:
+            terms = [(w, padded[..., j : j + width]) for j, w in enumerate(weights) if w != 0.0]
+            acc = terms[0][1] * terms[0][0]
+            for w, part in terms[1:]:
+                acc.add_(part, alpha=w)
+            passes[weights] = acc
+    rows = [passes[weights][..., i : i + height, :] for i, weights in enumerate(FILL_KERNEL)]
+    total = rows[0] + rows[1] if len(rows) > 1 else rows[0].clone()
+    for row in rows[2:]:
+        total.add_(row)
+    return total
+
+
+_KERNEL_SUM = float(sum(map(sum, FILL_KERNEL)))
+
+
+class _Correspondences(NamedTuple):
+    target_xy: Tensor  # (B, M, 2)
+    source_xy: Tensor  # (B, M, 2)
+    mask: Tensor | None  # (B, M)
+
+
+class _Bins(NamedTuple):
+    """The correspondences binned into one frame's pixels."""
+
+    linear: Tensor  # (B, M) int64 pixel y W + x; H W (an extra bin) for those outside the frame or masked
+    weight: Tensor | None  # (B, M): 1 / (correspondences in the pixel); None when every pixel holds at most one
+
+
+def _cells(target_xy: Tensor, mask: Tensor | None) -> tuple[Tensor, Tensor, tuple[int, int]]:
+    """Target pixels ``(B, M, 2)`` (0 where not usable), usability ``(B, M)`` and the extent ``(H, W)`` of the grid
+    :attr:`HybridField.exact` spans."""
+    cell = target_xy.detach().floor()
+    # minimum() propagates NaN and NaN >= 0 is false: one test drops non-finite and negative positions.
+    valid = torch.minimum(cell[..., 0], cell[..., 1]) >= 0
+    valid = valid if mask is None else valid & mask
+    cell = torch.where(valid[..., None], cell, 0.0)
+    if target_xy.shape[1] and bool(valid.any()):
+        return cell, valid, (int(cell[..., 1].max()) + 1, int(cell[..., 0].max()) + 1)
+    return cell, valid, (1, 1)
 
 
 class HybridField(PolyharmonicSpline):
@@ -96,6 +175,9 @@ class HybridField(PolyharmonicSpline):
         centers, weights, affine, offset, scale, order, valid: the spline's state (:class:`PolyharmonicSpline`).
         exact: :math:`(B, 2, H, W)` mean source position of the correspondences in each target pixel, 0 elsewhere.
         coverage: :math:`(B, 1, H, W)` 1 where a target pixel holds a correspondence, 0 elsewhere.
+
+    A field from :meth:`from_spline` keeps the correspondences instead and builds ``exact`` and ``coverage`` on first
+    access (the levels do not need them).
 
     Example:
         >>> import torch
@@ -128,14 +210,37 @@ class HybridField(PolyharmonicSpline):
         batch = centers.shape[0]
         check_shape(exact, "exact", (batch, 2, "H", "W"))
         check_shape(coverage, "coverage", (batch, 1, *exact.shape[-2:]))
-        self.exact = exact
-        self.coverage = coverage
-        self._stacked: Tensor | None = None  # [exact; coverage] as one tensor when from_spline built them
+        self._exact: Tensor | None = exact
+        self._coverage: Tensor | None = coverage
+        self._correspondences: _Correspondences | None = None
+        self._bins: dict[tuple[int, int], _Bins] = {}
         self._grids: dict[tuple[tuple[int, int], torch.dtype], dict[tuple[int, int], Tensor]] = {}
+
+    @property
+    def exact(self) -> Tensor:
+        """:math:`(B, 2, H, W)` mean source position of the correspondences in each target pixel, 0 elsewhere."""
+        if self._exact is None:
+            self._build_grid()
+        assert self._exact is not None
+        return self._exact
+
+    @property
+    def coverage(self) -> Tensor:
+        """:math:`(B, 1, H, W)` 1 where a target pixel holds a correspondence, 0 elsewhere."""
+        if self._coverage is None:
+            self._build_grid()
+        assert self._coverage is not None
+        return self._coverage
+
+    def _extent(self) -> tuple[int, int]:
+        """``(H, W)`` of :attr:`exact`, without building it."""
+        if self._exact is not None or self._correspondences is None:
+            return int(self.exact.shape[-2]), int(self.exact.shape[-1])
+        return _cells(self._correspondences.target_xy, self._correspondences.mask)[2]
 
     def __repr__(self) -> str:
         batch, num, _ = self.centers.shape
-        height, width = self.exact.shape[-2:]
+        height, width = self._extent()
         return f"HybridField(order={self.order}, batch={batch}, centers={num}, grid={height}x{width})"
 
     @classmethod
@@ -146,7 +251,7 @@ class HybridField(PolyharmonicSpline):
     def from_spline(
         cls, spline: PolyharmonicSpline, target_xy: Tensor, source_xy: Tensor, mask: Tensor | None = None
     ) -> HybridField:
-        """Add the grid of exact positions of the correspondences to a fitted spline.
+        """Add the exact positions of the correspondences to a fitted spline.
 
         Args:
             spline: the fitted spline (target frame -> source frame).
@@ -157,19 +262,29 @@ class HybridField(PolyharmonicSpline):
         The grid spans ``[0, floor(max x) + 1) x [0, floor(max y) + 1)`` of the valid target positions, shared by
         the batch; correspondences at negative positions stay out of it (the spline still covers them).
         """
-        batch, num, _ = target_xy.shape
-        cell = target_xy.detach().floor()
-        # minimum() propagates NaN and NaN >= 0 is false: one test drops non-finite and negative positions.
-        valid = torch.minimum(cell[..., 0], cell[..., 1]) >= 0
-        valid = valid if mask is None else valid & mask
-        cell = torch.where(valid[..., None], cell, 0.0)
-        if num and bool(valid.any()):
-            width = int(cell[..., 0].max()) + 1
-            height = int(cell[..., 1].max()) + 1
-        else:
-            height = width = 1
+        check_shape(target_xy, "target_xy", (spline.centers.shape[0], "M", 2))
+        check_shape(source_xy, "source_xy", tuple(target_xy.shape))
+        # The grids are built lazily from the correspondences, so the public constructor (which takes them) is
+        # bypassed; the spline's state goes through PolyharmonicSpline's.
+        field = cls.__new__(cls)
+        PolyharmonicSpline.__init__(
+            field, spline.centers, spline.weights, spline.affine, spline.offset, spline.scale,
+            order=spline.order, valid=spline.valid,
+        )  # fmt: skip
+        field._exact = field._coverage = None
+        field._correspondences = _Correspondences(target_xy, source_xy, mask)
+        field._bins = {}
+        field._grids = {}
+        return field
+
+    def _build_grid(self) -> None:
+        """:attr:`exact` and :attr:`coverage` from the correspondences."""
+        assert self._correspondences is not None
+        target_xy, source_xy, mask = self._correspondences
+        batch = target_xy.shape[0]
+        cell, valid, (height, width) = _cells(target_xy, mask)
         linear = (cell[..., 1] * width + cell[..., 0]).to(torch.int64)  # (B, M)
-        # One scatter into a 3-channel buffer: position sums and counts, so the pooling reads one tensor later.
+        # One scatter into a 3-channel buffer: position sums and counts.
         rows = torch.cat([source_xy, torch.ones_like(source_xy[..., :1])], -1)
         if not bool(valid.all()):
             rows = torch.where(valid[..., None], rows, 0.0)  # NaN padding must not reach the sums
@@ -180,40 +295,84 @@ class HybridField(PolyharmonicSpline):
         # mean position and coverage (1 where a pixel holds a correspondence); out of place, for autograd
         stacked = torch.cat([stacked[:, :2] / counts.clamp_min(1.0), counts.clamp_max(1.0)], 1)
         stacked = stacked.reshape(batch, 3, height, width)
-        exact, coverage = stacked[:, :2], stacked[:, 2:]
-        field = cls(
-            spline.centers,
-            spline.weights,
-            spline.affine,
-            spline.offset,
-            spline.scale,
-            order=spline.order,
-            valid=spline.valid,
-            exact=exact,
-            coverage=coverage,
-        )
-        field._stacked = stacked
-        return field
+        self._exact, self._coverage = stacked[:, :2], stacked[:, 2:]
+
+    def _frame_bins(self, frame_size: tuple[int, int]) -> _Bins:
+        """The correspondences' pixels in a frame ``[0, W) x [0, H)`` (cached per frame)."""
+        if frame_size in self._bins:
+            return self._bins[frame_size]
+        assert self._correspondences is not None
+        target_xy, source_xy, mask = self._correspondences
+        height, width = frame_size
+        x, y = target_xy.detach().unbind(-1)
+        # NaN, inf, negative and masked positions are outside; floor(x) < W iff x < W.
+        inside = (x >= 0) & (x < width) & (y >= 0) & (y < height)
+        if mask is not None:
+            inside = inside & mask
+        cols, rows = x.floor(), y.floor()
+        if cols.dtype != torch.float64 and (cols.dtype != torch.float32 or height * width >= 2**24):
+            cols, rows = cols.double(), rows.double()  # whole numbers are exact below 2^24 in float32
+        linear = torch.where(inside, torch.add(cols, rows, alpha=width), float(height * width)).to(torch.int64)
+        weight = None
+        # Range-image correspondences come row-major, one per pixel: strictly increasing pixels prove it cheaply.
+        if not bool((linear[:, 1:] > linear[:, :-1]).all()):
+            counts = source_xy.new_zeros(linear.shape[0], height * width + 1)
+            counts.scatter_add_(1, linear, torch.ones((), dtype=counts.dtype, device=counts.device).expand_as(linear))
+            if bool((counts[:, :-1] > 1).any()):
+                weight = 1.0 / counts.gather(1, linear)
+        self._bins[frame_size] = bins = _Bins(linear, weight)
+        return bins
+
+    def _scatter(self, level_size: tuple[int, int], frame_size: tuple[int, int], dtype: torch.dtype) -> Tensor:
+        """Footprint means ``(B, 3, h, w)`` of a level that divides the frame, straight from the correspondences."""
+        assert self._correspondences is not None
+        (height, width), (rows, cols) = frame_size, level_size
+        step_r, step_c = height // rows, width // cols
+        linear, weight = self._frame_bins(frame_size)
+        # The pixel index y W + x becomes the footprint index (y // step_r) cols + x // step_c, and the extra bin
+        # H W becomes rows cols: W = cols step_c, so dividing by step_c leaves y cols + x // step_c.
+        if step_c > 1:
+            linear = _floor_div(linear, step_c)
+        if step_r > 1:
+            linear = _floor_div(linear, cols * step_r) * cols + (linear - _floor_div(linear, cols) * cols)
+        source = self._correspondences.source_xy.to(dtype)
+        batch, num, _ = source.shape
+        sums = source.new_zeros(batch, 3, rows * cols + 1)
+        positions = source if weight is None else source * weight[..., None].to(dtype)
+        sums[:, :2].scatter_add_(2, linear[:, None].expand(-1, 2, -1), positions.transpose(1, 2))
+        share = torch.ones((), dtype=dtype, device=source.device).expand(batch, num) if weight is None else weight
+        sums[:, 2].scatter_add_(1, linear, share.to(dtype))
+        return (sums[..., :-1] / (step_r * step_c)).view(batch, 3, rows, cols)
 
     def _pooled(self, level_size: tuple[int, int], frame_size: tuple[int, int], dtype: torch.dtype) -> Tensor:
         """``[exact; coverage]`` averaged over the level's footprints, ``(B, 3, h, w)``.
 
-        Cached per frame size and level (the levels of one forward pass share the grid), and pooled from the
-        smallest cached map whose size the level divides: the mean of equal-sized bins' means is the bins' mean.
-        The field's tensors are not expected to change after the fit.
+        Cached per frame size and level (the levels of one forward pass share the work): a level that divides the
+        frame is pooled from the smallest cached level it divides (the mean of equal-sized bins' means is the bins'
+        mean), else binned from the correspondences; one that does not divide the frame pools the frame-resolution
+        grid adaptively. The field's tensors are not expected to change after the fit.
         """
-        key = (frame_size, dtype)
-        cache = self._grids.setdefault(key, {})
-        if not cache:
-            stacked = self._stacked if self._stacked is not None else torch.cat([self.exact, self.coverage], 1)
-            cache[frame_size] = _fit_to_frame(stacked.to(dtype), frame_size)
-        if level_size not in cache:
-            divisible = [
-                size for size in cache if size[0] % level_size[0] == 0 and size[1] % level_size[1] == 0
-            ]  # always holds the frame itself when the level divides it
-            source = min(divisible, key=lambda size: size[0] * size[1]) if divisible else frame_size
-            cache[level_size] = _pool(cache[source], level_size)
-        return cache[level_size]
+        cache = self._grids.setdefault((frame_size, dtype), {})
+        if level_size in cache:
+            return cache[level_size]
+        (height, width), (rows, cols) = frame_size, level_size
+        if height % rows == 0 and width % cols == 0:
+            finer = [
+                size
+                for size in cache
+                if size[0] % rows == 0 and size[1] % cols == 0 and height % size[0] == 0 and width % size[1] == 0
+            ]
+            if finer:
+                pooled = _block_mean(cache[min(finer, key=lambda size: size[0] * size[1])], level_size)
+            elif self._correspondences is not None:
+                pooled = self._scatter(level_size, frame_size, dtype)
+            else:
+                frame = _fit_to_frame(torch.cat([self.exact, self.coverage], 1).to(dtype), frame_size)
+                pooled = _block_mean(frame, level_size)
+        else:
+            pooled = F.adaptive_avg_pool2d(self._pooled(frame_size, frame_size, dtype), level_size)
+        cache[level_size] = pooled
+        return pooled
 
     @property
     def spline(self) -> PolyharmonicSpline:
@@ -232,15 +391,15 @@ class HybridField(PolyharmonicSpline):
         pooled = self._pooled(level_size, frame_size, dtype)  # a X and a; exact is 0 where uncovered
         own_sum, share = pooled[:, :2], pooled[:, 2:]  # a X and a of the module docstring
         queries = feature_pixel_centres(level_size, frame_size, device, dtype).expand(batch, -1, -1)
+        # (B, Q, 2) to (B, 2, h, w): without autograd a free view of the evaluation's (B, 2, Q) buffer
         spline = super().__call__(queries).transpose(1, 2).reshape(batch, 2, height, width)
         own = own_sum - share * spline  # a (X - S)
-        kernel = torch.tensor(FILL_KERNEL, dtype=dtype, device=device)
-        stacked = torch.cat([own, share], 1)
-        support = F.conv2d(stacked, kernel.expand(3, 1, -1, -1), padding=(kernel.shape[0] // 2, kernel.shape[1] // 2),
-                           groups=3)  # fmt: skip
-        neighbours = support[:, :2] / support[:, 2:].clamp_min(torch.finfo(dtype).tiny)
-        trust = (support[:, 2:] / (FILL_TRUST * float(kernel.sum()))).clamp(0.0, 1.0)
-        return spline, own + (1.0 - share) * trust * neighbours
+        support = _fill_sums(torch.cat([own, share], 1))
+        share_sum = support[:, 2:]
+        trust = (share_sum / (FILL_TRUST * _KERNEL_SUM)).clamp(0.0, 1.0)
+        # (1 - a) b R_nbr with R_nbr = support / share_sum: one (B, 1, h, w) factor times the 2-channel support
+        gain = (1.0 - share) * trust / share_sum.clamp_min(torch.finfo(dtype).tiny)
+        return spline, torch.addcmul(own, gain, support[:, :2])
 
     def level_positions(self, level_size: tuple[int, int], frame_size: tuple[int, int]) -> Tensor:
         """Source positions ``(B, h * w, 2)`` of the pixel centres of a target feature map, row-major.
@@ -263,8 +422,8 @@ class HybridField(PolyharmonicSpline):
         input-resolution residual of the target pixel it falls in (none outside the grid); 0 for invalid samples."""
         check_shape(query_xy, "query_xy", (self.centers.shape[0], "Q", 2))
         # The fill reaches half a kernel beyond the last correspondence: extend the grid by that much.
-        height = self.exact.shape[-2] + len(FILL_KERNEL) // 2
-        width = self.exact.shape[-1] + len(FILL_KERNEL[0]) // 2
+        grid_h, grid_w = self._extent()
+        height, width = grid_h + len(FILL_KERNEL) // 2, grid_w + len(FILL_KERNEL[0]) // 2
         _, residual = self._level((height, width), (height, width))  # (B, 2, H, W)
         spline = super().__call__(query_xy)
         cell = query_xy.detach().floor()
