@@ -201,13 +201,20 @@ def edge_aware_sampling(
     if not 0.0 <= float(edge_fraction) <= 1.0:
         raise ValueError(f"edge_fraction must lie in [0, 1], got {edge_fraction!r}")
     valid = _check(range_xy, range_m, mask, jump_m)
+    return _edge_aware_sampling(range_xy, k, range_m, valid, float(edge_fraction), float(jump_m))
+
+
+def _edge_aware_sampling(
+    range_xy: Tensor, k: int, range_m: Tensor, valid: Tensor, edge_fraction: float, jump_m: float
+) -> Tensor:
+    """:func:`edge_aware_sampling` on checked input (:meth:`~fuseseg_geo.SplineWarp.fit` checks its own)."""
     batch, num, _ = range_xy.shape
     device = range_xy.device
     num_pairs = int(edge_fraction * k) // 2
     num_cover = k - 2 * num_pairs
     if num == 0:
         return torch.zeros(batch, k, dtype=torch.int64, device=device)
-    near = _near_side(range_xy, range_m, valid, float(jump_m)) if num_pairs else None
+    near = _near_side(range_xy, range_m, valid, jump_m) if num_pairs else None
     if near is None or near.flat.numel() == 0:
         return farthest_point_sampling(range_xy, k, valid)
 

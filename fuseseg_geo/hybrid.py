@@ -113,31 +113,57 @@ def _floor_div(values: Tensor, divisor: int) -> Tensor:
     return torch.div(values, divisor, rounding_mode="floor")
 
 
+def _box_coefficients(row: tuple[float, ...]) -> tuple[float, ...] | None:
+    """A symmetric row of odd length as a sum of centred boxes of widths 1, 3, 5, ...: ``c_k = w_k - w_(k + 1)``,
+    ``w_k`` the weight at offset ``k`` from the centre (``(1, 2, 2, 2, 1)`` is the 3-box plus the 5-box); None
+    for any other row."""
+    if len(row) % 2 == 0 or tuple(reversed(row)) != row:
+        return None
+    outer = (*row[len(row) // 2 :], 0.0)
+    return tuple(outer[k] - outer[k + 1] for k in range(len(outer) - 1))
+
+
+_FILL_BOXES = [_box_coefficients(row) for row in FILL_KERNEL]
+_KERNEL_SUM = float(sum(map(sum, FILL_KERNEL)))
+
+
 def _fill_sums(stacked: Tensor) -> Tensor:
     """Zero-padded correlation of every channel of ``(B, C, h, w)`` with :data:`FILL_KERNEL`.
 
-    As shifted slices: one horizontal pass per distinct kernel row, then the rows added with their vertical offsets
-    (2x faster on CPU than a grouped ``conv2d``, whose kernels are not made for 3 x 5 filters on 3 channels).
+    A grouped ``conv2d`` is slow on CPU for a 3 x 5 filter on 3 channels; with symmetric kernel rows this runs as
+    shifted slices instead (2.5x faster): centred horizontal box sums, each kernel row a combination of them
+    (:func:`_box_coefficients`), the slices of equal coefficient summed before they are scaled, in place (on CPU
+    every fresh level-sized temporary costs page faults). For :data:`FILL_KERNEL` nine passes over the level.
     """
     kernel_h, kernel_w = len(FILL_KERNEL), len(FILL_KERNEL[0])
+    if any(coefficients is None for coefficients in _FILL_BOXES):
+        kernel = torch.tensor(FILL_KERNEL, dtype=stacked.dtype, device=stacked.device)
+        channels = stacked.shape[1]
+        padding = (kernel_h // 2, kernel_w // 2)
+        return F.conv2d(stacked, kernel.expand(channels, 1, -1, -1), padding=padding, groups=channels)
     height, width = stacked.shape[-2:]
-    padded = F.pad(stacked, (kernel_w // 2, kernel_w // 2, kernel_h // 2, kernel_h // 2))
-    passes: dict[tuple[float, ...], Tensor] = {}
-    for weights in FILL_KERNEL:
-        if weights not in passes:
-            terms = [(w, padded[..., j : j + width]) for j, w in enumerate(weights) if w != 0.0]
-            acc = terms[0][1] * terms[0][0]
-            for w, part in terms[1:]:
-                acc.add_(part, alpha=w)
-            passes[weights] = acc
-    rows = [passes[weights][..., i : i + height, :] for i, weights in enumerate(FILL_KERNEL)]
-    total = rows[0] + rows[1] if len(rows) > 1 else rows[0].clone()
-    for row in rows[2:]:
-        total.add_(row)
+    reach = kernel_w // 2
+    padded = F.pad(stacked, (reach, reach, kernel_h // 2, kernel_h // 2))
+    boxes = [padded[..., reach : reach + width]]  # widths 1, 3, 5, ...: each the previous plus two slices
+    for r in range(1, reach + 1):
+        box = padded[..., reach - r : reach - r + width] + padded[..., reach + r : reach + r + width]
+        boxes.append(box.add_(boxes[-1]))
+    terms: dict[float, list[Tensor]] = {}  # coefficient -> the box slices (row offsets) it multiplies
+    for offset, coefficients in enumerate(_FILL_BOXES):
+        assert coefficients is not None
+        for k, c in enumerate(coefficients):
+            if c != 0.0:
+                terms.setdefault(c, []).append(boxes[k][..., offset : offset + height, :])
+    (first_c, first), *rest = terms.items()
+    total = first[0] + first[1] if len(first) > 1 else first[0].clone()
+    for part in first[2:]:
+        total.add_(part)
+    if first_c != 1.0:
+        total.mul_(first_c)
+    for c, parts in rest:
+        for part in parts:
+            total.add_(part, alpha=c)
     return total
-
-
-_KERNEL_SUM = float(sum(map(sum, FILL_KERNEL)))
 
 
 class _Correspondences(NamedTuple):
@@ -305,14 +331,18 @@ class HybridField(PolyharmonicSpline):
         target_xy, source_xy, mask = self._correspondences
         height, width = frame_size
         x, y = target_xy.detach().unbind(-1)
-        # NaN, inf, negative and masked positions are outside; floor(x) < W iff x < W.
-        inside = (x >= 0) & (x < width) & (y >= 0) & (y < height)
-        if mask is not None:
-            inside = inside & mask
         cols, rows = x.floor(), y.floor()
         if cols.dtype != torch.float64 and (cols.dtype != torch.float32 or height * width >= 2**24):
             cols, rows = cols.double(), rows.double()  # whole numbers are exact below 2^24 in float32
-        linear = torch.where(inside, torch.add(cols, rows, alpha=width), float(height * width)).to(torch.int64)
+        linear = torch.add(cols, rows, alpha=width)
+        # NaN, inf, negative and masked positions are outside (floor(x) < W iff x < W). Usually all are inside: two
+        # reductions (NaN fails them) cost half the elementwise test.
+        (x_low, x_high), (y_low, y_high) = torch.aminmax(x), torch.aminmax(y)
+        bounds = float(x_low) >= 0 and float(x_high) < width and float(y_low) >= 0 and float(y_high) < height
+        if not (bounds and (mask is None or bool(mask.all()))):
+            inside = (x >= 0) & (x < width) & (y >= 0) & (y < height)
+            linear = torch.where(inside if mask is None else inside & mask, linear, float(height * width))
+        linear = linear.to(torch.int64)
         weight = None
         # Range-image correspondences come row-major, one per pixel: strictly increasing pixels prove it cheaply.
         if not bool((linear[:, 1:] > linear[:, :-1]).all()):
@@ -393,13 +423,13 @@ class HybridField(PolyharmonicSpline):
         queries = feature_pixel_centres(level_size, frame_size, device, dtype).expand(batch, -1, -1)
         # (B, Q, 2) to (B, 2, h, w): without autograd a free view of the evaluation's (B, 2, Q) buffer
         spline = super().__call__(queries).transpose(1, 2).reshape(batch, 2, height, width)
-        own = own_sum - share * spline  # a (X - S)
+        own = torch.addcmul(own_sum, share, spline, value=-1.0)  # a (X - S)
         support = _fill_sums(torch.cat([own, share], 1))
-        share_sum = support[:, 2:]
-        trust = (share_sum / (FILL_TRUST * _KERNEL_SUM)).clamp(0.0, 1.0)
-        # (1 - a) b R_nbr with R_nbr = support / share_sum: one (B, 1, h, w) factor times the 2-channel support
-        gain = (1.0 - share) * trust / share_sum.clamp_min(torch.finfo(dtype).tiny)
-        return spline, torch.addcmul(own, gain, support[:, :2])
+        # (1 - a) b R_nbr with b = min(1, s / (FILL_TRUST sum(K))) and R_nbr = support / s (s: the support's share
+        # channel) is (1 - a) support / max(s, FILL_TRUST sum(K)): one (B, 1, h, w) factor, no division by s (where
+        # s is 0 the support is 0 too).
+        gain = (1.0 - share) / support[:, 2:].clamp_min(FILL_TRUST * _KERNEL_SUM)
+        return spline, own.addcmul_(gain, support[:, :2])  # in place: own is not needed any more
 
     def level_positions(self, level_size: tuple[int, int], frame_size: tuple[int, int]) -> Tensor:
         """Source positions ``(B, h * w, 2)`` of the pixel centres of a target feature map, row-major.
@@ -414,8 +444,8 @@ class HybridField(PolyharmonicSpline):
         level_size = _size(level_size, "level_size")
         frame_size = _size(frame_size, "frame_size")
         spline, residual = self._level(level_size, frame_size)
-        positions = (spline + residual).flatten(2).transpose(1, 2)
-        return positions * self.valid[:, None, None].to(positions.dtype)
+        positions = residual.add_(spline).flatten(2).transpose(1, 2)  # in place: the residual is a fresh tensor
+        return positions.mul_(self.valid[:, None, None].to(positions.dtype))
 
     def positions(self, query_xy: Tensor) -> Tensor:
         """Source positions ``(B, Q, 2)`` of arbitrary target points ``(B, Q, 2)``: the spline at the point plus the

@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from fuseseg_geo._checks import check_finite, check_floating, check_mask, check_same_device, check_shape
-from fuseseg_geo.edge_sampling import edge_aware_sampling
+from fuseseg_geo.edge_sampling import _edge_aware_sampling, edge_aware_sampling
 from fuseseg_geo.hybrid import HybridField
 from fuseseg_geo.occlusion import DEFAULT_OCCLUSION_RADIUS_PX, camera_occlusion_mask, occlusion_radius
 from fuseseg_geo.sampling import farthest_point_sampling
@@ -161,15 +161,24 @@ class SplineWarp(nn.Module):
     ) -> tuple[Tensor, Tensor]:
         """Indices ``(B, K)`` of the control points and their validity ``(B, K)``."""
         batch, num, _ = target_xy.shape
-        valid = check_mask(mask, "mask", (batch, num), target_xy.device)
+        return self._control_points(target_xy, check_mask(mask, "mask", (batch, num), target_xy.device), target_range)
+
+    def _control_points(
+        self, target_xy: Tensor, valid: Tensor, target_range: Tensor | None, range_checked: bool = False
+    ) -> tuple[Tensor, Tensor]:
+        """:meth:`select_control_points`; ``range_checked``: :meth:`fit` has validated ``target_range`` already
+        (shape, dtype, device, finite where valid), which spares edge_aware_sampling's second pass over it."""
         if self.sampler == "edge_aware":
             if target_range is None:
                 raise ValueError(
                     "sampler='edge_aware' needs target_range, the (B, M) LiDAR range of each correspondence"
                 )
-            index = edge_aware_sampling(
-                target_xy, self.num_control_points, target_range, valid, self.edge_fraction, self.jump_m
-            )
+            k, fraction, jump = self.num_control_points, self.edge_fraction, self.jump_m
+            if range_checked:
+                check_finite(target_xy, "range_xy", valid)  # as edge_aware_sampling (and FPS) would
+                index = _edge_aware_sampling(target_xy, k, target_range, valid, fraction, jump)
+            else:
+                index = edge_aware_sampling(target_xy, k, target_range, valid, fraction, jump)
         else:
             index = farthest_point_sampling(target_xy, self.num_control_points, valid)
         slot = torch.arange(self.num_control_points, device=target_xy.device)
@@ -233,7 +242,7 @@ class SplineWarp(nn.Module):
             source_xy = source_xy.new_zeros(batch, 1, 2)
             valid = torch.zeros(batch, 1, dtype=torch.bool, device=target_xy.device)
             target_range = None if target_range is None else target_range.new_zeros(batch, 1)
-        index, slot_valid = self.select_control_points(target_xy, valid, target_range)
+        index, slot_valid = self._control_points(target_xy, valid, target_range, range_checked=True)
         gather = index[..., None].expand(-1, -1, 2)
         spline = PolyharmonicSpline.fit(
             torch.gather(target_xy, 1, gather),
