@@ -112,8 +112,8 @@ def correspondence_channels(range_image: Tensor, corr_range_xy: Tensor) -> Tenso
 
 
 def correspondence_range(range_image: Tensor, corr_range_xy: Tensor) -> Tensor:
-    """``(B, M)`` LiDAR range of each correspondence: the range channel at its range pixel."""
-    return correspondence_channels(range_image, corr_range_xy)[:, RANGE_CHANNEL]
+    """``(B, M)`` LiDAR range of each correspondence: the range channel at its range pixel (contiguous)."""
+    return correspondence_channels(range_image, corr_range_xy)[:, RANGE_CHANNEL].contiguous()
 
 
 def correspondence_depth(range_image: Tensor, corr_range_xy: Tensor, calibration: Tensor) -> Tensor:
