@@ -523,109 +523,14 @@ def cost_table(path: Path) -> list[str]:
     return [*lines, ""]
 
 
-def table3(out: Path, train: bool) -> None:
-    """A small Table 3 on synthetic scenes with the app's miniature preset: FuseSeg trained with the paper's warp
-    (the miniature's ``fuseseg_s0`` run) and one trained with the hybrid warp, evaluated at N = 4, 48, 384."""
-    import functools
-
-    import fuseseg.models.fuseseg as fuseseg_models
-    from fuseseg import cli
-    from fuseseg.config import load_config
-    from fuseseg.engine.checkpoint import load_checkpoint
-    from fuseseg.engine.data import build_dataset
-    from fuseseg.engine.evaluate import evaluate_model
-    from fuseseg.engine.modeling import build_from_config, model_inputs
-
-    work = HERE / "work"
-    common = [f"data.cache_dir={work / 'cache'}", "train.threads=1", "train.progress=false"]
-    paper_run = work / "miniature" / "runs" / "fuseseg_s0"
-    hybrid_run = work / "warp_table3" / "fuseseg_hybrid_s0"
-    if train and not (hybrid_run / "last.pt").exists():
-        # FuseSeg builds its warp from this module's name: train the same model with the hybrid warp.
-        original = fuseseg_models.SplineWarp
-        fuseseg_models.SplineWarp = functools.partial(SplineWarp, mode="hybrid")  # type: ignore[misc]
-        try:
-            cli.main(["train", "--config", "miniature", "--set", "seed=0", "--out-dir", str(hybrid_run),
-                      *[a for s in common for a in ("--set", s)]])  # fmt: skip
-        finally:
-            fuseseg_models.SplineWarp = original  # type: ignore[misc]
-    rows = []
-    for label, run, mode in (
-        ("trained with the spline (paper), evaluated with the spline", paper_run, "spline"),
-        ("trained with the spline (paper), evaluated with the hybrid", paper_run, "hybrid"),
-        ("trained and evaluated with the hybrid", hybrid_run, "hybrid"),
-    ):
-        ckpt = load_checkpoint(run / "last.pt")
-        cfg = load_config(overrides=common, base=ckpt["config"])
-        val = build_dataset(cfg.data, "val", train=False)
-        for num in (4, 48, 384):
-            model = build_from_config(type(cfg.model)(**{**vars(cfg.model), "num_control_points": num}))
-            model.load_state_dict(ckpt["model"])  # the warp has no parameters
-            model.warp = SplineWarp(num, mode=mode)  # type: ignore[arg-type]
-            summary = evaluate_model(model, val, batch_size=cfg.eval.batch_size)["all"].summary()
-            batch = next(iter(torch.utils.data.DataLoader(val, batch_size=1, collate_fn=_collate())))
-            inputs = model_inputs(batch, torch.device("cpu"))
-            with torch.no_grad():
-                model(**inputs)
-                start = time.perf_counter()
-                for _ in range(5):
-                    model(**inputs)
-            ms = (time.perf_counter() - start) / 5 * 1000
-            rows.append((label, num, summary, ms, ckpt["step"]))
-            print(label, num, f"mean IoU {100 * summary['mean_iou']:.1f}, {ms:.1f} ms", flush=True)
-    lines = [
-        "## Table 3 in miniature: control points and warp mode, effect on segmentation (synthetic scenes)",
-        "",
-        "Made by `python experiments/warp_cross_validation.py --table3 --train` with the app's `miniature` preset "
-        "(64 x 128 range image, camera at 1/4 scale, 48 training and 16 validation scenes, 250 AdamW steps, no CRF, "
-        "random MobileNetV2 init; see `fuseseg/configs/miniature.yaml`). One training per warp mode (seed 0, with "
-        "N = 48); as in the miniature's own Table 3, each checkpoint is evaluated with every N, since the warp has "
-        "no parameters. Mean IoU over car / pedestrian / cyclist on all valid pixels of the validation scenes; "
-        "runtime: one frame, forward with the fit, 1 CPU thread on the shared machine.",
-        "",
-        "| model | N | car | ped | cyc | mean IoU | ms |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for label, num, summary, ms, _ in rows:
-        ious = [100 * summary["iou"][k] for k in ("car", "pedestrian", "cyclist")] + [100 * summary["mean_iou"]]
-        lines.append(f"| {label} | {num} | " + " | ".join(f"{v:.1f}" for v in ious) + f" | {ms:.0f} |")
-    seeds = []
-    for run in sorted((work / "miniature" / "runs").glob("fuseseg_s*")):
-        if (run / "metrics.jsonl").exists():
-            last = json.loads((run / "metrics.jsonl").read_text().strip().splitlines()[-1])
-            seeds.append(f"{run.name} {100 * last['val_mean_iou']:.1f}")
-    lines += [
-        "",
-        "Seed spread of the paper's configuration in the same preset (the miniature's runs, final validation mean "
-        f"IoU at N = 48): {', '.join(seeds) or 'not available'}. One seed per warp mode cannot separate differences "
-        "of a point or two; what the table does show: with the hybrid the count of control points stops mattering "
-        "(the spline part only fills holes): N = 4 matches N = 48. The ms column is one frame's whole forward on "
-        "the shared machine, too noisy to show the warp's own cost (see the cost table of "
-        "warp_cross_validation.md).",
-    ]
-    out.write_text("\n".join(lines) + "\n")
-    print(out.read_text())
-
-
-def _collate():
-    from fuseseg.data import collate
-
-    return collate
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--splits", type=int, default=3, help="random 80/20 splits per frame")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", type=Path, default=HERE / "warp_cross_validation")
     parser.add_argument("--benchmark-json", type=Path, help="add the cost table of benchmarks/test_bench_warp_modes.py")
-    parser.add_argument("--table3", action="store_true", help="only the segmentation sweep (warp_table3.md)")
-    parser.add_argument("--train", action="store_true", help="with --table3: train the hybrid model if missing")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    if args.table3:
-        table3(HERE / "warp_table3.md", args.train)
-        return
     start = time.perf_counter()
     frames = [load_frame(name) for name in samples.KITTI_OBJECT_FRAMES]
     table, floors = cross_validate(frames, args.splits)
