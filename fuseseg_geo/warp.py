@@ -252,7 +252,8 @@ class SplineWarp(nn.Module):
             mask=slot_valid,
         )
         if self.mode == "hybrid":
-            return HybridField.from_spline(spline, target_xy, source_xy, valid)
+            trivial = mask is None and self.occlusion == "keep" and num > 0  # valid is all true: no need to test it
+            return HybridField.from_spline(spline, target_xy, source_xy, None if trivial else valid)
         return spline
 
     def positions(self, field: PolyharmonicSpline, query_xy: Tensor) -> Tensor:
