@@ -40,6 +40,40 @@ def reference_edges(xy: np.ndarray, ranges: np.ndarray, jump: float) -> tuple[np
     return partner, edge
 
 
+def reference_sampling(xy: np.ndarray, ranges: np.ndarray, k: int, fraction: float, mask: np.ndarray) -> list[int]:
+    """The module docstring's rule with loops, one sample (distinct pixels): FPS coverage, then FPS over the near
+    side, each near-side pick with its partner, slots left over filled by plain FPS over all points."""
+    num_pairs = int(fraction * k) // 2
+    index = np.flatnonzero(mask)
+    sub_partner, _ = reference_edges(xy[index], ranges[index], 1.0)
+    partner = np.full(len(xy), -1)
+    partner[index] = np.where(sub_partner >= 0, index[np.maximum(sub_partner, 0)], -1)
+    dist = np.full(len(xy), np.inf)
+    taken: list[int] = []
+
+    def take(i: int) -> int:
+        taken.append(i)
+        np.minimum(dist, ((xy - xy[i]) ** 2).sum(1), out=dist)
+        return i
+
+    def farthest(pool: list[int]) -> int:  # the lowest index wins ties
+        return max(pool, key=lambda i: (dist[i], -i))
+
+    num_cover = k - 2 * num_pairs  # with none, every distance is infinite: the pairs start at the lowest index
+    cover = (
+        farthest_point_sampling(torch.from_numpy(xy)[None], num_cover, torch.from_numpy(mask)[None])
+        if num_cover
+        else None
+    )
+    out = [take(i) for i in cover[0].tolist()] if cover is not None else []
+    for _ in range(num_pairs):
+        near = [i for i in index if partner[i] >= 0 and i not in taken]
+        first = take(farthest(near)) if near else -1
+        far = -1 if first < 0 or partner[first] in taken else take(partner[first])
+        out += [first, far]
+    return [i if i >= 0 else take(farthest([j for j in index if j not in taken])) for i in out]
+
+
 class TestDepthDiscontinuities:
     def test_hand_case(self):
         xy = torch.tensor([[[0.5, 0.5], [1.5, 0.5], [2.5, 0.5], [1.5, 1.5]]])
@@ -101,6 +135,27 @@ class TestEdgeAwareSampling:
             assert (xy[0, far] - xy[0, near]).abs().sum() == 1.0  # 4-neighbours
         # the pairs spread along the discontinuity (x = 10) instead of bunching up
         assert pairs.shape[0] == 6 and len({int(xy[0, n, 1]) for n in pairs[:, 0]}) == 6
+
+    @pytest.mark.parametrize("seed", [11, 12, 13])
+    @pytest.mark.parametrize(
+        ("k", "fraction", "scene"),
+        [(12, 0.5, "steps"), (24, 0.25, "steps"), (30, 1.0, "steps"), (12, 0.5, "rough"), (30, 1.0, "rough")],
+    )
+    def test_against_the_loop_reference(self, seed, k, fraction, scene):
+        # pixel centres: distances are exact in float32, so ties (lowest index) must match too. "steps": the grid's
+        # jump plus extra steps on every third point; "rough": random ranges on a small grid, discontinuities
+        # everywhere, so far sides taken before and slots left over for plain FPS occur as well. Masked points too.
+        gen = torch.Generator().manual_seed(seed)
+        if scene == "steps":
+            xy, ranges = grid_points(seed, fill=0.7)
+            ranges[0, ::3] += 4.0 * torch.rand(ranges[0, ::3].shape, generator=gen)
+        else:
+            xy, ranges = grid_points(seed, height=6, width=8, fill=0.8)
+            ranges = 5.0 + 20.0 * torch.rand(ranges.shape, generator=gen)
+        mask = torch.rand(xy.shape[:2], generator=gen) > 0.1
+        index = edge_aware_sampling(xy, k, ranges, mask, edge_fraction=fraction)
+        expected = reference_sampling(xy[0].double().numpy(), ranges[0].double().numpy(), k, fraction, mask[0].numpy())
+        assert index[0].tolist() == expected
 
     def test_runs_out_of_edge_points(self):
         # one discontinuity pair only: the other pair slots go back to farthest point sampling

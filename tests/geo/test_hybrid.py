@@ -76,6 +76,26 @@ class TestAlgorithm:
         got = warp.feature_positions(field, level, frame)[0].double().numpy()
         np.testing.assert_allclose(got, reference_level(field, level, frame), atol=2e-4, rtol=0)
 
+    @pytest.mark.parametrize(
+        ("level", "frame"), [((12, 20), (12, 20)), ((12, 5), (12, 20)), ((3, 10), (12, 20)), ((5, 7), (12, 20))]
+    )
+    def test_shared_pixels_masks_and_outside_points_against_the_reference(self, level, frame):
+        # several correspondences per pixel (their mean counts once), masked NaN padding, negative positions and
+        # positions beyond the frame: the levels binned from the correspondences follow the grid algorithm
+        gen = torch.Generator().manual_seed(1)
+        target = torch.rand(1, 400, 2, generator=gen) * torch.tensor([24.0, 14.0]) - 2.0
+        source = 3.0 * target + 7.0 + 2.0 * torch.sin(target)
+        mask = torch.rand(1, 400, generator=gen) > 0.15
+        nan = torch.tensor(float("nan"))
+        warp = SplineWarp(8, mode="hybrid")
+        field = warp.fit(torch.where(mask[..., None], target, nan), torch.where(mask[..., None], source, nan), mask)
+        cells = target[mask].floor()
+        cells = cells[(cells >= 0).all(-1)]
+        assert len(cells) > len(torch.unique(cells, dim=0)) + 50  # shared pixels
+        assert field.coverage.sum() == len(torch.unique(cells, dim=0))
+        got = warp.feature_positions(field, level, frame)[0].double().numpy()
+        np.testing.assert_allclose(got, reference_level(field, level, frame), atol=2e-4, rtol=0)
+
     def test_exact_where_known_on_a_real_frame(self, frame):
         warp = SplineWarp(48, mode="hybrid")
         field = warp.fit(frame.target_xy, frame.source_xy)
@@ -170,6 +190,21 @@ class TestField:
         for b, f in enumerate(batch):
             alone = warp.feature_positions(warp.fit(f.target_xy, f.source_xy), (64, 64), (64, 512))
             torch.testing.assert_close(together[b], alone[0], atol=2e-3, rtol=0)
+
+    def test_built_from_its_grids_it_warps_alike(self, frame):
+        # the public constructor (the grids) and from_spline (the correspondences, grids built on demand)
+        field = SplineWarp(24, mode="hybrid").fit(frame.target_xy, frame.source_xy)
+        rebuilt = HybridField(*_state(field), exact=field.exact, coverage=field.coverage)
+        for level, size in (
+            ((64, 128), (64, 512)),
+            ((64, 32), (64, 512)),
+            ((60, 100), (64, 512)),
+            ((16, 64), (32, 128)),
+        ):
+            torch.testing.assert_close(
+                rebuilt.level_positions(level, size), field.level_positions(level, size), atol=1e-3, rtol=0
+            )
+        torch.testing.assert_close(rebuilt.positions(frame.target_xy), field.positions(frame.target_xy))
 
     def test_invalid_samples_give_zeros(self):
         target = torch.tensor([[[1.5, 1.5], [2.5, 2.5], [3.5, 3.5]], [[1.5, 1.5], [5.5, 1.5], [1.5, 5.5]]])
