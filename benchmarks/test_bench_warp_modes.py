@@ -1,6 +1,6 @@
 """SplineWarp's options against the paper's configuration, in one group per measurement and one run.
 
-    python -m pytest benchmarks/test_bench_warp_modes.py --benchmark-enable --benchmark-only \
+    OMP_NUM_THREADS=1 python -m pytest benchmarks/test_bench_warp_modes.py --benchmark-enable --benchmark-only \
         --benchmark-json=benchmarks/warp_modes.json
 
 Two groups on the real KITTI frame 000000 replicated to B = 8, N = 48:
@@ -10,7 +10,10 @@ Two groups on the real KITTI frame 000000 replicated to B = 8, N = 48:
 - ``warp modes end-to-end``: the same plus ``grid_sample`` of the three MobileNetV2 maps at their full widths
   (32, 96, 1280 channels, as ``test_bench_geo.py``'s end-to-end warp).
 
-The issue's budget: the hybrid / edge-aware warp adds at most 20% to the paper configuration's time.
+The issue's budget: the hybrid / edge-aware warp adds at most 20% to the paper configuration's time. The ratios are
+read from the JSON (each group's medians over the ``paper`` entry); the tests assert only the output shapes. The
+fit + positions group takes ~40 ms a call, so it runs 40 rounds: on a shared machine fewer let a neighbour's burst
+decide a ratio.
 """
 
 from __future__ import annotations
@@ -67,7 +70,7 @@ def test_fit_and_positions(benchmark, config):
         field = warp.fit(**INPUTS)
         return [warp.feature_positions(field, level, (64, 512)) for level in LEVELS]
 
-    out = benchmark.pedantic(run, rounds=15, warmup_rounds=2)
+    out = benchmark.pedantic(run, rounds=40, warmup_rounds=3)
     assert [o.shape for o in out] == [(BATCH, h * w, 2) for h, w in LEVELS]
 
 
@@ -81,5 +84,5 @@ def test_end_to_end(benchmark, config):
         field = warp.fit(**INPUTS)
         return [warp(f, field, level, (64, 512), (375, 1242)) for f, level in zip(features, LEVELS)]
 
-    out = benchmark.pedantic(run, rounds=8, warmup_rounds=1)
+    out = benchmark.pedantic(run, rounds=12, warmup_rounds=2)
     assert [tuple(o.shape[-2:]) for o in out] == list(LEVELS)
