@@ -46,7 +46,6 @@ the image itself.
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from fuseseg_geo._checks import check_floating, check_mask, check_same_device, check_shape
@@ -71,24 +70,21 @@ def occlusion_radius(radius_px: int | tuple[int, int], name: str = "radius_px") 
     return int(values[0]), int(values[1])
 
 
-def _column_min(buffer: Tensor, lo: int, hi: int, pad: int) -> Tensor:
-    """Minimum over the columns ``j + lo ... j + hi`` of a buffer padded by ``pad`` inf columns on both sides.
+def _window_min(values: Tensor, length: int, dim: int) -> Tensor:
+    """``out[j] = min(values[j : j + length])`` along ``dim`` (which gets ``length - 1`` shorter).
 
-    Shifted views and ``torch.minimum`` (``max_pool2d`` is 4x slower on this single-channel shape on CPU).
+    By doubling (a sparse table): about ``log2(length) + 1`` passes instead of ``length - 1`` shifted minima. These
+    passes over the image-sized buffer are most of the test's time.
     """
-    width = buffer.shape[-1] - 2 * pad
-    out = buffer[..., pad + lo : pad + lo + width].clone()
-    for dx in range(lo + 1, hi + 1):
-        torch.minimum(out, buffer[..., pad + dx : pad + dx + width], out=out)
-    return out
-
-
-def _row_min_at(columns: Tensor, pixel: Tensor, lo: int, hi: int, width: int) -> Tensor:
-    """Minimum over the rows ``i + lo ... i + hi`` of ``columns`` (B, R * width, flattened rows padded by inf rows
-    on both sides), read at the flat pixel indices ``pixel`` (already offset by the padding)."""
-    out = columns.gather(1, pixel + lo * width)
-    for dy in range(lo + 1, hi + 1):
-        torch.minimum(out, columns.gather(1, pixel + dy * width), out=out)
+    out, covered = values, 1
+    while 2 * covered <= length:
+        size = out.shape[dim] - covered
+        out = torch.minimum(out.narrow(dim, 0, size), out.narrow(dim, covered, size))
+        covered *= 2
+    if covered < length:  # two overlapping windows of `covered` cover `length`
+        rest = length - covered
+        size = out.shape[dim] - rest
+        out = torch.minimum(out.narrow(dim, 0, size), out.narrow(dim, rest, size))
     return out
 
 
@@ -171,15 +167,9 @@ def camera_occlusion_mask(
         pad_x, pad_y = max(rx, sx), max(ry, sy)
         wide = cols + 2 * pad_x
         row, col = (row - top).clamp_min(0) + pad_y, (col - left).clamp_min(0) + pad_x
-        pixel = row * wide + col
         zbuffer = torch.full((batch, (rows + 2 * pad_y) * wide), float("inf"), dtype=z.dtype, device=z.device)
-        zbuffer.scatter_reduce_(1, pixel, torch.where(inside, z, float("inf")), "amin")
+        zbuffer.scatter_reduce_(1, row * wide + col, torch.where(inside, z, float("inf")), "amin")
         zbuffer = zbuffer.reshape(batch, rows + 2 * pad_y, wide)
-
-        # Window minima are separable: a minimum over a range of columns (dense), then over a range of rows read
-        # at the points only. The results are re-padded to the buffer's width, so that `pixel` indexes them.
-        def columns(lo: int, hi: int) -> Tensor:
-            return F.pad(_column_min(zbuffer, lo, hi, pad_x), (pad_x, pad_x), value=float("inf")).flatten(1)
 
         def hidden_by(nearer: Tensor) -> Tensor:
             return z > nearer * (1.0 + float(rel_tolerance)) + float(abs_tolerance_m)
@@ -188,11 +178,19 @@ def camera_occlusion_mask(
             near, far = torch.minimum(a, b), torch.maximum(a, b)
             return hidden_by(far) & (far <= near * (1.0 + float(rel_tolerance)) + float(abs_tolerance_m))
 
-        centre = columns(-rx, rx)
-        occluded = hidden_by(_row_min_at(centre, pixel, -ry, ry, wide))
-        if sx > 0:
-            left_min = _row_min_at(columns(-sx, -1), pixel, -ry, ry, wide)
-            occluded |= bracket(left_min, _row_min_at(columns(1, sx), pixel, -ry, ry, wide))
+        # Window minima are separable: over a run of columns, then over a run of rows (`_window_min`: entry (i, j)
+        # of the result covers the window whose first row is i and first column j), read at the points. The inf
+        # padding of max(r, s) pixels keeps every window inside the buffer. Dense passes over the buffer beat
+        # reading each window row at the points: the points fill about a tenth of the pixels of their rows.
+        def read(grid: Tensor, row_offset: int, col_offset: int) -> Tensor:
+            return grid.flatten(1).gather(1, (row + row_offset) * grid.shape[-1] + col + col_offset)
+
+        columns = _window_min(zbuffer, 2 * rx + 1, -1)
+        occluded = hidden_by(read(_window_min(columns, 2 * ry + 1, -2), -ry, -rx))
         if sy > 0:
-            occluded |= bracket(_row_min_at(centre, pixel, -sy, -1, wide), _row_min_at(centre, pixel, 1, sy, wide))
+            vertical = _window_min(columns, sy, -2)
+            occluded |= bracket(read(vertical, -sy, -rx), read(vertical, 1, -rx))
+        if sx > 0:
+            horizontal = _window_min(_window_min(zbuffer, sx, -1), 2 * ry + 1, -2)
+            occluded |= bracket(read(horizontal, -ry, -sx), read(horizontal, -ry, 1))
         return inside & occluded
