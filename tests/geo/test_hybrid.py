@@ -300,10 +300,16 @@ class TestModels:
         with torch.no_grad():
             hybrid = model(*plain, field=field)
             spline = model(*plain, field=field.spline)
-            graph = inference_graph(model)(*plain, *spline_tensors(field))
         assert hybrid.shape == (1, 4, 64, 32) and torch.isfinite(hybrid).all()
         assert not torch.allclose(hybrid, spline)  # the exact positions change the RGB features
-        torch.testing.assert_close(graph, spline)  # an exported graph runs the spline part
+        # an exported graph would rebuild the spline part only, so the hybrid model refuses to export ...
+        with pytest.raises(ValueError, match="warp_mode='hybrid'"):
+            inference_graph(model)
+        # ... and the same weights with the paper's warp export and run the spline part exactly
+        model.warp = SplineWarp(24)
+        with torch.no_grad():
+            graph = inference_graph(model)(*plain, *spline_tensors(field))
+        torch.testing.assert_close(graph, spline)
 
     @pytest.mark.filterwarnings("ignore::UserWarning")
     def test_fuseseg_rrgb_with_a_hybrid_warp(self):

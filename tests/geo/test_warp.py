@@ -226,8 +226,8 @@ class TestOptions:
         # a cluster of far points behind one near point: dropping leaves a single control point, an invalid field
         gen = torch.Generator().manual_seed(0)
         target = torch.rand(1, 30, 2, generator=gen) * 8
-        # image pixels (20..21, 20..28) around the near point at (21, 24): all within its (1, 4) window
-        source = torch.rand(1, 30, 2, generator=gen) * torch.tensor([2.0, 8.5]) + torch.tensor([20.0, 20.2])
+        # image pixels (20..21, 22..26) around the near point at (21, 24): all within its (1, 2) footprint
+        source = torch.rand(1, 30, 2, generator=gen) * torch.tensor([2.0, 4.5]) + torch.tensor([20.0, 22.2])
         source[0, 7] = torch.tensor([21.5, 24.5])
         depth = torch.full((1, 30), 40.0)
         depth[0, 7] = 5.0
