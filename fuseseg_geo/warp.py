@@ -90,13 +90,14 @@ class SplineWarp(nn.Module):
         sampler: ``"fps"`` (the paper) or ``"edge_aware"`` (:func:`~fuseseg_geo.edge_aware_sampling`, with
             ``edge_fraction`` of the points in pairs across range jumps of more than ``jump_m``).
         occlusion: ``"keep"`` (the paper) or ``"drop"``: leave out correspondences that
-            :func:`~fuseseg_geo.camera_occlusion_mask` finds hidden from the camera (window ``occlusion_radius_px``
-            around each point's image pixel; the z-buffer spans the valid source positions' bounding box).
+            :func:`~fuseseg_geo.camera_occlusion_mask` finds hidden from the camera (its defaults, with the footprint
+            ``occlusion_radius_px`` around each point's image pixel; the z-buffer spans the valid source positions'
+            bounding box).
         mode: ``"spline"`` (the paper: :meth:`fit` returns the :class:`PolyharmonicSpline`) or ``"hybrid"``
             (:class:`~fuseseg_geo.hybrid.HybridField`: exact positions where the correspondences are dense).
         edge_fraction: share of the control points that ``sampler="edge_aware"`` places across discontinuities.
         jump_m: range difference between neighbouring range pixels that counts as a discontinuity (metres).
-        occlusion_radius_px: z-buffer window half-size ``(rx, ry)`` for ``occlusion="drop"``.
+        occlusion_radius_px: footprint half-size ``(rx, ry)`` of the occlusion test for ``occlusion="drop"``.
 
     Example:
         >>> warp = SplineWarp(num_control_points=4)
