@@ -479,6 +479,7 @@ def markdown(
                 f"{r['precision']:.3f} | {r['recall']:.3f} | {r['recall_lidar_visible_occluders']:.3f} |"
             )
     held_out = synthetic["seed 23 (held out)"]["summary"]
+    tripled = synthetic["seed 23, camera-LiDAR offset x3"][next(iter(OCCLUSION_RULES))]
     lines += [
         "",
         '"Occluders the LiDAR returns from": material dropout < 0.8; the others are bicycle tubes and tyres '
@@ -487,8 +488,9 @@ def markdown(
         f"{held_out['misses_seen_median_distance_px']:.1f} px (Chebyshev) from the nearest point that hides them, "
         f"{100 * held_out['misses_seen_within_6px']:.0f}% within 6 px, one beam spacing: in the band between the "
         "last foreground sample and the first background one, where the samples cannot tell where the silhouette "
-        "falls. Tripling the camera-LiDAR offset (three times the parallax, the same sampling) raises both figures; "
-        "the target of 0.9 for both is not reached on the KITTI geometry.",
+        "falls; the others have no such point within 6 px (a sparse or missed occluder). With the camera-LiDAR "
+        f"offset tripled (three times the parallax, the same sampling) precision {tripled['precision']:.2f}, "
+        f"recall {tripled['recall']:.2f}. The issue's target of 0.9 for both is not reached.",
     ]
     return "\n".join(lines) + "\n"
 
