@@ -3,22 +3,13 @@
 from __future__ import annotations
 
 import gc
-import platform
 from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 import torch
 
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
+from fuseseg.engine.bench import cpu_name
 
 
 def _status_kib(key: str) -> int:

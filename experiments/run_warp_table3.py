@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
 import subprocess
 import sys
@@ -47,6 +46,8 @@ from run_miniature import (
     mean_std,
     run_parallel,
 )
+
+from fuseseg.engine.bench import cpu_name
 
 MODES = ("spline", "hybrid")
 # Keys of a run's configuration that do not change what it trains.
@@ -83,17 +84,6 @@ def complete_run(run: Path, common: list[str], seed: int, mode: str) -> tuple[bo
     if ckpt["step"] != expected.train.steps:
         return False, f"stopped at step {ckpt['step']} of {expected.train.steps}"
     return True, f"complete ({ckpt['step']} steps)"
-
-
-def cpu_name() -> str:
-    """The CPU's model name (``/proc/cpuinfo``), else what ``platform`` knows."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def time_modes(counts: list[int], repeats: int, warmup: int, quick: bool) -> dict[str, dict[int, dict[str, float]]]:

@@ -10,10 +10,12 @@ included; data loading and the projection are not included.
 
 from __future__ import annotations
 
+import platform
 import statistics
 import time
 import warnings
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -21,7 +23,7 @@ import torch
 from fuseseg.config import ModelConfig
 from fuseseg.engine.modeling import amp_context, build_from_config, model_inputs, seed_everything
 
-__all__ = ["PAPER_CONTROL_POINTS", "bench_input", "benchmark", "time_model"]
+__all__ = ["PAPER_CONTROL_POINTS", "bench_input", "benchmark", "cpu_name", "time_model"]
 
 #: The control-point counts of the paper's Table 3.
 PAPER_CONTROL_POINTS = (4, 24, 48, 96, 192, 384)
@@ -145,10 +147,19 @@ def format_bench(rows: Sequence[dict[str, Any]], device: str, batch: dict[str, A
     return "\n".join(lines) + "\n"
 
 
+def cpu_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), else what ``platform`` knows (often just the architecture)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def device_name(device: torch.device) -> str:
     """A readable name of the device (GPU model or CPU with its thread count)."""
     if device.type == "cuda":
         return f"{torch.cuda.get_device_name(device)} (CUDA)"
-    import platform
-
-    return f"CPU {platform.processor() or platform.machine()} with {torch.get_num_threads()} torch threads"
+    return f"CPU {cpu_name()} with {torch.get_num_threads()} torch threads"
