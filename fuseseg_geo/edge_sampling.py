@@ -117,6 +117,8 @@ def _near_side(range_xy: Tensor, range_m: Tensor, valid: Tensor, jump_m: float, 
     the largest neighbour range minus its own (the rounding of a difference is monotonic, so this equals the largest
     of the four differences); only the few near-side points resolve which neighbour that is.
     """
+    # Row-major layouts: the flat views below would fail on strided input (elementwise results keep its layout).
+    range_xy, range_m, valid = range_xy.contiguous(), range_m.contiguous(), valid.contiguous()
     batch, num, _ = range_xy.shape
     device = range_xy.device
     empty = range_xy.new_zeros(0, dtype=torch.int64)

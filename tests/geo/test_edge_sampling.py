@@ -202,6 +202,20 @@ class TestEdgeAwareSampling:
         assert pairs.shape == (6, 2)
         assert (ranges[0, pairs[:, 1]] - ranges[0, pairs[:, 0]] > 1.0).all()
 
+    def test_strided_inputs(self):
+        # batch-major views of point-major storage (e.g. a (M, B, ...) buffer transposed) give the same picks
+        parts = [grid_points(seed, fill=0.9) for seed in (7, 8)]
+        num = min(p[0].shape[1] for p in parts)
+        xy = torch.cat([p[0][:, :num] for p in parts])
+        ranges = torch.cat([p[1][:, :num] for p in parts])
+        mask = torch.rand(ranges.shape, generator=torch.Generator().manual_seed(0)) > 0.1
+        strided = [t.transpose(0, 1).contiguous().transpose(0, 1) for t in (xy, ranges, mask)]
+        assert not any(t.is_contiguous() for t in strided)
+        expected = edge_aware_sampling(xy, 16, ranges, mask, edge_fraction=0.5)
+        assert torch.equal(edge_aware_sampling(strided[0], 16, strided[1], strided[2], edge_fraction=0.5), expected)
+        partner, edge = depth_discontinuities(xy, ranges, mask)
+        assert edge.any() and all(torch.equal(a, b) for a, b in zip(depth_discontinuities(*strided), (partner, edge)))
+
     @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
     def test_dtype(self, dtype):
         xy, ranges = grid_points(9)
