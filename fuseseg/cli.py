@@ -257,7 +257,9 @@ def _load_trained(ckpt: dict[str, Any], cfg: Config, path: Path, device: torch.d
     from fuseseg.engine.modeling import build_from_config
     from fuseseg.engine.trainer import check_compatible
 
-    check_compatible(ckpt, cfg, path)
+    # The warp has no parameters: evaluating with other control points or warp options is allowed, and said.
+    for note in check_compatible(ckpt, cfg, path, warp_may_differ=True):
+        print(f"fuseseg: {note}", file=sys.stderr)
     model = build_from_config(cfg.model)
     try:
         model.load_state_dict(ckpt["model"])

@@ -95,8 +95,23 @@ class _BatchSampler(Sampler[list[int]]):
             yield order[b * self.batch_size : (b + 1) * self.batch_size]
 
 
-def check_compatible(checkpoint: dict[str, Any], cfg: Config, path: Path) -> None:
-    """Refuse a checkpoint of another model than the configuration asks for."""
+#: Model keys that only shape the parameter-free warp: an evaluation may change them (the miniature's Table 3 does).
+WARP_ONLY_KEYS = ("num_control_points", "spline_order", *WARP_KEYS)
+
+
+def check_compatible(checkpoint: dict[str, Any], cfg: Config, path: Path, warp_may_differ: bool = False) -> list[str]:
+    """Refuse a checkpoint of another model than the configuration asks for.
+
+    Args:
+        checkpoint: a loaded checkpoint.
+        cfg: the configuration that is to use it.
+        path: its file, for the messages.
+        warp_may_differ: accept other values of :data:`WARP_ONLY_KEYS` (the warp has no parameters, so the weights
+            load either way): evaluating a model with another warp is an experiment, resuming its training is not.
+
+    Returns:
+        One line per accepted difference (empty when ``warp_may_differ`` is false or nothing differs).
+    """
     stored = checkpoint["config"]["model"]
     if checkpoint["variant"] != cfg.model.variant:
         raise CheckpointError(
@@ -104,14 +119,20 @@ def check_compatible(checkpoint: dict[str, Any], cfg: Config, path: Path) -> Non
             f"{cfg.model.variant!r}: set model.variant={checkpoint['variant']} or start a new run (another out_dir)"
         )
     defaults = ModelConfig()
+    notes = []
     for key in ("num_control_points", "spline_order", "crf", "crf_iterations", *WARP_KEYS):
         # A checkpoint written before a key existed was trained with its default (the warp options: the paper's).
         value = stored.get(key, getattr(defaults, key)) if key in WARP_KEYS else stored.get(key)
-        if value != getattr(cfg.model, key):
-            raise CheckpointError(
-                f"checkpoint {path} was trained with model.{key}={value!r}, the configuration says "
-                f"{getattr(cfg.model, key)!r}"
-            )
+        wanted = getattr(cfg.model, key)
+        if value == wanted:
+            continue
+        if warp_may_differ and key in WARP_ONLY_KEYS:
+            notes.append(f"checkpoint {path} was trained with model.{key}={value!r}; using {wanted!r}")
+            continue
+        raise CheckpointError(
+            f"checkpoint {path} was trained with model.{key}={value!r}, the configuration says {wanted!r}"
+        )
+    return notes
 
 
 def _unwrap(model: nn.Module) -> nn.Module:

@@ -156,3 +156,13 @@ def test_checkpoints_remember_the_warp_options(tiny_config: Path) -> None:
     new = {"variant": "fuseseg", "config": {"model": {**model, "warp_occlusion": "drop"}}}
     with pytest.raises(CheckpointError, match=r"model.warp_occlusion='drop', the configuration says 'keep'"):
         check_compatible(new, load_config(tiny_config), Path("new.pt"))
+    # an evaluation may swap the parameter-free warp, and is told; the CRF has weights, so it may not
+    cfg = load_config(tiny_config, ["model.warp_mode=hybrid", "model.num_control_points=4"])
+    notes = check_compatible(old, cfg, Path("old.pt"), warp_may_differ=True)
+    assert notes == [
+        "checkpoint old.pt was trained with model.num_control_points=48; using 4",
+        "checkpoint old.pt was trained with model.warp_mode='spline'; using 'hybrid'",
+    ]
+    assert check_compatible(old, load_config(tiny_config), Path("old.pt"), warp_may_differ=True) == []
+    with pytest.raises(CheckpointError, match="model.crf_iterations=3"):
+        check_compatible(old, load_config(tiny_config, ["model.crf_iterations=2"]), Path("old.pt"), True)
