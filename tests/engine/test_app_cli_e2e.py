@@ -29,7 +29,9 @@ def _frame_args(name: str = "000000") -> list[str]:
     ]  # fmt: skip
 
 
-def test_train_evaluate_infer_resume(tiny_config: Path, tmp_path: Path, run_cli) -> None:  # type: ignore[no-untyped-def]
+def test_train_evaluate_infer_resume(  # type: ignore[no-untyped-def]
+    tiny_config: Path, tmp_path: Path, run_cli, capsys: pytest.CaptureFixture[str]
+) -> None:
     run = tmp_path / "run"
     out = run_cli("train", "--config", str(tiny_config), "--set", "train.steps=2")
     assert "fuseseg train: fuseseg on synthetic (4 training frames, 2 steps per epoch)" in out.stdout
@@ -39,6 +41,12 @@ def test_train_evaluate_infer_resume(tiny_config: Path, tmp_path: Path, run_cli)
     assert "| method | car | ped | cyc | avg |" in out.stdout and "| fuseseg |" in out.stdout
     result = json.loads((tmp_path / "eval" / "eval.json").read_text())
     assert result["rows"][0]["frames"] == 2 and set(result["rows"][0]["iou"]) >= {"car", "pedestrian", "cyclist"}
+    # another warp at evaluation (it has no parameters): allowed, and said
+    ckpt, sets = str(run / "last.pt"), ["--set", "model.num_control_points=4", "--set", "model.warp_mode=hybrid"]
+    assert main(["evaluate", "--checkpoint", ckpt, *sets, "--out", str(tmp_path / "eval4")]) == 0
+    err = capsys.readouterr().err
+    assert "trained with model.num_control_points=48; using 4" in err
+    assert "model.warp_mode='spline'; using 'hybrid'" in err
 
     out = run_cli("infer", *_frame_args(), "--out", str(tmp_path / "pred"), "--checkpoint", str(run / "last.pt"))
     labels = np.load(tmp_path / "pred" / "000000.label.npy")
