@@ -17,7 +17,7 @@ from fuseseg_geo.beams import beam_ids_from_scan_order, median_beam_elevations
 from fuseseg_geo.calibration import Correspondences, LidarCameraCalibration, read_calibration_file
 from fuseseg_geo.edge_sampling import depth_discontinuities, edge_aware_sampling
 from fuseseg_geo.hybrid import HybridField
-from fuseseg_geo.occlusion import camera_occlusion_mask
+from fuseseg_geo.occlusion import OCCLUSION_REFERENCE_FOCAL_PX, camera_occlusion_mask
 from fuseseg_geo.range_image import RangeImage, RangeProjector
 from fuseseg_geo.sampling import farthest_point_sampling
 from fuseseg_geo.sensors import SensorSpec
@@ -25,6 +25,7 @@ from fuseseg_geo.spline import PolyharmonicSpline, polyharmonic_kernel
 from fuseseg_geo.warp import SplineWarp, feature_pixel_centres, frame_to_grid
 
 __all__ = [
+    "OCCLUSION_REFERENCE_FOCAL_PX",
     "Correspondences",
     "HybridField",
     "LidarCameraCalibration",

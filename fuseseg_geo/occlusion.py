@@ -39,8 +39,13 @@ somewhere between the last foreground sample and the first background one, so at
 background sample is hidden or not depending on where in that gap the edge falls, which no sample tells; and
 occluders the LiDAR barely returns from (bicycle tubes and tyres lose 80-90% of the returns) leave no trace.
 With the camera-LiDAR offset tripled (three times the parallax for the same sample spacing) the same rule
-reaches precision 0.89 and recall 0.82 (4 frames), so the 0.9 an application may want needs a denser sensor or
-the image itself.
+reaches precision 0.89 and recall 0.75 (4 frames): the 0.9 an application may want needs a denser sensor or the
+image itself.
+
+Other resolutions: the windows are pixels of KITTI's full-resolution colour camera (f = 707 px,
+:data:`OCCLUSION_REFERENCE_FOCAL_PX`), i.e. angles. For an image scaled by ``s`` (or any camera, ``s = f / 707``)
+pass ``pixel_scale=s``: positions are divided by it before the test, so a half-resolution image gets the
+full-resolution answer instead of windows twice as wide in angle.
 """
 
 from __future__ import annotations
@@ -50,12 +55,20 @@ from torch import Tensor
 
 from fuseseg_geo._checks import check_floating, check_mask, check_same_device, check_shape
 
-__all__ = ["DEFAULT_OCCLUSION_RADIUS_PX", "DEFAULT_OCCLUSION_SPAN_PX", "camera_occlusion_mask", "occlusion_radius"]
+__all__ = [
+    "DEFAULT_OCCLUSION_RADIUS_PX",
+    "DEFAULT_OCCLUSION_SPAN_PX",
+    "OCCLUSION_REFERENCE_FOCAL_PX",
+    "camera_occlusion_mask",
+    "occlusion_radius",
+]
 
 #: ``(rx, ry)`` half-size of the footprint window in image pixels (see the module docstring).
 DEFAULT_OCCLUSION_RADIUS_PX: tuple[int, int] = (1, 2)
 #: ``(sx, sy)`` reach of the bracket test in image pixels, left/right and up/down (see the module docstring).
 DEFAULT_OCCLUSION_SPAN_PX: tuple[int, int] = (8, 10)
+#: Focal length (px) of the camera the windows are meant for: KITTI's colour camera at full resolution.
+OCCLUSION_REFERENCE_FOCAL_PX: float = 707.0493
 
 
 def occlusion_radius(radius_px: int | tuple[int, int], name: str = "radius_px") -> tuple[int, int]:
@@ -68,6 +81,25 @@ def occlusion_radius(radius_px: int | tuple[int, int], name: str = "radius_px") 
     ):
         raise ValueError(f"{name} must be an int >= 0 or a pair (rx, ry) of them, got {radius_px!r}")
     return int(values[0]), int(values[1])
+
+
+def _pixel_scale(pixel_scale: float | Tensor, batch: int, like: Tensor) -> Tensor | None:
+    """``pixel_scale`` as a ``(B,)`` tensor of ``like``'s dtype, None for 1; raises naming it unless all are > 0."""
+    if isinstance(pixel_scale, Tensor):
+        if pixel_scale.ndim > 1 or pixel_scale.numel() not in (1, batch):
+            raise ValueError(
+                f"pixel_scale must be a float or a ({batch},) tensor, got shape {tuple(pixel_scale.shape)}"
+            )
+        scale = pixel_scale.detach().to(like.device, like.dtype).reshape(-1).expand(batch)
+    elif isinstance(pixel_scale, (int, float)) and not isinstance(pixel_scale, bool):
+        if float(pixel_scale) == 1.0:
+            return None
+        scale = like.new_full((batch,), float(pixel_scale))
+    else:
+        raise TypeError(f"pixel_scale must be a float or a tensor, got {type(pixel_scale).__name__}")
+    if not bool((scale > 0).all() & torch.isfinite(scale).all()):
+        raise ValueError(f"pixel_scale must be finite and > 0, got {pixel_scale!r}")
+    return scale
 
 
 def _window_min(values: Tensor, length: int, dim: int) -> Tensor:
@@ -97,13 +129,14 @@ def camera_occlusion_mask(
     rel_tolerance: float = 0.2,
     abs_tolerance_m: float = 0.3,
     span_px: int | tuple[int, int] = DEFAULT_OCCLUSION_SPAN_PX,
+    pixel_scale: float | Tensor = 1.0,
 ) -> Tensor:
     r"""Correspondences whose LiDAR point is hidden from the camera by a nearer point projecting close to it.
 
     A point of depth :math:`d` is hidden by a depth :math:`d'` when :math:`d > (1 + \text{rel}) d' + \text{abs}`.
     It is occluded when a valid point that hides it falls within ``radius_px`` of its pixel (Chebyshev distance in
-    pixels, per axis), or when such points of one surface (their depths :math:`a \le b` agree:
-    :math:`b \le (1 + \text{rel}) a + \text{abs}`) lie on both sides of it: left and right within ``span_px[0]``
+    pixels, per axis), or when the nearest points on both sides of it hide it and agree (one surface: depths
+    :math:`a \le b` with :math:`b \le (1 + \text{rel}) a + \text{abs}`), left and right within ``span_px[0]``
     columns (and ``radius_px[1]`` rows), or above and below within ``span_px[1]`` rows (and ``radius_px[0]``
     columns). See the module docstring for why.
 
@@ -117,6 +150,8 @@ def camera_occlusion_mask(
         abs_tolerance_m: and by how much more, in the unit of ``depth`` (metres).
         span_px: reach of the bracket test, ``s`` or ``(sx, sy)`` in pixels; 0 turns it off along that axis
             (``span_px=0`` is the footprint test alone).
+        pixel_scale: image pixels per window pixel, a float > 0 or :math:`(B,)` per sample: ``f / 707`` for a
+            camera of focal length ``f`` (0.5 for KITTI's image at half size), see the module docstring.
 
     Returns:
         :math:`(B, M)` bool, true for occluded correspondences. The nearest valid point of a sample is never
@@ -147,6 +182,7 @@ def camera_occlusion_mask(
     batch, num, _ = image_xy.shape
     valid = check_mask(mask, "mask", (batch, num), image_xy.device)
     height, width = int(image_size[0]), int(image_size[1])
+    scale = _pixel_scale(pixel_scale, batch, image_xy)
     if num == 0:
         return torch.zeros(batch, 0, dtype=torch.bool, device=image_xy.device)
 
@@ -158,6 +194,9 @@ def camera_occlusion_mask(
         inside = valid & (z > 0) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
         if not bool(inside.any()):
             return inside
+        if scale is not None:  # the image decides what is inside; the windows count window pixels
+            xy = xy / scale[:, None, None]
+            col, row = xy[..., 0].floor(), xy[..., 1].floor()
         # The buffer covers the rows and columns the points occupy (a LiDAR fills the lower half of a KITTI image),
         # padded with inf so that no window read needs a bounds test.
         col = torch.where(inside, col, 0.0).to(torch.int64)

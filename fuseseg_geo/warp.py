@@ -175,8 +175,7 @@ class SplineWarp(nn.Module):
                     "sampler='edge_aware' needs target_range, the (B, M) LiDAR range of each correspondence"
                 )
             k, fraction, jump = self.num_control_points, self.edge_fraction, self.jump_m
-            if range_checked:
-                check_finite(target_xy, "range_xy", valid)  # as edge_aware_sampling (and FPS) would
+            if range_checked:  # fit has checked target_xy too
                 index = _edge_aware_sampling(target_xy, k, target_range, valid, fraction, jump)
             else:
                 index = edge_aware_sampling(target_xy, k, target_range, valid, fraction, jump)
@@ -185,9 +184,11 @@ class SplineWarp(nn.Module):
         slot = torch.arange(self.num_control_points, device=target_xy.device)
         return index, slot[None] < valid.sum(1, keepdim=True)
 
-    def occluded(self, source_xy: Tensor, depth: Tensor, mask: Tensor | None = None) -> Tensor:
+    def occluded(
+        self, source_xy: Tensor, depth: Tensor, mask: Tensor | None = None, pixel_scale: float | Tensor = 1.0
+    ) -> Tensor:
         """``(B, M)`` bool: the correspondences ``occlusion="drop"`` leaves out (z-buffer over the bounding box of
-        the valid, finite source positions)."""
+        the valid, finite source positions; ``pixel_scale`` as :func:`~fuseseg_geo.camera_occlusion_mask`'s)."""
         batch, num, _ = source_xy.shape
         valid = check_mask(mask, "mask", (batch, num), source_xy.device)
         valid = valid & torch.isfinite(source_xy).all(-1) & (source_xy >= 0).all(-1)
@@ -195,7 +196,9 @@ class SplineWarp(nn.Module):
             return torch.zeros(batch, num, dtype=torch.bool, device=source_xy.device)
         extent = torch.where(valid[..., None], source_xy.detach(), 0.0).amax((0, 1)).floor()
         size = (int(extent[1]) + 1, int(extent[0]) + 1)
-        return camera_occlusion_mask(source_xy, depth, size, valid, radius_px=self.occlusion_radius_px)
+        return camera_occlusion_mask(
+            source_xy, depth, size, valid, radius_px=self.occlusion_radius_px, pixel_scale=pixel_scale
+        )
 
     def fit(
         self,
@@ -204,6 +207,7 @@ class SplineWarp(nn.Module):
         mask: Tensor | None = None,
         depth: Tensor | None = None,
         target_range: Tensor | None = None,
+        pixel_scale: float | Tensor = 1.0,
     ) -> PolyharmonicSpline:
         """Fit the target-frame -> source-frame warp on the control points, once per batch.
 
@@ -213,6 +217,9 @@ class SplineWarp(nn.Module):
             mask: ``(B, M)`` bool, false for padding / correspondences to ignore.
             depth: ``(B, M)`` camera depth of each correspondence; required by ``occlusion="drop"``.
             target_range: ``(B, M)`` LiDAR range of each correspondence; required by ``sampler="edge_aware"``.
+            pixel_scale: for ``occlusion="drop"``, source pixels per pixel of the occlusion windows, a float or
+                ``(B,)`` (``f / 707`` for a camera of focal length ``f``; see
+                :func:`~fuseseg_geo.camera_occlusion_mask`).
 
         Returns:
             the fitted spline (the "field"); with ``mode="hybrid"`` a :class:`~fuseseg_geo.hybrid.HybridField`
@@ -228,6 +235,7 @@ class SplineWarp(nn.Module):
         check_same_device({"target_xy": target_xy, "source_xy": source_xy})
         batch, num, _ = target_xy.shape
         valid = check_mask(mask, "mask", (batch, num), target_xy.device)
+        check_finite(target_xy, "target_xy", valid)  # here, so that the message names fit's argument
         for name, extra in (("depth", depth), ("target_range", target_range)):
             if extra is not None:
                 check_shape(extra, name, (batch, num))
@@ -237,7 +245,7 @@ class SplineWarp(nn.Module):
         if self.occlusion == "drop":
             if depth is None:
                 raise ValueError("occlusion='drop' needs depth, the (B, M) camera depth of each correspondence")
-            valid = valid & ~self.occluded(source_xy, depth, valid)
+            valid = valid & ~self.occluded(source_xy, depth, valid, pixel_scale)
         if num == 0:  # no correspondences at all: one masked dummy, so the field is invalid
             target_xy = target_xy.new_zeros(batch, 1, 2)
             source_xy = source_xy.new_zeros(batch, 1, 2)

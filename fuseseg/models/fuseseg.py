@@ -59,7 +59,7 @@ from fuseseg.models._checks import check_inputs, unpack_batch
 from fuseseg.models.fire import Fire
 from fuseseg.models.mobilenetv2 import LAYER_CHANNELS, MobileNetV2
 from fuseseg.models.squeezeseg import FUSABLE_LAYERS, SqueezeSeg
-from fuseseg_geo import PolyharmonicSpline, SplineWarp
+from fuseseg_geo import OCCLUSION_REFERENCE_FOCAL_PX, PolyharmonicSpline, SplineWarp
 
 __all__ = [
     "PAPER_FUSED_LAYERS",
@@ -71,6 +71,7 @@ __all__ = [
     "correspondence_channels",
     "correspondence_depth",
     "correspondence_range",
+    "projection_focal_px",
 ]
 
 #: The paper's fusion: range-branch layer -> MobileNetV2 ``features`` index whose output is concatenated after it.
@@ -99,10 +100,10 @@ def correspondence_channels(range_image: Tensor, corr_range_xy: Tensor) -> Tenso
     """
     if range_image.ndim != 4:
         raise ValueError(f"Invalid shape for range_image, expected BxCxHxW. Got {tuple(range_image.shape)}")
-    if corr_range_xy.ndim != 3 or corr_range_xy.shape[-1] != 2 or corr_range_xy.shape[0] != range_image.shape[0]:
-        raise ValueError(
-            f"Invalid shape for corr_range_xy, expected {range_image.shape[0]}xMx2. Got {tuple(corr_range_xy.shape)}"
-        )
+    if corr_range_xy.ndim != 3 or corr_range_xy.shape[-1] != 2:
+        raise ValueError(f"Invalid shape for corr_range_xy, expected BxMx2. Got {tuple(corr_range_xy.shape)}")
+    if corr_range_xy.shape[0] != range_image.shape[0]:
+        raise ValueError(f"corr_range_xy holds {corr_range_xy.shape[0]} samples but range_image {range_image.shape[0]}")
     batch, channels, height, width = range_image.shape
     xy = torch.nan_to_num(corr_range_xy.detach(), nan=0.0, posinf=0.0, neginf=0.0)
     cols = xy[..., 0].clamp(0, width - 1).floor().long()
@@ -113,6 +114,10 @@ def correspondence_channels(range_image: Tensor, corr_range_xy: Tensor) -> Tenso
 
 def correspondence_range(range_image: Tensor, corr_range_xy: Tensor) -> Tensor:
     """``(B, M)`` LiDAR range of each correspondence: the range channel at its range pixel (contiguous)."""
+    if range_image.ndim == 4 and range_image.shape[1] <= RANGE_CHANNEL:
+        raise ValueError(
+            f"range_image must hold the raw channels (x, y, z, range, intensity), got {range_image.shape[1]}"
+        )
     return correspondence_channels(range_image, corr_range_xy)[:, RANGE_CHANNEL].contiguous()
 
 
@@ -145,6 +150,18 @@ def correspondence_depth(range_image: Tensor, corr_range_xy: Tensor, calibration
     row = calibration[:, 2].to(torch.float64)  # (B, 4)
     depth = (xyz * row[:, :3, None]).sum(1) + row[:, 3:]
     return depth.to(range_image.dtype)
+
+
+def projection_focal_px(calibration: Tensor) -> Tensor:
+    """``(B,)`` horizontal focal length in pixels of each ``(B, 3, 4)`` LiDAR -> image projection ``K [R | t]``.
+
+    ``P``'s first row is ``fx r1 + cx r3`` and its third ``r3`` (``K``'s last row is ``0 0 1``), so ``fx`` is the
+    length of the first row's part orthogonal to the third.
+    """
+    rows = calibration[:, :, :3].to(torch.float64)
+    r3 = rows[:, 2] / rows[:, 2].norm(dim=-1, keepdim=True)
+    first = rows[:, 0] - (rows[:, 0] * r3).sum(-1, keepdim=True) * r3
+    return first.norm(dim=-1).to(calibration.dtype)
 
 
 class FuseSeg(nn.Module):
@@ -318,6 +335,7 @@ class FuseSeg(nn.Module):
                 "correspondence are read at its range pixel"
             )
         target_range = depth = None
+        pixel_scale: Tensor | float = 1.0
         if self.warp.sampler == "edge_aware":
             target_range = correspondence_range(range_image, corr_range_xy).to(corr_range_xy.dtype)
         if self.warp.occlusion == "drop":
@@ -328,7 +346,19 @@ class FuseSeg(nn.Module):
                     "FuseSeg.fit / forward"
                 )
             depth = correspondence_depth(range_image, corr_range_xy, calibration).to(corr_range_xy.dtype)
-        return self.warp.fit(corr_range_xy, corr_image_xy, corr_mask, depth=depth, target_range=target_range)
+            # The occlusion windows are angles (pixels of KITTI's full-size camera): a scaled image scales them.
+            focal = projection_focal_px(calibration)
+            # A sample without correspondences needs no camera (SqueezeSeg .npy frames carry an all-zero one).
+            used = corr_mask.any(1) if corr_mask is not None else torch.ones_like(focal, dtype=torch.bool)
+            usable = torch.isfinite(focal) & (focal > 0)
+            if not bool((usable | ~used).all()):
+                raise ValueError(
+                    f"calibration must be projections K [R | t] with a focal length > 0, got fx = {focal.tolist()}"
+                )
+            pixel_scale = torch.where(usable, focal / OCCLUSION_REFERENCE_FOCAL_PX, 1.0)
+        return self.warp.fit(
+            corr_range_xy, corr_image_xy, corr_mask, depth=depth, target_range=target_range, pixel_scale=pixel_scale
+        )
 
     def _rgb_features(self, image: Tensor, field: PolyharmonicSpline, range_size: tuple[int, int]) -> list[Tensor]:
         if self.rgb_input == "range_view":

@@ -138,6 +138,26 @@ class TestCameraOcclusionMask:
             alone = camera_occlusion_mask(xy[b : b + 1], depth[b : b + 1], (30, 50), mask[b : b + 1], radius_px=50)
             assert torch.equal(alone[0], out[b])
 
+    @pytest.mark.parametrize("scale", [0.5, 0.25, 2.0])
+    def test_pixel_scale_gives_the_reference_resolution_answer(self, scale):
+        xy, depth, mask = random_points(6, batch=3, num=400, size=(40, 64))
+        expected = camera_occlusion_mask(xy, depth, (40, 64), mask)
+        scaled = camera_occlusion_mask(
+            xy * scale, depth, (round(40 * scale), round(64 * scale)), mask, pixel_scale=scale
+        )
+        assert expected.any() and torch.equal(scaled, expected)
+        # per sample: the second sample at another scale (one image size: only points inside every frame)
+        mask = mask & (xy >= 0).all(-1) & (xy[..., 0] < 64 * min(scale, 1.0)) & (xy[..., 1] < 40 * min(scale, 1.0))
+        expected = camera_occlusion_mask(xy, depth, (40, 64), mask)
+        per = torch.tensor([scale, 1.0, scale])
+        size = (round(40 * max(scale, 1.0)), round(64 * max(scale, 1.0)))
+        got = camera_occlusion_mask(xy * per[:, None, None], depth, size, mask, pixel_scale=per)
+        assert torch.equal(got, expected)
+        # without it, a half-size image gets windows twice as wide in angle: more points hidden
+        if scale == 0.5:
+            wide = camera_occlusion_mask(xy * scale, depth, (20, 32), mask)
+            assert int(wide.sum()) > int(expected.sum())
+
     def test_empty_and_all_masked(self):
         assert camera_occlusion_mask(torch.zeros(2, 0, 2), torch.zeros(2, 0), (4, 4)).shape == (2, 0)
         xy, depth, _ = random_points(2)
@@ -178,6 +198,11 @@ class TestCameraOcclusionMask:
             camera_occlusion_mask(xy, depth, (4, 4), radius_px=1.5)  # type: ignore[arg-type]
         with pytest.raises(ValueError, match="span_px"):
             camera_occlusion_mask(xy, depth, (4, 4), span_px=(8, -1))
+        for bad in (0.0, -1.0, float("nan"), torch.tensor([1.0, 0.5])):
+            with pytest.raises(ValueError, match="pixel_scale"):
+                camera_occlusion_mask(xy, depth, (4, 4), pixel_scale=bad)
+        with pytest.raises(TypeError, match="pixel_scale"):
+            camera_occlusion_mask(xy, depth, (4, 4), pixel_scale="half")  # type: ignore[arg-type]
         with pytest.raises(ValueError, match="rel_tolerance"):
             camera_occlusion_mask(xy, depth, (4, 4), rel_tolerance=-0.1)
         with pytest.raises(ValueError, match="abs_tolerance_m"):

@@ -281,6 +281,16 @@ class TestOptions:
             SplineWarp(4, sampler="edge_aware").fit(target, source, target_range=torch.ones(1, 6, dtype=torch.long))
         with pytest.raises(ValueError, match="target_range"):
             SplineWarp(4, sampler="edge_aware").fit(target, source, target_range=torch.full((1, 6), float("nan")))
+        broken = target.clone()
+        broken[0, 2, 1] = float("nan")
+        for sampler in ("fps", "edge_aware"):
+            with pytest.raises(ValueError, match="target_xy holds 1 non-finite"):
+                SplineWarp(4, sampler=sampler).fit(broken, source, target_range=torch.ones(1, 6))
+        mask = torch.ones(1, 6, dtype=torch.bool)
+        mask[0, 2] = False  # masked out: accepted
+        assert SplineWarp(4).fit(broken, source, mask).valid.all()
+        with pytest.raises(ValueError, match="pixel_scale"):
+            SplineWarp(4, occlusion="drop").fit(target, source, depth=torch.ones(1, 6), pixel_scale=0.0)
 
     def test_target_size_not_dividing_the_frame(self, frame):
         # spline: any size; hybrid: adaptive-pooling footprints (tests/geo/test_hybrid.py checks their values)

@@ -353,13 +353,41 @@ class TestWarpOptions:
             batch = collate([sample])
             return correspondence_depth(batch["range_image"], batch["corr_range_xy"], batch["calibration"])[0]
 
+        def depth_image(sample: dict) -> torch.Tensor:  # (64, W) depth at each correspondence's range pixel
+            width = sample["mask"].shape[1]
+            cols, rows = sample["corr_range_xy"].floor().long().unbind(-1)
+            out = torch.full((64, width), float("nan"), dtype=torch.float64)
+            out[rows, cols] = depth(sample).double()
+            return out
+
         sample = kitti_samples[1]
         _, ref_depth = kitti_reference(sample)
+        torch.testing.assert_close(depth(sample).double(), ref_depth, rtol=1e-6, atol=1e-5)
         changed = hflip_sample(scale_sample_image(sample, 0.5))  # the calibration tensor follows both
         assert not torch.equal(changed["calibration"], sample["calibration"])
-        # The flip re-sorts the correspondences (row-major of the mirrored frame): the same points, reordered.
-        torch.testing.assert_close(depth(changed).double().sort().values, ref_depth.sort().values, rtol=1e-6,
-                                   atol=1e-5)  # fmt: skip
+        # The flip mirrors the range columns: pixel by pixel, the same point keeps its depth.
+        torch.testing.assert_close(depth_image(changed).flip(-1), depth_image(sample), rtol=1e-6, atol=1e-5,
+                                   equal_nan=True)  # fmt: skip
+
+    def test_occlusion_follows_image_scaling(self, kitti_samples: list[dict]) -> None:
+        from fuseseg.data import collate
+        from fuseseg.engine.data import scale_sample_image
+
+        def occluded_pixels(sample: dict) -> set[tuple[int, int]]:
+            batch = collate([sample])
+            model = build_model("fuseseg", crf=False, warp_occlusion="drop")
+            seen: dict = {}
+            fit = model.warp.fit
+            model.warp.fit = lambda *a, **k: seen.update(k) or fit(*a, **k)  # type: ignore[method-assign]
+            model.fit(batch["corr_range_xy"], batch["corr_image_xy"], batch["corr_mask"],
+                      range_image=batch["range_image"], calibration=batch["calibration"])  # fmt: skip
+            hidden = model.warp.occluded(batch["corr_image_xy"], seen["depth"], None, seen["pixel_scale"])[0]
+            return {tuple(p) for p in batch["corr_range_xy"][0, hidden].floor().long().tolist()}
+
+        full = occluded_pixels(kitti_samples[0])
+        half = occluded_pixels(scale_sample_image(kitti_samples[0], 0.5))
+        # the windows scale with the image (pixel_scale 0.5): the same points, up to positions on a pixel border
+        assert len(full) >= 300 and len(full ^ half) <= 0.02 * len(full)
 
     def test_fit_receives_what_the_options_need(
         self, kitti_samples: list[dict], kitti_batch: dict, monkeypatch: pytest.MonkeyPatch
@@ -418,6 +446,7 @@ class TestWarpOptions:
         # A calibration whose third row gives every point the depth z + 10 (the synthetic range image's z channel).
         calibration = torch.zeros(1, 3, 4, dtype=torch.float64)
         calibration[:, 2, 2], calibration[:, 2, 3] = 1.0, 10.0
+        calibration[:, 0, 0] = calibration[:, 1, 1] = 707.0  # a focal length: the occlusion windows scale with it
         model(**inp, calibration=calibration).square().mean().backward()
         assert all(p.grad is not None for p in model.rgb_branch.parameters())
         assert any(bool(p.grad.any()) for p in model.rgb_branch.parameters())
@@ -447,3 +476,10 @@ class TestWarpOptions:
             drop(**inp, calibration=torch.zeros(3, 4, dtype=torch.float64))
         with pytest.raises(TypeError, match="calibration must be a floating point tensor"):
             drop(**inp, calibration=torch.zeros(1, 3, 4, dtype=torch.int64))
+        with pytest.raises(ValueError, match=r"calibration must be projections K \[R \| t\] with a focal length > 0"):
+            drop(**inp, calibration=torch.zeros(1, 3, 4, dtype=torch.float64))  # no camera, but correspondences
+        edge = build_model("fuseseg", warp_sampler="edge_aware")
+        with pytest.raises(ValueError, match=r"range_image must hold the raw channels .* got 3"):
+            edge.fit(*corr, range_image=inp["range_image"][:, :3])
+        with pytest.raises(ValueError, match=r"corr_range_xy holds 1 samples but range_image 2"):
+            edge.fit(*corr, range_image=inp["range_image"].expand(2, -1, -1, -1))
