@@ -298,7 +298,10 @@ class HybridField(PolyharmonicSpline):
             order=spline.order, valid=spline.valid,
         )  # fmt: skip
         field._exact = field._coverage = None
-        field._correspondences = _Correspondences(target_xy, source_xy, mask)
+        # Copies (clone keeps autograd): the field must not change when the caller reuses its buffers in place.
+        field._correspondences = _Correspondences(
+            target_xy.clone(), source_xy.clone(), None if mask is None else mask.clone()
+        )
         field._bins = {}
         field._grids = {}
         return field

@@ -206,6 +206,16 @@ class TestField:
             )
         torch.testing.assert_close(rebuilt.positions(frame.target_xy), field.positions(frame.target_xy))
 
+    def test_fit_does_not_follow_the_callers_buffers(self, frame):
+        # the field bins its correspondences when a level is first read: it must have copied them at fit
+        target, source = frame.target_xy.clone(), frame.source_xy.clone()
+        warp = SplineWarp(24, mode="hybrid")
+        expected = warp.feature_positions(warp.fit(target, source), (64, 128), (64, 512))
+        field = warp.fit(target, source)
+        source.add_(100.0)
+        target.mul_(0.5)
+        torch.testing.assert_close(warp.feature_positions(field, (64, 128), (64, 512)), expected, rtol=0, atol=0)
+
     def test_invalid_samples_give_zeros(self):
         target = torch.tensor([[[1.5, 1.5], [2.5, 2.5], [3.5, 3.5]], [[1.5, 1.5], [5.5, 1.5], [1.5, 5.5]]])
         warp = SplineWarp(3, mode="hybrid")
