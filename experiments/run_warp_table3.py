@@ -284,8 +284,8 @@ def write_report(
         "",
         "One frame, the bundled KITTI frame 000000 at the miniature's size (64 x 128 range image, 1/2 image, no "
         f"CRF), 1 torch thread, median (min) of {args.repeats} interleaved repeats after {args.warmup} warm-up "
-        "rounds, ms: the whole forward including the fit, and the fit alone (control points + linear solve, plus the "
-        "hybrid's grid).",
+        "rounds, ms: the whole forward including the fit, and the fit alone (control points + linear solve, plus "
+        "what the hybrid stores at fit).",
         "",
         "| N | " + " | ".join(f"{label[m]}: forward | {label[m]}: fit" for m in MODES) + " |",
         "|---|" + "---|---|" * len(MODES),

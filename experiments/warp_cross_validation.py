@@ -507,10 +507,9 @@ def cost_table(path: Path) -> list[str]:
         "",
         f"`OMP_NUM_THREADS=1 python -m pytest benchmarks/test_bench_warp_modes.py --benchmark-enable "
         f"--benchmark-only --benchmark-json=...` on {data['machine_info']['cpu'].get('brand_raw', 'a CPU')}, "
-        f"{'/'.join(map(str, sorted(threads)))} thread(s), {data['datetime'][:16]}; the 2-core machine was shared "
-        "with other engineers' jobs, so single rounds vary by up to 2x in the short fit+positions group (compare "
-        "min and median). B = 8 copies of frame 000000, N = 48. "
-        "Cells: median ms (min ms), ratio of medians to the paper's.",
+        f"{'/'.join(map(str, sorted(threads)))} thread(s), {data['datetime'][:16]}; on a shared 2-core machine "
+        "single rounds vary by up to 2x in the short fit+positions group (compare min and median). B = 8 copies "
+        "of frame 000000, N = 48. Cells: median ms (min ms), ratio of medians to the paper's.",
         "",
         "| option | " + " | ".join(groups) + " |",
         "|---|" + "---|" * len(groups),

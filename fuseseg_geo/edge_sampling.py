@@ -11,8 +11,9 @@ farthest-point-sampled control points cannot follow. The rule here:
    (:func:`~fuseseg_geo.sampling.farthest_point_sampling`, same start and tie rules), so the range image is
    covered as before.
 3. Edges: the remaining picks come in pairs. Farthest point sampling continues over the near-side points only
-   (distances to every pick so far), and each near-side pick brings its partner: both sides of the jump.
-   When a sample runs out of near-side points, its remaining slots go back to plain farthest point sampling.
+   (distances to every pick so far), and each near-side pick brings its partner: both sides of the jump. A
+   near-side point whose partner is already picked (by the coverage or an earlier pair) is skipped. When a sample
+   runs out of near-side points, its remaining slots go back to plain farthest point sampling.
 
 Measured on the bundled KITTI frames (``experiments/warp_cross_validation.md``), this does not help the spline
 itself: one global spline cannot jump between two control points one range pixel apart, and the coverage slots
