@@ -6,6 +6,7 @@ names the argument, what was expected and what was given, instead of deep inside
 
 from __future__ import annotations
 
+import operator
 from collections.abc import Sequence
 
 import numpy as np
@@ -19,6 +20,7 @@ __all__ = [
     "check_mask",
     "check_same_device",
     "check_shape",
+    "check_size",
     "numpy_xyz",
 ]
 
@@ -31,6 +33,20 @@ def as_tensor(value: Tensor | np.ndarray, name: str, dtype: torch.dtype | None =
         tensor = torch.from_numpy(np.ascontiguousarray(value))
         return tensor if dtype is None else tensor.to(dtype)
     raise TypeError(f"{name} must be a torch.Tensor or numpy.ndarray, got {type(value).__name__}")
+
+
+def check_size(value: Sequence[int], name: str) -> tuple[int, int]:
+    """``value`` as ``(H, W)``; raises naming ``name`` unless it is a pair of positive integers (Python, numpy or
+    torch integer scalars; not bools, not floats)."""
+    try:
+        if len(value) != 2 or any(isinstance(v, bool) for v in value):
+            raise TypeError
+        height, width = (operator.index(v) for v in value)  # type: ignore[call-overload]
+    except TypeError:
+        raise ValueError(f"{name} must be (H, W) with positive ints, got {value!r}") from None
+    if height <= 0 or width <= 0:
+        raise ValueError(f"{name} must be (H, W) with positive ints, got {value!r}")
+    return height, width
 
 
 def numpy_xyz(points: Tensor | np.ndarray, name: str = "points") -> np.ndarray:

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from fuseseg_geo._checks import as_tensor
+from fuseseg_geo._checks import as_tensor, check_size
 from fuseseg_geo.range_image import RangeImage
 
 __all__ = ["Correspondences", "LidarCameraCalibration", "read_calibration_file"]
@@ -103,7 +103,7 @@ class LidarCameraCalibration:
         velo_to_cam: Tensor | np.ndarray,
         image_size: tuple[int, int] | None = None,
     ):
-        self.image_size = None if image_size is None else _image_size(image_size)
+        self.image_size = None if image_size is None else check_size(image_size, "image_size")
         self.p_rect = as_tensor(p_rect, "p_rect", torch.float64)
         self.r_rect = as_tensor(r_rect, "r_rect", torch.float64)
         self.velo_to_cam = as_tensor(velo_to_cam, "velo_to_cam", torch.float64)
@@ -193,7 +193,7 @@ class LidarCameraCalibration:
         Returns:
             :class:`Correspondences` with one entry per valid range pixel (row-major order).
         """
-        height, width = _image_size(image_size)
+        height, width = check_size(image_size, "image_size")
         rows, cols = torch.nonzero(range_image.mask, as_tuple=True)
         range_xy = torch.stack([cols, rows], 1).to(torch.float32) + 0.5
         xyz = range_image.data[:3, rows, cols].T.to(torch.float64)
@@ -228,9 +228,3 @@ class LidarCameraCalibration:
         velo_to_cam = self.velo_to_cam.clone()
         velo_to_cam[:, :3] = velo_to_cam[:, :3] @ flip_lidar
         return LidarCameraCalibration(p_rect, self.r_rect, velo_to_cam, self.image_size)
-
-
-def _image_size(image_size: tuple[int, int]) -> tuple[int, int]:
-    if len(image_size) != 2 or any(int(s) != s or s <= 0 for s in image_size):
-        raise ValueError(f"image_size must be (H, W) with positive integers, got {image_size!r}")
-    return int(image_size[0]), int(image_size[1])

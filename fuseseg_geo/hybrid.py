@@ -57,7 +57,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from fuseseg_geo._checks import check_shape
+from fuseseg_geo._checks import check_shape, check_size
 from fuseseg_geo.spline import PolyharmonicSpline
 
 __all__ = ["FILL_KERNEL", "FILL_TRUST", "HybridField"]
@@ -74,12 +74,6 @@ FILL_TRUST = 0.25
 # Both picked on the bundled KITTI frames among six kernels (rows only, up to a third of the weight on the rows
 # above and below) and trusts 0.5 / 0.25 / 0.1: the held-out median at N = 48 spread over 0.33-0.59 px, the strides
 # moved by < 0.05 px (experiments/warp_cross_validation.md).
-
-
-def _size(value: tuple[int, int], name: str) -> tuple[int, int]:
-    if len(value) != 2 or any(not isinstance(v, int) or isinstance(v, bool) or v <= 0 for v in value):
-        raise ValueError(f"{name} must be (H, W) with positive ints, got {value!r}")
-    return int(value[0]), int(value[1])
 
 
 def _fit_to_frame(grid: Tensor, frame_size: tuple[int, int]) -> Tensor:
@@ -447,8 +441,8 @@ class HybridField(PolyharmonicSpline):
                 target pixels ``floor(j W / w)`` to ``ceil((j + 1) W / w) - 1``); a grid smaller than the frame is
                 zero-padded (no coverage), a larger one cropped.
         """
-        level_size = _size(level_size, "level_size")
-        frame_size = _size(frame_size, "frame_size")
+        level_size = check_size(level_size, "level_size")
+        frame_size = check_size(frame_size, "frame_size")
         spline, residual = self._level(level_size, frame_size)
         positions = residual.add_(spline).flatten(2).transpose(1, 2)  # in place: the residual is a fresh tensor
         return positions.mul_(self.valid[:, None, None].to(positions.dtype))

@@ -53,7 +53,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from fuseseg_geo._checks import check_floating, check_mask, check_same_device, check_shape
+from fuseseg_geo._checks import check_floating, check_mask, check_same_device, check_shape, check_size
 
 __all__ = [
     "DEFAULT_OCCLUSION_RADIUS_PX",
@@ -171,8 +171,7 @@ def camera_occlusion_mask(
     check_shape(depth, "depth", tuple(image_xy.shape[:2]))
     check_floating(depth, "depth")
     check_same_device({"image_xy": image_xy, "depth": depth})
-    if len(image_size) != 2 or any(not isinstance(v, int) or isinstance(v, bool) or v <= 0 for v in image_size):
-        raise ValueError(f"image_size must be (H, W) with positive ints, got {image_size!r}")
+    height, width = check_size(image_size, "image_size")
     rx, ry = occlusion_radius(radius_px)
     sx, sy = occlusion_radius(span_px, "span_px")
     if not float(rel_tolerance) >= 0.0:
@@ -181,7 +180,6 @@ def camera_occlusion_mask(
         raise ValueError(f"abs_tolerance_m must be >= 0, got {abs_tolerance_m!r}")
     batch, num, _ = image_xy.shape
     valid = check_mask(mask, "mask", (batch, num), image_xy.device)
-    height, width = int(image_size[0]), int(image_size[1])
     scale = _pixel_scale(pixel_scale, batch, image_xy)
     if num == 0:
         return torch.zeros(batch, 0, dtype=torch.bool, device=image_xy.device)

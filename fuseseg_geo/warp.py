@@ -32,7 +32,14 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from fuseseg_geo._checks import check_finite, check_floating, check_mask, check_same_device, check_shape
+from fuseseg_geo._checks import (
+    check_finite,
+    check_floating,
+    check_mask,
+    check_same_device,
+    check_shape,
+    check_size,
+)
 from fuseseg_geo.edge_sampling import _edge_aware_sampling, edge_aware_sampling
 from fuseseg_geo.hybrid import HybridField
 from fuseseg_geo.occlusion import DEFAULT_OCCLUSION_RADIUS_PX, camera_occlusion_mask, occlusion_radius
@@ -44,12 +51,6 @@ Occlusion = Literal["keep", "drop"]
 Mode = Literal["spline", "hybrid"]
 
 __all__ = ["SplineWarp", "feature_pixel_centres", "frame_to_grid"]
-
-
-def _size(value: tuple[int, int], name: str) -> tuple[int, int]:
-    if len(value) != 2 or any(not isinstance(v, int) or isinstance(v, bool) or v <= 0 for v in value):
-        raise ValueError(f"{name} must be (H, W) with positive ints, got {value!r}")
-    return int(value[0]), int(value[1])
 
 
 def feature_pixel_centres(
@@ -64,8 +65,8 @@ def feature_pixel_centres(
         >>> feature_pixel_centres((1, 2), (64, 512)).tolist()
         [[128.0, 32.0], [384.0, 32.0]]
     """
-    h, w = _size(feature_size, "feature_size")
-    height, width = _size(frame_size, "frame_size")
+    h, w = check_size(feature_size, "feature_size")
+    height, width = check_size(frame_size, "frame_size")
     ys = (torch.arange(h, device=device, dtype=dtype) + 0.5) * (height / h)
     xs = (torch.arange(w, device=device, dtype=dtype) + 0.5) * (width / w)
     grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
@@ -74,7 +75,7 @@ def feature_pixel_centres(
 
 def frame_to_grid(positions: Tensor, frame_size: tuple[int, int]) -> Tensor:
     """Frame positions ``(..., 2)`` to ``grid_sample`` coordinates (``align_corners=False``): ``2 x / W - 1``."""
-    height, width = _size(frame_size, "frame_size")
+    height, width = check_size(frame_size, "frame_size")
     scale = positions.new_tensor([2.0 / width, 2.0 / height])
     return positions * scale - 1.0
 
@@ -280,8 +281,8 @@ class SplineWarp(nn.Module):
     ) -> Tensor:
         """Source-frame positions ``(B, H' * W', 2)`` (row-major) at which :meth:`forward` samples a target feature
         map of size ``target_size`` over a target frame of size ``target_frame_size``."""
-        height, width = _size(target_size, "target_size")
-        frame = _size(target_frame_size, "target_frame_size")
+        height, width = check_size(target_size, "target_size")
+        frame = check_size(target_frame_size, "target_frame_size")
         if isinstance(field, HybridField):
             return field.level_positions((height, width), frame)
         queries = feature_pixel_centres((height, width), frame, field.weights.device, field.weights.dtype)
@@ -313,10 +314,10 @@ class SplineWarp(nn.Module):
         """
         check_shape(source, "source", (field.centers.shape[0], None, None, None))
         check_floating(source, "source")
-        height, width = _size(target_size, "target_size")
+        height, width = check_size(target_size, "target_size")
         batch = source.shape[0]
         positions = self.feature_positions(field, (height, width), target_frame_size)  # (B, H' W', 2), source frame
-        src_h, src_w = _size(source_frame_size, "source_frame_size")
+        src_h, src_w = check_size(source_frame_size, "source_frame_size")
         inside = (
             (positions[..., 0] >= 0)
             & (positions[..., 0] < src_w)

@@ -1,0 +1,41 @@
+"""The shared argument checks: what they accept and that their errors name the argument."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from fuseseg_geo import LidarCameraCalibration, camera_occlusion_mask, feature_pixel_centres
+from fuseseg_geo._checks import check_size, numpy_xyz
+
+
+def test_check_size_accepts_integer_scalars_of_every_library():
+    assert check_size((np.int64(375), torch.tensor(1242)), "image_size") == (375, 1242)
+    assert check_size(torch.Size([64, 512]), "frame_size") == (64, 512)
+
+
+@pytest.mark.parametrize("bad", [(375.0, 1242), (True, 4), (0, 4), (-1, 4), (3,), (1, 2, 3), "ab", None])
+def test_check_size_rejects(bad):
+    with pytest.raises(ValueError, match=r"image_size must be \(H, W\) with positive ints"):
+        check_size(bad, "image_size")
+
+
+def test_every_size_argument_uses_it():
+    # one rule for the image, frame and feature sizes of the library
+    with pytest.raises(ValueError, match="frame_size"):
+        feature_pixel_centres((64, 128), (64, 512.0))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="image_size"):
+        camera_occlusion_mask(torch.rand(1, 3, 2), torch.rand(1, 3), (4.0, 4))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="image_size"):
+        LidarCameraCalibration(torch.eye(3, 4), torch.eye(3), torch.eye(3, 4), image_size=(375, 0))
+
+
+def test_numpy_xyz():
+    points = torch.arange(12.0).reshape(3, 4)
+    out = numpy_xyz(points)
+    assert out.dtype == np.float64 and out.shape == (3, 3) and np.array_equal(out, points[:, :3].numpy())
+    with pytest.raises(ValueError, match=r"Invalid shape for points, expected Nx3"):
+        numpy_xyz(np.zeros((3, 2)))
+    with pytest.raises(TypeError, match="points must be a torch.Tensor or numpy.ndarray"):
+        numpy_xyz([[1.0, 2.0, 3.0]])  # type: ignore[arg-type]
