@@ -334,6 +334,14 @@ class FuseSeg(nn.Module):
                 f"FuseSeg.fit with {options} needs range_image (B, 5, H, W): the range and the point of each "
                 "correspondence are read at its range pixel"
             )
+        height, width = range_image.shape[-2:]
+        used = corr_range_xy if corr_mask is None else corr_range_xy[corr_mask]
+        cells = used.detach().floor()
+        if bool(((cells < 0) | (cells >= cells.new_tensor([width, height]))).any()):
+            raise ValueError(
+                f"corr_range_xy holds valid positions outside range_image's {height} x {width} pixels (a range "
+                "image of another size than the correspondences were made for?)"
+            )
         target_range = depth = None
         pixel_scale: Tensor | float = 1.0
         if self.warp.sampler == "edge_aware":

@@ -481,5 +481,7 @@ class TestWarpOptions:
         edge = build_model("fuseseg", warp_sampler="edge_aware")
         with pytest.raises(ValueError, match=r"range_image must hold the raw channels .* got 3"):
             edge.fit(*corr, range_image=inp["range_image"][:, :3])
+        with pytest.raises(ValueError, match=r"corr_range_xy holds valid positions outside range_image's 64 x 16"):
+            edge.fit(*corr, range_image=inp["range_image"][..., :16])
         with pytest.raises(ValueError, match=r"corr_range_xy holds 1 samples but range_image 2"):
             edge.fit(*corr, range_image=inp["range_image"].expand(2, -1, -1, -1))
