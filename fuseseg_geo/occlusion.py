@@ -34,10 +34,12 @@ Convention:
 
 Accuracy on the synthetic scenes, whose generator knows the true visibility (``tests/geo/test_occlusion.py``,
 ``experiments/warp_cross_validation.md``): precision 0.82 to 0.86 and recall 0.79 to 0.80 on two sets of 8 frames
-(the footprint alone: 0.78 to 0.82 and 0.74). What limits both is the sampling, not the rule: a silhouette lies
-somewhere between the last foreground sample and the first background one, so at every silhouette row the first
-background sample is hidden or not depending on where in that gap the edge falls, which no sample tells; and
-occluders the LiDAR barely returns from (bicycle tubes and tyres lose 80-90% of the returns) leave no trace.
+(the first rule, a (1, 4) window alone: 0.78 to 0.82 and 0.74). What limits both is mostly the sampling, not
+the rule. Occluders the LiDAR barely returns from (bicycle tubes and tyres lose 80-90% of the returns) leave no
+trace: they hide 13% of the occluded points, so even a test that found every other one would reach recall 0.87.
+And a silhouette lies somewhere between the last foreground sample and the first background one, so at every
+silhouette row the first background sample is hidden or not depending on where in that gap the edge falls, which
+no sample tells (73% of the other misses lie within one beam spacing of a point that hides them).
 With the camera-LiDAR offset tripled (three times the parallax for the same sample spacing) the same rule
 reaches precision 0.89 and recall 0.75 (4 frames): the 0.9 an application may want needs a denser sensor or the
 image itself.
