@@ -32,7 +32,11 @@ import torch
 from torch import Tensor
 
 from fuseseg_geo._checks import check_finite, check_floating, check_mask, check_same_device, check_shape
-from fuseseg_geo.sampling import _farthest_point_sampling, farthest_point_sampling
+from fuseseg_geo.sampling import (  # farthest_point_sampling: the docstring example compares with it
+    _checked_farthest_point_sampling,
+    _farthest_point_sampling,
+    farthest_point_sampling,  # noqa: F401
+)
 
 __all__ = ["depth_discontinuities", "edge_aware_sampling"]
 
@@ -219,12 +223,12 @@ def _edge_aware_sampling(
         return torch.zeros(batch, k, dtype=torch.int64, device=device)
     near = _near_side(range_xy, range_m, valid, jump_m) if num_pairs else None
     if near is None or near.flat.numel() == 0:
-        return farthest_point_sampling(range_xy, k, valid)
+        return _checked_farthest_point_sampling(range_xy, k, valid)
 
     small: Tensor | None = None
     if bool((valid.sum(1) < k).any()):  # every valid point is taken, then repeats: FPS's order and repeat rule
         small = valid.sum(1, keepdim=True) < k
-        plain = farthest_point_sampling(range_xy, k, valid)
+        plain = _checked_farthest_point_sampling(range_xy, k, valid)
     cover, min_dist = _farthest_point_sampling(range_xy, num_cover, valid)  # min_dist: -1 taken or masked
     pairs = _pairs(range_xy, valid, near, min_dist, num_pairs)
     index = torch.cat([cover, pairs], 1)

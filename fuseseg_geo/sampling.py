@@ -44,9 +44,14 @@ def farthest_point_sampling(points: Tensor, k: int, mask: Tensor | None = None) 
     batch, num, _ = points.shape
     valid = check_mask(mask, "mask", (batch, num), points.device)
     check_finite(points, "points", valid)
+    return _checked_farthest_point_sampling(points, k, valid)
+
+
+def _checked_farthest_point_sampling(points: Tensor, k: int, valid: Tensor) -> Tensor:
+    """:func:`farthest_point_sampling` on checked input (for callers that have validated it already)."""
+    batch, num, _ = points.shape
     if num == 0:
         return torch.zeros(batch, k, dtype=torch.int64, device=points.device)
-
     picks, _ = _farthest_point_sampling(points, k, valid)
     num_valid = valid.sum(1, keepdim=True)
     slot = torch.arange(k, device=points.device)[None]

@@ -43,7 +43,7 @@ from fuseseg_geo._checks import (
 from fuseseg_geo.edge_sampling import _edge_aware_sampling, edge_aware_sampling
 from fuseseg_geo.hybrid import HybridField
 from fuseseg_geo.occlusion import DEFAULT_OCCLUSION_RADIUS_PX, camera_occlusion_mask, occlusion_radius
-from fuseseg_geo.sampling import farthest_point_sampling
+from fuseseg_geo.sampling import _checked_farthest_point_sampling, farthest_point_sampling
 from fuseseg_geo.spline import PolyharmonicSpline
 
 Sampler = Literal["fps", "edge_aware"]
@@ -166,22 +166,22 @@ class SplineWarp(nn.Module):
         return self._control_points(target_xy, check_mask(mask, "mask", (batch, num), target_xy.device), target_range)
 
     def _control_points(
-        self, target_xy: Tensor, valid: Tensor, target_range: Tensor | None, range_checked: bool = False
+        self, target_xy: Tensor, valid: Tensor, target_range: Tensor | None, checked: bool = False
     ) -> tuple[Tensor, Tensor]:
-        """:meth:`select_control_points`; ``range_checked``: :meth:`fit` has validated ``target_range`` already
-        (shape, dtype, device, finite where valid), which spares edge_aware_sampling's second pass over it."""
+        """:meth:`select_control_points`; ``checked``: :meth:`fit` has validated ``target_xy`` and ``target_range``
+        already (shape, dtype, device, finite where valid), which spares the samplers a second pass over them."""
+        k = self.num_control_points
         if self.sampler == "edge_aware":
             if target_range is None:
                 raise ValueError(
                     "sampler='edge_aware' needs target_range, the (B, M) LiDAR range of each correspondence"
                 )
-            k, fraction, jump = self.num_control_points, self.edge_fraction, self.jump_m
-            if range_checked:  # fit has checked target_xy too
-                index = _edge_aware_sampling(target_xy, k, target_range, valid, fraction, jump)
-            else:
-                index = edge_aware_sampling(target_xy, k, target_range, valid, fraction, jump)
+            sample = _edge_aware_sampling if checked else edge_aware_sampling
+            index = sample(target_xy, k, target_range, valid, self.edge_fraction, self.jump_m)
+        elif checked:
+            index = _checked_farthest_point_sampling(target_xy, k, valid)
         else:
-            index = farthest_point_sampling(target_xy, self.num_control_points, valid)
+            index = farthest_point_sampling(target_xy, k, valid)
         slot = torch.arange(self.num_control_points, device=target_xy.device)
         return index, slot[None] < valid.sum(1, keepdim=True)
 
@@ -252,7 +252,7 @@ class SplineWarp(nn.Module):
             source_xy = source_xy.new_zeros(batch, 1, 2)
             valid = torch.zeros(batch, 1, dtype=torch.bool, device=target_xy.device)
             target_range = None if target_range is None else target_range.new_zeros(batch, 1)
-        index, slot_valid = self._control_points(target_xy, valid, target_range, range_checked=True)
+        index, slot_valid = self._control_points(target_xy, valid, target_range, checked=True)
         gather = index[..., None].expand(-1, -1, 2)
         spline = PolyharmonicSpline.fit(
             torch.gather(target_xy, 1, gather),
