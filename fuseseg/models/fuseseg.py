@@ -335,8 +335,8 @@ class FuseSeg(nn.Module):
                 "correspondence are read at its range pixel"
             )
         height, width = range_image.shape[-2:]
-        used = corr_range_xy if corr_mask is None else corr_range_xy[corr_mask]
-        cells = used.detach().floor()
+        in_use = corr_range_xy if corr_mask is None else corr_range_xy[corr_mask]
+        cells = in_use.detach().floor()
         if bool(((cells < 0) | (cells >= cells.new_tensor([width, height]))).any()):
             raise ValueError(
                 f"corr_range_xy holds valid positions outside range_image's {height} x {width} pixels (a range "
@@ -357,9 +357,9 @@ class FuseSeg(nn.Module):
             # The occlusion windows are angles (pixels of KITTI's full-size camera): a scaled image scales them.
             focal = projection_focal_px(calibration)
             # A sample without correspondences needs no camera (SqueezeSeg .npy frames carry an all-zero one).
-            used = corr_mask.any(1) if corr_mask is not None else torch.ones_like(focal, dtype=torch.bool)
+            has_points = corr_mask.any(1) if corr_mask is not None else torch.ones_like(focal, dtype=torch.bool)
             usable = torch.isfinite(focal) & (focal > 0)
-            if not bool((usable | ~used).all()):
+            if not bool((usable | ~has_points).all()):
                 raise ValueError(
                     f"calibration must be projections K [R | t] with a focal length > 0, got fx = {focal.tolist()}"
                 )
