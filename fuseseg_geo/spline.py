@@ -15,8 +15,11 @@ Where this departs from kornia's ``get_tps_transform`` / ``warp_points_tps`` (ko
 - centres and queries are normalised per sample (masked mean, largest radius) before the solve. The interpolant
   is invariant to it (the :math:`r^k \log s` term a rescaling adds is a polynomial the side conditions absorb),
   but in pixel units the order-2 system has a condition number around 1e6;
-- the solve runs in float64 with ``lu_factor`` / ``lu_solve``: torch 2.13's batched ``linalg.solve`` (which
-  kornia calls) hangs on 2 threads past ~150 x 150 (pytorch issues 142815 / 141358);
+- the solve runs in float64 with ``lu_factor`` / ``lu_solve``, batched only for small systems on CPU: torch's
+  batched CPU LU (``lu_factor`` and ``linalg.solve``, which kornia calls) calls MKL's ``getrf`` from several
+  threads at once, and past ~150 x 150 that fails ("Parameter 6 was incorrect on entry to DLASWP") and can hang
+  once ``torch.set_num_threads(n > 1)`` is set (pytorch issues 142815 / 141358). Larger CPU systems are factorised
+  one sample at a time, which is also no slower there (tests/geo/test_spline_threads.py runs 1, 2 and 4 threads);
 - evaluation runs in query tiles of ``(B, T, N)`` instead of kornia's ``(B, Q, N, 2)`` difference tensor:
   memory stays flat and it is faster;
 - regularisation adds :math:`\sigma \lambda I` with the sign :math:`\sigma` that makes :math:`\sigma \phi`
@@ -44,6 +47,7 @@ __all__ = ["PolyharmonicSpline", "polyharmonic_kernel"]
 QUERY_TILE_ELEMENTS = 1 << 20  # kernel entries per evaluation tile (B * T * N): flat memory, ~2.5x faster than
 # one (B, Q, N) block at N = 384 here
 MATMUL_DISTANCE_MAX_CENTERS = 128  # see PolyharmonicSpline._radial_fast
+BATCHED_LU_MAX_SIZE = 128  # torch's batched CPU LU breaks from n = 151 on; below, batching is faster
 _FLATNESS_TOL = 1e-10  # on det(cov) / (trace(cov) / C)^C of the normalised valid centres
 
 
@@ -77,6 +81,22 @@ def _polyharmonic_kernel_(squared_distance: Tensor, order: int) -> Tensor:
         return squared_distance.sqrt_() if order == 1 else squared_distance.pow_(order / 2)
     log = squared_distance.log()
     return squared_distance.pow_(order // 2).mul_(log).mul_(0.5)
+
+
+def _lu_solve(system: Tensor, rhs: Tensor) -> Tensor:
+    """Solve ``system @ x = rhs`` for ``(B, n, n)`` / ``(B, n, D)`` without torch's batched CPU LU past its limit.
+
+    See the module docstring: above :data:`BATCHED_LU_MAX_SIZE` a CPU batch is factorised sample by sample (one
+    unbatched LAPACK call each, which MKL threads safely); CUDA and small systems keep the batched call.
+    """
+    if system.device.type != "cpu" or system.shape[-1] <= BATCHED_LU_MAX_SIZE or system.shape[0] <= 1:
+        lu, pivots = torch.linalg.lu_factor(system)
+        return torch.linalg.lu_solve(lu, pivots, rhs)
+    rows = []
+    for sample_system, sample_rhs in zip(system.unbind(0), rhs.unbind(0)):
+        lu, pivots = torch.linalg.lu_factor(sample_system)
+        rows.append(torch.linalg.lu_solve(lu, pivots, sample_rhs))
+    return torch.stack(rows)
 
 
 def _pairwise_squared(a: Tensor, b: Tensor) -> Tensor:
@@ -233,8 +253,7 @@ class PolyharmonicSpline:
             system[bad] = torch.eye(num + space + 1, dtype=work, device=c.device)
             rhs[bad] = 0.0
 
-        lu, pivots = torch.linalg.lu_factor(system)
-        solution = torch.linalg.lu_solve(lu, pivots, rhs)
+        solution = _lu_solve(system, rhs)
         out_dtype = centers.dtype
         return cls(
             centers=centers,
