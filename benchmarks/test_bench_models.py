@@ -10,7 +10,7 @@ correspondences). Groups:
   the fit alone, MobileNetV2 on the image, SqueezeSeg without the CRF, the CRF alone;
 - ``models-squeeze-before-warp``: fuseseg with the RGB squeeze before the warp (default) and after it (plain);
 - ``models-interleaved``: sqseg, fuseseg (N = 4, 48, 384), the warp and MobileNetV2 timed round-robin, and the
-  issue's three ratios from them (in ``extra_info``): the robust comparison on a shared machine.
+  three ratios from them (in ``extra_info``): the robust comparison on a shared machine.
 
     .venv/bin/pytest benchmarks/test_bench_models.py --benchmark-enable --benchmark-only \\
         --benchmark-json=benchmarks/models.json
@@ -169,7 +169,7 @@ def test_interleaved_ratios(benchmark) -> None:
     """Every round times each case once, so a shared machine's drifting load hits all cases alike.
 
     The timed quantity is one round of all cases; ``extra_info`` holds each case's min and median (ms) and the
-    issue's three ratios computed from the mins.
+    three ratios computed from the mins.
     """
     cases: dict[str, Callable[[], object]] = {
         "sqseg": lambda: model("sqseg")(**FRAME),

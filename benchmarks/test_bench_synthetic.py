@@ -1,4 +1,4 @@
-"""Generation time of one synthetic sample (issue 4: "well under a second on this CPU"), whole and by stage.
+"""Generation time of one synthetic sample (budget: well under a second on this CPU), whole and by stage.
 
 Run with ``make bench`` (or ``pytest benchmarks/test_bench_synthetic.py --benchmark-enable``). Every round
 generates a *new* index, so nothing is cached between rounds; the stages run on one fixed scene.

@@ -10,7 +10,7 @@ Two groups on the real KITTI frame 000000 replicated to B = 8, N = 48:
 - ``warp modes end-to-end``: the same plus ``grid_sample`` of the three MobileNetV2 maps at their full widths
   (32, 96, 1280 channels, as ``test_bench_geo.py``'s end-to-end warp).
 
-The issue's budget: the hybrid / edge-aware warp adds at most 20% to the paper configuration's time. The ratios are
+The budget: the hybrid / edge-aware warp adds at most 20% to the paper configuration's time. The ratios are
 read from the JSON (each group's medians over the ``paper`` entry); the tests assert only the output shapes. The
 fit + positions group takes ~40 ms a call, so it runs 40 rounds: on a shared machine fewer let a neighbour's burst
 decide a ratio.

@@ -39,7 +39,7 @@ ROOT = Path(__file__).resolve().parent.parent
 WORK = ROOT / "experiments" / "work"
 VARIANTS = ("sqseg", "sqseg_rgb", "fuseseg_rrgb", "fuseseg")
 CONTROL_POINTS = (4, 24, 48, 96, 192, 384)
-PAPER_TABLE1 = {  # FACTS: KITTI IoU %, runtime on a GTX 1080 Ti
+PAPER_TABLE1 = {  # paper: KITTI IoU %, runtime on a GTX 1080 Ti
     "fuseseg": (71.1, 36.8, 36.0, 48.0, 20),
     "fuseseg_rrgb": (67.4, 23.4, 31.2, 40.7, 20),
     "sqseg": (67.2, 20.2, 24.1, 37.2, 9),
@@ -235,7 +235,7 @@ def write_report(
         f"{cfg.optim.lr_step} steps, {cfg.train.steps} steps of {cfg.train.batch_size} frames, MobileNetV2 from "
         f"random weights. Seeds {', '.join(map(str, seeds))} (initialisation, data order, dropout, augmentation; "
         "the scenes are the same). IoU in % over all valid pixels of the validation scenes, accumulated over the "
-        "split; mean ± standard deviation over the seeds. Paper columns: KITTI, GTX 1080 Ti (FACTS).",
+        "split; mean ± standard deviation over the seeds. Paper columns: KITTI, GTX 1080 Ti (docs/paper.md).",
         "",
         "## Table 1: the four variants",
         "",

@@ -11,7 +11,7 @@ image position is compared with the true one at the held-out correspondences:
 Statistics: median, 90th percentile, and the 90th percentile over the pixels next to a depth discontinuity (a
 4-neighbour range pixel more than 1 m nearer or farther; for a feature pixel: covering such a held-out pixel).
 Everything is pooled over the two frames and ``--splits`` random splits. Also written: the paper configuration
-fitted on all correspondences (the FACTS figures), the occluded correspondences per frame, the precision and
+fitted on all correspondences (the figures of docs/paper.md), the occluded correspondences per frame, the precision and
 recall of ``camera_occlusion_mask`` on synthetic scenes (which know the true visibility) and a figure.
 
 Usage (a few minutes on one CPU thread)::
@@ -193,7 +193,7 @@ def cross_validate_footprints(frames: list[Frame], splits: int) -> dict:
 
 
 def fit_on_all(frames: list[Frame]) -> dict[int, tuple[float, float]]:
-    """The FACTS measurement: paper configuration fitted on all correspondences, error at all of them."""
+    """The docs/paper.md measurement: paper configuration fitted on all correspondences, error at all of them."""
     out = {}
     for num in NUM_CONTROL_POINTS:
         warp = SplineWarp(num)
@@ -442,9 +442,9 @@ def markdown(
             lines.append(f"| {num} | {name(config)} | " + " | ".join(cell((num, config, lv)) for lv in LEVELS) + " |")
     lines += [
         "",
-        '## The paper\'s configuration fitted on all correspondences (FACTS "The feature warp")',
+        '## The paper\'s configuration fitted on all correspondences (docs/paper.md "The feature warp")',
         "",
-        "| N | median | p90 | FACTS median |",
+        "| N | median | p90 | paper median |",
         "|---|---|---|---|",
     ]
     facts_median = {4: 22, 24: 9, 48: 3.4, 96: 2.0, 192: 1.4, 384: 1.2}
@@ -490,7 +490,7 @@ def markdown(
         "last foreground sample and the first background one, where the samples cannot tell where the silhouette "
         "falls; the others have no such point within 6 px (a sparse or missed occluder). With the camera-LiDAR "
         f"offset tripled (three times the parallax, the same sampling) precision {tripled['precision']:.2f}, "
-        f"recall {tripled['recall']:.2f}. The issue's target of 0.9 for both is not reached.",
+        f"recall {tripled['recall']:.2f}. 0.9 for both is not reached.",
     ]
     return "\n".join(lines) + "\n"
 

@@ -1,7 +1,7 @@
 """The configuration of ``fuseseg train`` (and of what a checkpoint remembers about its run).
 
 One tree of dataclasses holds every setting, each field with its documentation (``metadata["doc"]``) and, where
-the set of values is closed, its choices. The defaults are the paper's (``../shared/FACTS.md``): SqueezeSeg's
+the set of values is closed, its choices. The defaults are the paper's (``docs/paper.md``): SqueezeSeg's
 optimiser and loss, FuseSeg's 48 control points and fused layers, KITTI's 64 x 512 range image over the front
 90 degrees. A configuration is built in three layers, each overriding the one before::
 
@@ -117,7 +117,7 @@ class DataConfig:
         "Resize the camera image by this factor (the calibration and the correspondences follow); below 1 makes "
         "the RGB branch cheaper. 1: KITTI's 375 x 1242.",
     )
-    augment: bool = _field(True, "Training augmentation: paired horizontal flip and colour jitter (FACTS).")
+    augment: bool = _field(True, "Training augmentation: paired horizontal flip and colour jitter (docs/paper.md).")
     flip_p: float = _field(0.5, "Probability of the paired horizontal flip.")
     color_jitter: float = _field(0.1, "Strength of the brightness, contrast and saturation jitter of the image.")
     num_workers: int = _field(0, "DataLoader worker processes (0: load in the training process).")
@@ -162,8 +162,8 @@ class ModelConfig:
         WARP_MODES,
     )
     crf: bool = _field(True, "Apply SqueezeSeg's recurrent CRF after conv14.")
-    crf_iterations: int = _field(3, "Mean-field iterations of the CRF (FACTS: 3).")
-    dropout: float = _field(0.5, "Drop probability before conv14 (FACTS: keep 0.5).")
+    crf_iterations: int = _field(3, "Mean-field iterations of the CRF (paper: 3).")
+    dropout: float = _field(0.5, "Drop probability before conv14 (paper: keep 0.5).")
     rgb_weights: str | None = _field(
         None,
         "FuseSeg: path of a torchvision mobilenet_v2 ImageNet state dict for the RGB branch (the paper starts from "
@@ -173,27 +173,27 @@ class ModelConfig:
 
 @dataclass
 class OptimConfig:
-    """Optimiser and learning-rate schedule (FACTS: SqueezeSeg's)."""
+    """Optimiser and learning-rate schedule (paper: SqueezeSeg's)."""
 
     name: str = _field("sgd", "Optimiser: sgd (the paper's, with momentum) or adamw.", ("sgd", "adamw"))
-    lr: float = _field(0.01, "Initial learning rate (FACTS: 0.01).")
-    momentum: float = _field(0.9, "SGD momentum (FACTS: 0.9).")
+    lr: float = _field(0.01, "Initial learning rate (paper: 0.01).")
+    momentum: float = _field(0.9, "SGD momentum (paper: 0.9).")
     betas: list[float] = field(default_factory=lambda: [0.9, 0.999], metadata=_meta("AdamW betas."))
-    weight_decay: float = _field(1e-4, "Weight decay (FACTS: 1e-4).")
-    lr_step: int = _field(10000, "Multiply the learning rate by lr_gamma every lr_step steps (FACTS: 10k).")
-    lr_gamma: float = _field(0.5, "Learning-rate factor every lr_step steps (FACTS: halved).")
-    grad_clip: float = _field(1.0, "Clip the global gradient norm at this value (FACTS: 1); 0 disables.")
+    weight_decay: float = _field(1e-4, "Weight decay (paper: 1e-4).")
+    lr_step: int = _field(10000, "Multiply the learning rate by lr_gamma every lr_step steps (paper: 10k).")
+    lr_gamma: float = _field(0.5, "Learning-rate factor every lr_step steps (paper: halved).")
+    grad_clip: float = _field(1.0, "Clip the global gradient norm at this value (paper: 1); 0 disables.")
 
 
 @dataclass
 class LossConfig:
-    """The masked, class-weighted cross entropy (FACTS "SqueezeSeg")."""
+    """The masked, class-weighted cross entropy (docs/paper.md "SqueezeSeg")."""
 
     class_weights: list[float] = field(
         default_factory=lambda: [1.0 / 15.0, 1.0, 10.0, 10.0],
-        metadata=_meta("Loss weight of unknown, car, pedestrian, cyclist (FACTS: 1/15, 1, 10, 10)."),
+        metadata=_meta("Loss weight of unknown, car, pedestrian, cyclist (paper: 1/15, 1, 10, 10)."),
     )
-    coefficient: float = _field(15.0, "Loss coefficient (FACTS: 15).")
+    coefficient: float = _field(15.0, "Loss coefficient (paper: 15).")
 
 
 @dataclass
@@ -205,9 +205,9 @@ class TrainConfig:
     )
     steps: int = _field(
         40000,
-        "Optimiser steps in total. FACTS gives no total; 40000 halves the learning rate four times (lr_step 10k).",
+        "Optimiser steps in total. The paper gives no total; 40000 halves the learning rate four times (lr_step 10k).",
     )
-    batch_size: int = _field(32, "Global batch size, split evenly over torchrun processes (FACTS: 32).")
+    batch_size: int = _field(32, "Global batch size, split evenly over torchrun processes (paper: 32).")
     device: str = _field("auto", "Device: auto (cuda if available), cpu, cuda or cuda:N.")
     amp: str = _field(
         "auto",
@@ -498,6 +498,6 @@ def dump_yaml(cfg: Config | None = None, header: str | None = None) -> str:
     return "\n".join(lines) + "\n"
 
 
-_HEADER = """fuseseg training configuration: every field, with the paper's defaults (../shared/FACTS.md).
+_HEADER = """fuseseg training configuration: every field, with the paper's defaults (docs/paper.md).
 Generated by `fuseseg train --print-config`; a config file may hold only the keys it changes.
 Override any key on the command line: fuseseg train --config FILE --set train.steps=100 --set model.variant=sqseg"""

@@ -17,7 +17,7 @@ farthest-point-sampled control points cannot follow. The rule here:
 
 Measured on the bundled KITTI frames (``experiments/warp_cross_validation.md``), this does not help the spline
 itself: one global spline cannot jump between two control points one range pixel apart, and the coverage slots
-given away cost more than the edge pairs gain. It is kept as the sampler the issue asks to measure.
+given away cost more than the edge pairs gain. It is kept so that the comparison can be measured and rerun.
 
 Degenerate cases follow :func:`~fuseseg_geo.sampling.farthest_point_sampling`: without discontinuities the result
 equals it exactly; a sample with fewer than ``k`` valid points returns all of them first (the first

@@ -8,7 +8,7 @@ Convention:
     ``[col, col + 1) x [row, row + 1)`` of the range frame; its centre is ``(col + 0.5, row + 0.5)``.
 
     When several points fall into one pixel, the one whose azimuth is nearest the pixel's centre azimuth wins
-    (FACTS "LiDAR geometry"); ties go to the lower point index, so the winner never depends on scatter order.
+    (docs/paper.md "LiDAR geometry"); ties go to the lower point index, so the winner never depends on scatter order.
 
     Points that are not finite or have zero range (sensors write (0, 0, 0) for "no return") get no pixel.
 """
@@ -206,7 +206,7 @@ class RangeProjector:
         if self.fov_deg == (-180.0, 180.0):
             col = col.clamp_(0, self.width - 1)  # azimuth == -pi lands on the right edge of a full turn
         inside = usable & (col >= 0) & (col < self.width)
-        # azimuth distance to the centre of the column, the tie-break of FACTS ("nearest the pixel centre wins")
+        # azimuth distance to the centre of the column, the tie-break of docs/paper.md ("nearest the pixel centre wins")
         centre_distance = (bins - col - 0.5).abs()
 
         if self.mode == "beam":

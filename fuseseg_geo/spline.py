@@ -6,7 +6,7 @@ r"""Batched polyharmonic spline interpolation (planar for warps; any dimension w
     \phi(r) = r^k \;(k \text{ odd}), \quad \phi(r) = r^k \log r \;(k \text{ even}),
 
 with the side conditions :math:`\sum_i w_i = 0, \sum_i w_i c_i = 0`. Order 1 (:math:`\phi(r) = r`) is the
-FuseSeg warp (FACTS "The feature warp"), order 2 the thin-plate spline of kornia / TF Addons.
+FuseSeg warp (docs/paper.md "The feature warp"), order 2 the thin-plate spline of kornia / TF Addons.
 
 Where this departs from kornia's ``get_tps_transform`` / ``warp_points_tps`` (kornia 0.9), and why:
 

@@ -7,7 +7,7 @@ Convention:
     :func:`frame_to_grid` is the one place that converts frame positions to ``grid_sample``'s normalised
     coordinates (``align_corners=False``).
 
-FuseSeg (FACTS "The feature warp"): the target frame is the range image, the source the camera image; the spline
+FuseSeg (docs/paper.md "The feature warp"): the target frame is the range image, the source the camera image; the spline
 maps range-frame positions to image positions and is fitted once per batch on farthest-point-sampled control
 points, then serves every fused layer. The same module warps range features into the image (swap the roles).
 

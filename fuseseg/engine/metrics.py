@@ -1,6 +1,6 @@
 """Segmentation metrics: a confusion matrix accumulated over a data set, IoU per class, the paper's table.
 
-SqueezeSeg's definition (``../shared/FACTS.md``): IoU of a class = TP / (TP + FP + FN), counted over *all* valid
+SqueezeSeg's definition (``docs/paper.md``): IoU of a class = TP / (TP + FP + FN), counted over *all* valid
 pixels of the split, i.e. the confusion matrix is summed over every frame first and the IoU is computed once (not
 averaged per frame). The paper's "avg" is the mean over car, pedestrian and cyclist (background excluded).
 """
@@ -26,7 +26,7 @@ __all__ = [
     "write_results",
 ]
 
-#: Class names by label (FACTS): 0 unknown/background, 1 car, 2 pedestrian, 3 cyclist.
+#: Class names by label (docs/paper.md): 0 unknown/background, 1 car, 2 pedestrian, 3 cyclist.
 CLASS_NAMES = ("unknown", "car", "pedestrian", "cyclist")
 #: Classes of the paper's table and its average.
 EVAL_CLASSES = (1, 2, 3)

@@ -1,6 +1,6 @@
 """FuseSeg's networks: SqueezeSeg with its recurrent CRF, MobileNetV2, FuseSeg and the paper's baselines.
 
-Every architectural number follows ``../shared/FACTS.md``; each module cites its section.
+Every architectural number follows ``docs/paper.md``; each module cites its section.
 
 Example:
     >>> from fuseseg.models import build_model

@@ -1,4 +1,4 @@
-"""SqueezeSeg's recurrent CRF (``../shared/FACTS.md``, section "SqueezeSeg (range branch)").
+"""SqueezeSeg's recurrent CRF (``docs/paper.md``, section "SqueezeSeg (range branch)").
 
 Mean-field inference over a 3 x 5 neighbourhood of the range image, unrolled as a recurrent layer
 (CRF-as-RNN, Zheng et al. 2015) and trained with the network. Per class ``c`` and neighbour offset
@@ -25,7 +25,7 @@ Departures from the TensorFlow release, and why:
       the unary logits as mean field does.
     - The release multiplies the bilateral sum by the separately filtered angular sum
       (``bi_output *= bi_ang_output``); we use the product kernel inside the sum, as the SqueezeSeg paper writes it.
-    - The release masks only the bilateral message; we mask both, as FACTS asks ("masked by the validity mask").
+    - The release masks only the bilateral message; we mask both, as the paper asks ("masked by the validity mask").
 """
 
 from __future__ import annotations
@@ -66,12 +66,12 @@ class RecurrentCRF(nn.Module):
 
     Args:
         num_classes: number of classes ``C``.
-        num_iterations: mean-field iterations (FACTS: 3).
-        kernel_size: ``(rows, columns)`` of the neighbourhood (FACTS: 3 x 5).
-        theta_a: angular bandwidth per class, in pixels (FACTS: 0.9, 0.9, 0.6, 0.6).
-        theta_r: bilateral bandwidth per class on the normalised x, y, z (FACTS: 0.015, 0.015, 0.01, 0.01).
-        angular_coef: the angular compatibility matrix starts as ``(1 - I) * angular_coef`` (FACTS: 0.02).
-        bilateral_coef: the bilateral compatibility matrix starts as ``(1 - I) * bilateral_coef`` (FACTS: 0.1).
+        num_iterations: mean-field iterations (paper: 3).
+        kernel_size: ``(rows, columns)`` of the neighbourhood (paper: 3 x 5).
+        theta_a: angular bandwidth per class, in pixels (paper: 0.9, 0.9, 0.6, 0.6).
+        theta_r: bilateral bandwidth per class on the normalised x, y, z (paper: 0.015, 0.015, 0.01, 0.01).
+        angular_coef: the angular compatibility matrix starts as ``(1 - I) * angular_coef`` (paper: 0.02).
+        bilateral_coef: the bilateral compatibility matrix starts as ``(1 - I) * bilateral_coef`` (paper: 0.1).
 
     Shape:
         - logits: ``(B, C, H, W)``
@@ -109,7 +109,7 @@ class RecurrentCRF(nn.Module):
         off = torch.tensor(self.offsets, dtype=torch.float64)  # (K, 2); float64 so .double() loses nothing
         pixel_sq = (off**2).sum(-1)  # (K,) squared pixel distance of each neighbour
         theta_a_t = torch.tensor(theta_a, dtype=torch.float64)
-        # (K, C) exponent of the angular term; the bilateral kernel shares it (FACTS: "the same angular term").
+        # (K, C) exponent of the angular term; the bilateral kernel shares it (paper: "the same angular term").
         self.register_buffer("angular_exponent", -pixel_sq[:, None] / (2 * theta_a_t[None, :] ** 2), persistent=False)
         self.register_buffer(
             "inv_two_theta_r_sq", 1.0 / (2 * torch.tensor(theta_r, dtype=torch.float64) ** 2), persistent=False

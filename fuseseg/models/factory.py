@@ -1,4 +1,4 @@
-"""The paper's model variants by name (``../shared/FACTS.md``, sections "FuseSeg (RGB branch and fusion)" and
+"""The paper's model variants by name (``docs/paper.md``, sections "FuseSeg (RGB branch and fusion)" and
 "Results to compare with").
 
 ========================  ==========================================================================  ===========

@@ -1,4 +1,4 @@
-"""SqueezeNet's Fire module and SqueezeSeg's FireDeconv (``../shared/FACTS.md``, section "SqueezeSeg (range branch)").
+"""SqueezeNet's Fire module and SqueezeSeg's FireDeconv (``docs/paper.md``, section "SqueezeSeg (range branch)").
 
 A Fire module squeezes its input with a 1x1 convolution and expands it with parallel 1x1 and 3x3 convolutions
 whose outputs are concatenated (1x1 first, as in the SqueezeSeg release). FireDeconv puts a transposed convolution
@@ -92,7 +92,7 @@ class FireDeconv(nn.Module):
     """SqueezeSeg's FireDeconv: squeeze 1x1, width x2 transposed convolution, then a Fire expand.
 
     The transposed convolution (kernel 1x4, stride (1, 2), padding (0, 1)) maps each squeezed channel onto itself
-    and starts as bilinear upsampling (FACTS "SqueezeSeg": "kernel 1x4, bilinear init"); it is trainable.
+    and starts as bilinear upsampling (docs/paper.md "SqueezeSeg": "kernel 1x4, bilinear init"); it is trainable.
 
     Args:
         in_channels: channels of the input.

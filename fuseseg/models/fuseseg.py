@@ -1,4 +1,4 @@
-"""FuseSeg: SqueezeSeg fused with warped MobileNetV2 features (``../shared/FACTS.md``, sections "The feature warp"
+"""FuseSeg: SqueezeSeg fused with warped MobileNetV2 features (``docs/paper.md``, sections "The feature warp"
 and "FuseSeg (RGB branch and fusion)").
 
 The RGB branch (:class:`~fuseseg.models.mobilenetv2.MobileNetV2`) runs on the camera image; the outputs of its
@@ -19,7 +19,7 @@ RGB slice ``W_rgb`` of the consuming Fire's 1x1 squeeze commutes with it:
 12 x 39 map samples 64 channels instead of 1280 at Fire7 (and 16 instead of 32, 32 instead of 96 at Fire2, Fire4).
 The parameters are the same either way; ``squeeze_before_warp=False`` runs the plain concatenation.
 
-FuseSeg R-RGB (``rgb_input="range_view"``, FACTS "Baselines"): the RGB *image* is warped into the range view
+FuseSeg R-RGB (``rgb_input="range_view"``, docs/paper.md "Baselines"): the RGB *image* is warped into the range view
 (64 x W, the same fitted spline), then the RGB branch runs on that. Its parameters are FuseSeg's (strides change
 none). Stride mapping, :data:`RANGE_VIEW_STRIDES` ``= (1, (1, 2), (1, 2), 2, 2)`` for the five stride-2 layers of
 MobileNetV2 (``features[0, 2, 4, 7, 14]``):
@@ -168,9 +168,9 @@ class FuseSeg(nn.Module):
     """FuseSeg (Krispel et al., WACV 2020) and its R-RGB baseline.
 
     Args:
-        num_classes: number of classes (FACTS: 4).
-        num_control_points: control points of the spline warp (FACTS: 48 is the paper's choice).
-        order: order of the polyharmonic spline (FACTS: first order).
+        num_classes: number of classes (paper: 4).
+        num_control_points: control points of the spline warp (paper: 48 is the paper's choice).
+        order: order of the polyharmonic spline (paper: first order).
         regularization: smoothing of the spline fit (0: exact interpolation at the control points).
         fused_layers: the range-branch layers after which RGB features are concatenated, either names of the
             paper's layers (``"fire2"``, ``"fire4"``, ``"fire7"``, taking ``features[6]``, ``[13]``, ``[18]``) or a
@@ -180,8 +180,8 @@ class FuseSeg(nn.Module):
         squeeze_before_warp: apply the RGB slice of the consuming squeeze before the warp (same result, faster).
         rgb_input: ``"image"`` (FuseSeg) or ``"range_view"`` (FuseSeg R-RGB).
         crf: apply the recurrent CRF.
-        crf_iterations: mean-field iterations (FACTS: 3).
-        dropout: drop probability before conv14 (FACTS: keep 0.5).
+        crf_iterations: mean-field iterations (paper: 3).
+        dropout: drop probability before conv14 (paper: keep 0.5).
         warp_sampler: control points of the warp: ``"fps"`` (the paper) or ``"edge_aware"`` (on both sides of
             range discontinuities; :meth:`fit` takes the range from ``range_image``).
         warp_occlusion: ``"keep"`` (the paper) or ``"drop"`` (correspondences hidden from the camera take no part
@@ -300,7 +300,7 @@ class FuseSeg(nn.Module):
         range_image: Tensor | None = None,
         calibration: Tensor | None = None,
     ) -> PolyharmonicSpline:
-        """Fit the warp range frame -> image frame once for the batch (FACTS "The feature warp").
+        """Fit the warp range frame -> image frame once for the batch (docs/paper.md "The feature warp").
 
         Args:
             corr_range_xy: ``(B, M, 2)`` range-frame positions (target).

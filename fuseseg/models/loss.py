@@ -1,4 +1,4 @@
-"""The training loss of SqueezeSeg and FuseSeg (``../shared/FACTS.md``, section "SqueezeSeg (range branch)").
+"""The training loss of SqueezeSeg and FuseSeg (``docs/paper.md``, section "SqueezeSeg (range branch)").
 
 "pixel-wise cross entropy masked by the validity mask, normalised by the number of valid pixels, times 15", with
 the class weights 1/15, 1, 10, 10 (unknown, car, pedestrian, cyclist). As in the release
@@ -16,7 +16,7 @@ from torch import Tensor, nn
 
 __all__ = ["DEFAULT_CLASS_WEIGHTS", "SegmentationLoss", "segmentation_loss"]
 
-#: Loss weight per class: unknown, car, pedestrian, cyclist (FACTS).
+#: Loss weight per class: unknown, car, pedestrian, cyclist (docs/paper.md).
 DEFAULT_CLASS_WEIGHTS = (1.0 / 15.0, 1.0, 10.0, 10.0)
 
 
@@ -34,7 +34,7 @@ def segmentation_loss(
         labels: ``(B, H, W)`` integer class ids; any value (e.g. an ignore value) where ``mask`` is false.
         mask: ``(B, H, W)`` bool validity mask; ``None`` means pixels whose label is in ``[0, C)``.
         class_weights: ``(C,)`` weight of each class.
-        coefficient: the loss coefficient (FACTS: 15).
+        coefficient: the loss coefficient (paper: 15).
 
     Returns:
         Scalar loss (zero, with a gradient, when no pixel is valid).
@@ -76,8 +76,8 @@ class SegmentationLoss(nn.Module):
     """Module form of :func:`segmentation_loss` with the weights as a buffer.
 
     Args:
-        class_weights: weight per class (FACTS: 1/15, 1, 10, 10).
-        coefficient: loss coefficient (FACTS: 15).
+        class_weights: weight per class (paper: 1/15, 1, 10, 10).
+        coefficient: loss coefficient (paper: 15).
 
     Shape:
         - logits ``(B, C, H, W)``, labels ``(B, H, W)``, mask ``(B, H, W)`` bool -> scalar

@@ -1,4 +1,4 @@
-"""MobileNetV2 (Sandler et al. 2018), FuseSeg's RGB branch (``../shared/FACTS.md``, "FuseSeg (RGB branch and fusion)").
+"""MobileNetV2 (Sandler et al. 2018), FuseSeg's RGB branch (``docs/paper.md``, "FuseSeg (RGB branch and fusion)").
 
 Written here without a torchvision dependency but with torchvision's exact module tree, so that torchvision's
 ImageNet checkpoints (``mobilenet_v2-b0353104.pth``, ``mobilenet_v2-7ebf99e0.pth``: plain state dicts with keys

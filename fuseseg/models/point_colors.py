@@ -1,6 +1,6 @@
 """Point colours as range-image channels: the input of the ``sqseg_rgb`` baseline.
 
-``../shared/FACTS.md``, section "FuseSeg (RGB branch and fusion)": "SqSeg w/ RGB (the colour of each point's pixel
+``docs/paper.md``, section "FuseSeg (RGB branch and fusion)": "SqSeg w/ RGB (the colour of each point's pixel
 as 3 extra input channels, zero where the point is not in the image)".
 
 Convention:

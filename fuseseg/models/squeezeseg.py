@@ -1,4 +1,4 @@
-"""SqueezeSeg, the range branch of FuseSeg (``../shared/FACTS.md``, section "SqueezeSeg (range branch)").
+"""SqueezeSeg, the range branch of FuseSeg (``docs/paper.md``, section "SqueezeSeg (range branch)").
 
 Encoder (all strides and pools on the width only; resolutions for an input of 64 x W)::
 
@@ -12,7 +12,7 @@ Decoder: fire_deconv10 (64, 128 + 128) + fire5, fire_deconv11 (32, 64 + 64) + fi
 CRF (:class:`~fuseseg.models.crf.RecurrentCRF`). The width must be a multiple of 16.
 
 Convention:
-    ``range_image`` channels are x, y, z, range, intensity (the order of :class:`fuseseg_geo.RangeImage`). FACTS
+    ``range_image`` channels are x, y, z, range, intensity (the order of :class:`fuseseg_geo.RangeImage`). docs/paper.md
     quotes the normalisation in the release's order (x, y, z, intensity, range); :data:`KITTI_MEAN` and
     :data:`KITTI_STD` are reordered to ours. As in the release every pixel is normalised, empty ones (zero) too.
 
@@ -43,12 +43,12 @@ __all__ = [
     "SqueezeSeg",
 ]
 
-#: Classes of the KITTI task (FACTS "SqueezeSeg"): index = label.
+#: Classes of the KITTI task (docs/paper.md "SqueezeSeg"): index = label.
 CLASS_NAMES = ("unknown", "car", "pedestrian", "cyclist")
-#: Input mean per channel x, y, z, range, intensity (FACTS lists x, y, z, intensity, range: 10.88, 0.23, -1.04,
+#: Input mean per channel x, y, z, range, intensity (docs/paper.md lists x, y, z, intensity, range: 10.88, 0.23, -1.04,
 #: 0.21, 12.12).
 KITTI_MEAN = (10.88, 0.23, -1.04, 12.12, 0.21)
-#: Input std per channel x, y, z, range, intensity (FACTS order: 11.47, 6.91, 0.86, 0.16, 12.32).
+#: Input std per channel x, y, z, range, intensity (docs/paper.md order: 11.47, 6.91, 0.86, 0.16, 12.32).
 KITTI_STD = (11.47, 6.91, 0.86, 12.32, 0.16)
 
 #: Fire modules after which features can be concatenated, with the Fire that consumes them and the width
@@ -70,12 +70,12 @@ class SqueezeSeg(nn.Module):
     """SqueezeSeg with the recurrent CRF; also the ``sqseg_rgb`` baseline and FuseSeg's range branch.
 
     Args:
-        num_classes: number of classes (FACTS: 4, see :data:`CLASS_NAMES`).
+        num_classes: number of classes (paper: 4, see :data:`CLASS_NAMES`).
         point_colors: append the colour of each pixel's point as 3 extra input channels (the ``sqseg_rgb``
-            baseline, FACTS "FuseSeg"); the forward then needs ``image`` and the correspondences.
+            baseline, docs/paper.md "FuseSeg"); the forward then needs ``image`` and the correspondences.
         crf: apply the recurrent CRF after conv14 (switch off for ablations).
-        crf_iterations: mean-field iterations (FACTS: 3).
-        dropout: drop probability before conv14 (FACTS: keep 0.5).
+        crf_iterations: mean-field iterations (paper: 3).
+        dropout: drop probability before conv14 (paper: keep 0.5).
         fusion_channels: extra channels concatenated after a Fire module, keyed by a name of
             :data:`FUSABLE_LAYERS` (FuseSeg: ``{"fire2": 32, "fire4": 96, "fire7": 1280}``).
         input_mean: per-channel mean of x, y, z, range, intensity (a buffer, saved with the weights).

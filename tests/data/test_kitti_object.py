@@ -78,7 +78,7 @@ class TestRealFrames:
         filled = [s["mask"].float().mean().item() for s in frames]
         corr = [int(s["corr_mask"].sum()) for s in frames]
         print(f"filled pixels {filled}, correspondences {corr}")
-        assert filled == pytest.approx([0.895, 0.857], abs=0.002)  # FACTS: 89.5 % / 85.7 %
+        assert filled == pytest.approx([0.895, 0.857], abs=0.002)  # paper: 89.5 % / 85.7 %
         assert 17_000 < corr[0] < 20_000 and 16_500 < corr[1] < 18_500
         assert all(bool(s["corr_mask"].all()) for s in frames)
 
@@ -175,7 +175,7 @@ class TestRealFrames:
         assert batch["points"].shape[1] == max(s["points"].shape[0] for s in frames)
 
         def forward(range_image, mask, image=None, corr_range_xy=None, corr_image_xy=None, corr_mask=None):
-            # The models' contract (issue 3): shapes and dtypes only.
+            # The models' contract: shapes and dtypes only.
             b = range_image.shape[0]
             assert range_image.shape == (b, 5, 64, 512) and mask.shape == (b, 64, 512)
             assert image.shape == (b, 3, 375, 1242) and corr_range_xy.shape == corr_image_xy.shape == (b, m, 2)
@@ -303,7 +303,7 @@ class TestBadInput:
 
 
 def test_a_real_model_runs_on_a_mixed_batch(frames: list[Sample]) -> None:
-    """A KITTI frame and a camera-less SqueezeSeg frame in one batch feed FuseSeg (the models issue's contract)."""
+    """A KITTI frame and a camera-less SqueezeSeg frame in one batch feed FuseSeg (the models' contract)."""
     models = pytest.importorskip("fuseseg.models")
     from fuseseg.data import MODEL_INPUT_KEYS, SqueezeSegNpyDataset
     from fuseseg_geo import samples

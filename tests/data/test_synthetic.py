@@ -198,7 +198,7 @@ class TestSchema:
 
 class TestStatistics:
     def test_fill_and_correspondences_are_kitti_like(self, samples: list[Sample]) -> None:
-        # KITTI (FACTS): 85.7-89.5% of the 64 x 512 pixels filled, 17.3k-19.3k correspondences.
+        # KITTI (docs/paper.md): 85.7-89.5% of the 64 x 512 pixels filled, 17.3k-19.3k correspondences.
         for sample in samples:
             fill = sample["mask"].float().mean().item()
             assert 0.8 < fill < 0.96, fill
@@ -210,7 +210,7 @@ class TestStatistics:
     def test_intensity_and_coordinates_near_kitti_normalisation(self, samples: list[Sample]) -> None:
         values = torch.cat([s["range_image"][:, s["mask"]] for s in samples], 1)
         mean = values.mean(1)
-        # FACTS' SqueezeSeg means (x, y, z, range, intensity) = (10.88, 0.23, -1.04, 12.12, 0.21)
+        # SqueezeSeg's means (x, y, z, range, intensity) = (10.88, 0.23, -1.04, 12.12, 0.21)
         torch.testing.assert_close(mean, torch.tensor([10.88, 0.23, -1.04, 12.12, 0.21]), atol=2.5, rtol=0.0)
         assert 0.1 < mean[4] < 0.35
 

@@ -20,7 +20,7 @@ from fuseseg.config import (
 
 
 def test_defaults_are_the_papers() -> None:
-    """FACTS: SGD lr 0.01 halved every 10k steps, momentum 0.9, wd 1e-4, clip 1, batch 32, weights, 48 points."""
+    """paper: SGD lr 0.01 halved every 10k steps, momentum 0.9, wd 1e-4, clip 1, batch 32, weights, 48 points."""
     cfg = Config()
     assert (cfg.optim.name, cfg.optim.lr, cfg.optim.momentum, cfg.optim.weight_decay) == ("sgd", 0.01, 0.9, 1e-4)
     assert (cfg.optim.lr_step, cfg.optim.lr_gamma, cfg.optim.grad_clip) == (10000, 0.5, 1.0)

@@ -24,7 +24,7 @@ class TestBeamIdsFromScanOrder:
         assert ids.max() + 1 == 64 and np.all(np.diff(ids) >= 0)
         elevation = median_beam_elevations(frame.points, ids)
         assert np.all(np.diff(elevation) < 0)
-        # FACTS: beam 0 about +2.7 deg, beam 63 about -23.6 deg (median elevation seen from the origin)
+        # paper: beam 0 about +2.7 deg, beam 63 about -23.6 deg (median elevation seen from the origin)
         assert elevation[0] == pytest.approx(2.7, abs=0.5) and elevation[-1] == pytest.approx(-23.6, abs=0.3)
 
     def test_synthetic_turns(self):

@@ -4,7 +4,7 @@ import torch
 
 from fuseseg_geo import LidarCameraCalibration, RangeImage, RangeProjector, beam_ids_from_scan_order, samples
 
-CORRESPONDENCES = {"000000": 19300, "000001": 17300}  # FACTS: 19.3k / 17.3k pixels project into the image
+CORRESPONDENCES = {"000000": 19300, "000001": 17300}  # paper: 19.3k / 17.3k pixels project into the image
 CALIB = samples.kitti_object_root() / "training" / "calib"
 
 

@@ -135,7 +135,7 @@ class TestAlgorithm:
         assert (hybrid - truth).norm(dim=-1).median() < 0.3 * (spline - truth).norm(dim=-1).median()
 
     def test_cross_validation_targets_on_a_real_frame(self, frames):
-        # the targets at N = 48 on one 80/20 split of frame 000000 (the full table: experiments/)
+        # the accuracy bounds at N = 48 on one 80/20 split of frame 000000 (the full table: experiments/)
         frame = frames["000000"]
         valid = frame.correspondences.valid
         num = frame.target_xy.shape[1]

@@ -15,7 +15,7 @@ from fuseseg_geo import SplineWarp, camera_occlusion_mask
 DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA"))]
 # Measured with the defaults on 3 frames of SyntheticScenes(seed=11): precision 0.789, recall 0.805 (the footprint
 # test alone, the former default: 0.775 / 0.735); experiments/warp_cross_validation.md has 2 x 8 frames. The test
-# guards against regressions; the issue's target (> 0.9 both) is not reached, see the module docstring.
+# guards against regressions; 0.9 for both is not reached, see the module docstring.
 SYNTHETIC_MIN_PRECISION = 0.76
 SYNTHETIC_MIN_RECALL = 0.77
 
@@ -216,7 +216,7 @@ class TestCameraOcclusionMask:
 
 class TestRealAndSyntheticFrames:
     def test_occluded_correspondences_per_kitti_frame(self, frame):
-        # FACTS: ~0.3 m camera-LiDAR offset; the issue expects a few hundred to a thousand per frame
+        # paper: ~0.3 m camera-LiDAR offset; expect a few hundred to a thousand per frame
         depth = frame.correspondences.depth[frame.correspondences.valid][None]
         occluded = SplineWarp(occlusion="drop").occluded(frame.source_xy, depth)
         assert 200 <= int(occluded.sum()) <= 1500

@@ -6,7 +6,7 @@ import torch
 
 from fuseseg_geo import RangeProjector, beam_ids_from_scan_order
 
-FILL = {"000000": 0.895, "000001": 0.857}  # FACTS "LiDAR geometry": fill fraction of the 64 x 512 image
+FILL = {"000000": 0.895, "000001": 0.857}  # docs/paper.md "LiDAR geometry": fill fraction of the 64 x 512 image
 
 
 def _point(azimuth_deg: float, distance: float = 10.0, z: float = -1.0, intensity: float = 0.5) -> list[float]:

@@ -24,7 +24,7 @@ class TestPresets:
 
     def test_hdl64e_heights_as_facts(self):
         heights = np.array(SensorSpec.hdl64e().heights_m)
-        # FACTS: upper 32 beams at 0.209-0.198 m, lower 32 at 0.126-0.116 m
+        # paper: upper 32 beams at 0.209-0.198 m, lower 32 at 0.126-0.116 m
         assert heights[:32].max() == pytest.approx(0.209, abs=1e-3) and heights[:32].min() == pytest.approx(
             0.198, abs=1e-3
         )
@@ -61,7 +61,7 @@ class TestFitAndAssign:
         assert (table == scan).mean() >= 0.999
 
     def test_inclination_alone_does_not_separate_beams(self, frame):
-        # FACTS: without the beam heights, 27-59% of points lie nearer another beam's median elevation
+        # paper: without the beam heights, 27-59% of points lie nearer another beam's median elevation
         scan = beam_ids_from_scan_order(frame.points)
         no_height = SensorSpec("no height", SensorSpec.hdl64e().inclinations_deg, (0.0,) * 64)
         assert (no_height.assign_beams(frame.points) == scan).mean() < 0.9
@@ -80,7 +80,7 @@ class TestFitAndAssign:
 
 
 class TestSqueezeSegNpyFrames:
-    """SqueezeSeg's .npy frames are beam-id images (shared/data/README.md): the table must put their points back."""
+    """SqueezeSeg's .npy frames are beam-id images (fuseseg_geo/samples/README.md): the table must put their points back."""
 
     @pytest.mark.parametrize("path", samples.squeezeseg_npy_files(), ids=lambda p: p.stem)
     def test_reprojection_puts_pixels_back(self, path):

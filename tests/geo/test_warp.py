@@ -4,8 +4,8 @@ import torch.nn.functional as F
 
 from fuseseg_geo import PolyharmonicSpline, SplineWarp, feature_pixel_centres, frame_to_grid
 
-# FACTS "The feature warp": order-1 spline on FPS control points, median / p90 image error at the correspondences
-FACTS_MEDIAN = {4: 22.0, 24: 9.0, 48: 3.4, 96: 2.0, 192: 1.4, 384: 1.2}
+# docs/paper.md "The feature warp": order-1 spline on FPS control points, median / p90 image error at the correspondences
+PAPER_MEDIAN = {4: 22.0, 24: 9.0, 48: 3.4, 96: 2.0, 192: 1.4, 384: 1.2}
 
 
 def _identity_field(size: tuple[int, int], batch: int = 1, num: int = 16) -> tuple[SplineWarp, PolyharmonicSpline]:
@@ -16,13 +16,13 @@ def _identity_field(size: tuple[int, int], batch: int = 1, num: int = 16) -> tup
 
 
 class TestRealFrames:
-    @pytest.mark.parametrize("num", sorted(FACTS_MEDIAN))
+    @pytest.mark.parametrize("num", sorted(PAPER_MEDIAN))
     def test_error_at_the_correspondences_as_facts(self, frame, num):
         warp = SplineWarp(num)
         error = (warp.positions(warp.fit(frame.target_xy, frame.source_xy), frame.target_xy) - frame.source_xy).norm(
             dim=-1
         )
-        assert float(error.median()) == pytest.approx(FACTS_MEDIAN[num], rel=0.1)
+        assert float(error.median()) == pytest.approx(PAPER_MEDIAN[num], rel=0.1)
         if num == 48:
             assert float(error.quantile(0.9)) == pytest.approx(9.0, rel=0.1)
 

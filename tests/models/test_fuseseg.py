@@ -64,7 +64,7 @@ class TestFuseSeg:
         assert count(fuseseg.rgb_branch) == MOBILENET_FEATURES
         assert count(fuseseg) == 3_215_716
         rrgb = build_model("fuseseg_rrgb")
-        assert count(rrgb) == count(fuseseg)  # FACTS: "same parameters as FuseSeg"
+        assert count(rrgb) == count(fuseseg)  # paper: "same parameters as FuseSeg"
         print(f"\nFuseSeg parameters: {count(fuseseg):,} (range branch {count(fuseseg.range_branch):,}, "
               f"MobileNetV2 features {count(fuseseg.rgb_branch):,}); R-RGB {count(rrgb):,}")  # fmt: skip
 

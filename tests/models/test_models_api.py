@@ -23,7 +23,7 @@ MODULES = [
 
 
 def test_contract_names() -> None:
-    from fuseseg.models import FuseSeg, MobileNetV2, SqueezeSeg, build_model  # the fixed contract
+    from fuseseg.models import FuseSeg, MobileNetV2, SqueezeSeg, build_model  # the fixed public contract
 
     assert all(callable(obj) for obj in (FuseSeg, MobileNetV2, SqueezeSeg, build_model))
     assert models.MODEL_NAMES == ("sqseg", "sqseg_rgb", "fuseseg_rrgb", "fuseseg")

@@ -26,7 +26,7 @@ def fire_deconv(i: int, s: int, e1: int, e3: int) -> int:
 
 
 def squeezeseg_parameters(in_channels: int = 5, classes: int = 4) -> int:
-    """FACTS "SqueezeSeg (range branch)", layer by layer."""
+    """docs/paper.md "SqueezeSeg (range branch)", layer by layer."""
     return (
         in_channels * 64 * 9 + 64  # conv1
         + in_channels * 64 + 64  # conv1_skip
@@ -73,7 +73,7 @@ class TestSqueezeSeg:
             getattr(model, name).register_forward_hook(lambda m, i, o, n=name: seen.__setitem__(n, tuple(o.shape)))
         with torch.no_grad():
             model(*range_batch(1, 64, 512))
-        assert seen == {  # FACTS: conv1 64x256, fire2-3 64x128, fire4-5 64x64, fire6-9 64x32
+        assert seen == {  # paper: conv1 64x256, fire2-3 64x128, fire4-5 64x64, fire6-9 64x32
             "conv1": (1, 64, 64, 256),
             "fire2": (1, 128, 64, 128),
             "fire3": (1, 128, 64, 128),
@@ -85,7 +85,7 @@ class TestSqueezeSeg:
         }
 
     def test_normalisation_order(self) -> None:
-        # FACTS lists mean (x, y, z, intensity, range) = (10.88, 0.23, -1.04, 0.21, 12.12); our channel order is
+        # docs/paper.md lists the mean (x, y, z, intensity, range) = (10.88, 0.23, -1.04, 0.21, 12.12); our channel order is
         # x, y, z, range, intensity.
         assert KITTI_MEAN == (10.88, 0.23, -1.04, 12.12, 0.21)
         assert KITTI_STD == (11.47, 6.91, 0.86, 12.32, 0.16)
