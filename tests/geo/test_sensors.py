@@ -80,7 +80,7 @@ class TestFitAndAssign:
 
 
 class TestSqueezeSegNpyFrames:
-    """SqueezeSeg's .npy frames are beam-id images (fuseseg_geo/samples/README.md): the table must put their points back."""
+    """SqueezeSeg's .npy frames are beam-id images (samples/README.md): the table must put their points back."""
 
     @pytest.mark.parametrize("path", samples.squeezeseg_npy_files(), ids=lambda p: p.stem)
     def test_reprojection_puts_pixels_back(self, path):

@@ -4,7 +4,7 @@ import torch.nn.functional as F
 
 from fuseseg_geo import PolyharmonicSpline, SplineWarp, feature_pixel_centres, frame_to_grid
 
-# docs/paper.md "The feature warp": order-1 spline on FPS control points, median / p90 image error at the correspondences
+# docs/paper.md "The feature warp": order 1, spline on FPS control points: median image error at the correspondences
 PAPER_MEDIAN = {4: 22.0, 24: 9.0, 48: 3.4, 96: 2.0, 192: 1.4, 384: 1.2}
 
 

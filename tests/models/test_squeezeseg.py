@@ -85,7 +85,7 @@ class TestSqueezeSeg:
         }
 
     def test_normalisation_order(self) -> None:
-        # docs/paper.md lists the mean (x, y, z, intensity, range) = (10.88, 0.23, -1.04, 0.21, 12.12); our channel order is
+        # docs/paper.md: mean (x, y, z, intensity, range) = (10.88, 0.23, -1.04, 0.21, 12.12); our channel order is
         # x, y, z, range, intensity.
         assert KITTI_MEAN == (10.88, 0.23, -1.04, 12.12, 0.21)
         assert KITTI_STD == (11.47, 6.91, 0.86, 12.32, 0.16)

@@ -18,7 +18,7 @@ def test_loss_goes_down_on_a_real_frame(name: str, kwargs: dict, kitti_batch: di
     torch.manual_seed(0)
     model = build_model(name, dropout=0.0, **kwargs).train()  # no dropout: the before / after losses compare
     loss_fn = SegmentationLoss()
-    # The paper's optimiser (docs/paper.md "SqueezeSeg"): SGD, momentum 0.9, weight decay 1e-4, gradient norm clipped at 1;
+    # The paper's optimiser (docs/paper.md): SGD, momentum 0.9, weight decay 1e-4, gradient norm clipped at 1;
     # a larger step than its 0.01 so that four steps show the trend.
     optimizer = torch.optim.SGD(model.parameters(), lr=0.05, momentum=0.9, weight_decay=1e-4)
     inputs = {k: kitti_batch[k] for k in INPUTS}
