@@ -187,7 +187,7 @@ class OptimConfig:
 
 @dataclass
 class LossConfig:
-    """The masked, class-weighted cross entropy (docs/paper.md "SqueezeSeg")."""
+    """The masked, class-weighted cross entropy (docs/paper.md "SqueezeSeg (range branch)")."""
 
     class_weights: list[float] = field(
         default_factory=lambda: [1.0 / 15.0, 1.0, 10.0, 10.0],

@@ -92,7 +92,7 @@ class FireDeconv(nn.Module):
     """SqueezeSeg's FireDeconv: squeeze 1x1, width x2 transposed convolution, then a Fire expand.
 
     The transposed convolution (kernel 1x4, stride (1, 2), padding (0, 1)) maps each squeezed channel onto itself
-    and starts as bilinear upsampling (docs/paper.md "SqueezeSeg": "kernel 1x4, bilinear init"); it is trainable.
+    and starts as bilinear upsampling (docs/paper.md "SqueezeSeg (range branch)"); it is trainable.
 
     Args:
         in_channels: channels of the input.

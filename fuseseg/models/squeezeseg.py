@@ -43,7 +43,7 @@ __all__ = [
     "SqueezeSeg",
 ]
 
-#: Classes of the KITTI task (docs/paper.md "SqueezeSeg"): index = label.
+#: Classes of the KITTI task (docs/paper.md "SqueezeSeg (range branch)"): index = label.
 CLASS_NAMES = ("unknown", "car", "pedestrian", "cyclist")
 #: Input mean per channel x, y, z, range, intensity (docs/paper.md lists x, y, z, intensity, range: 10.88, 0.23, -1.04,
 #: 0.21, 12.12).
@@ -72,7 +72,7 @@ class SqueezeSeg(nn.Module):
     Args:
         num_classes: number of classes (paper: 4, see :data:`CLASS_NAMES`).
         point_colors: append the colour of each pixel's point as 3 extra input channels (the ``sqseg_rgb``
-            baseline, docs/paper.md "FuseSeg"); the forward then needs ``image`` and the correspondences.
+            baseline, docs/paper.md "Baselines"); the forward then needs ``image`` and the correspondences.
         crf: apply the recurrent CRF after conv14 (switch off for ablations).
         crf_iterations: mean-field iterations (paper: 3).
         dropout: drop probability before conv14 (paper: keep 0.5).
