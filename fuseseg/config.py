@@ -48,7 +48,11 @@ __all__ = [
     "preset_path",
 ]
 
-DATA_SOURCES = ("synthetic", "kitti-raw", "kitti-object", "squeezeseg-npy")
+DATA_SOURCES = ("synthetic", "kitti-raw", "kitti-object", "squeezeseg-npy", "nuscenes_info")
+# data.sensor: the presets of fuseseg_geo.SensorSpec by constructor name, and "fit" (a table per sweep from its
+# ring column); a test keeps them equal to SensorSpec's (this module does not import torch).
+SENSOR_PRESETS = ("hdl64e", "nuscenes", "vlp16", "vlp32c", "os1_64")
+SENSOR_TABLE_KEYS = ("name", "inclinations_deg", "heights_m")
 VARIANTS = ("sqseg", "sqseg_rgb", "fuseseg_rrgb", "fuseseg")
 # The warp options of fuseseg.models.FuseSeg (fuseseg_geo.SplineWarp), the paper's first; kept equal to
 # fuseseg.models.fuseseg.WARP_* by a test (this module does not import torch).
@@ -80,13 +84,31 @@ class DataConfig:
         "synthetic",
         "Data source: synthetic (generated street scenes, no files), kitti-raw (KITTI raw drives + tracklets, "
         "what FuseSeg trains on), kitti-object (KITTI 3D object benchmark, labels from label_2 boxes) or "
-        "squeezeseg-npy (SqueezeSeg's preprocessed lidar_2d/*.npy frames, no camera).",
+        "squeezeseg-npy (SqueezeSeg's preprocessed lidar_2d/*.npy frames, no camera) or nuscenes_info (nuScenes "
+        "frames of an mmdetection3d info file, every camera of the rig; labels from the 3D boxes).",
         DATA_SOURCES,
     )
     root: str | None = _field(
         None,
         "Data folder: kitti-raw: the folder holding the date folders (2011_09_26/...); kitti-object: the folder "
-        "holding training/; squeezeseg-npy: the folder of .npy frames. Unused for synthetic.",
+        "holding training/; squeezeseg-npy: the folder of .npy frames; nuscenes_info: the folder the info's files "
+        "are found in (null: the info file's folder). Unused for synthetic.",
+    )
+    info_path: str | None = _field(
+        None, "nuscenes_info: the mmdetection3d info .pkl (a relative path is taken under root)."
+    )
+    sensor: str | dict[str, Any] = field(
+        default="hdl64e",
+        metadata=_meta(
+            "The LiDAR whose beams are the range image's rows (their count is its height): a preset of "
+            "fuseseg_geo.SensorSpec (hdl64e: KITTI's HDL-64E, nuscenes: nuScenes' 32-beam LIDAR_TOP, vlp16, vlp32c, "
+            "os1_64), 'fit' (a table fitted to each sweep's own ring column, for a sensor without a preset) or a "
+            "table {name, inclinations_deg (top beam first), heights_m}."
+        ),
+    )
+    cameras: list[str] = field(
+        default_factory=list,
+        metadata=_meta("nuscenes_info: the cameras to fuse, by name, in this order (empty: every camera of the info)."),
     )
     train_split: str = _field(
         "train",
@@ -379,6 +401,21 @@ def _validate(cfg: Config) -> None:
     for ok, message in checks:
         if not ok:
             raise ConfigError(message)
+    _validate_sensor(cfg.data.sensor)
+
+
+def _validate_sensor(sensor: str | dict[str, Any]) -> None:
+    if isinstance(sensor, str):
+        if sensor not in (*SENSOR_PRESETS, "fit"):
+            raise ConfigError(f"data.sensor: {sensor!r} is not one of {', '.join(SENSOR_PRESETS)}, fit (or a table)")
+        return
+    unknown = sorted(set(sensor) - set(SENSOR_TABLE_KEYS))
+    missing = [k for k in SENSOR_TABLE_KEYS[1:] if k not in sensor]
+    if unknown or missing:
+        raise ConfigError(
+            f"data.sensor: a table needs the keys inclinations_deg and heights_m (and optionally name); "
+            f"got {sorted(sensor)}"
+        )
 
 
 def config_from_dict(values: Mapping[str, Any], where: str = "") -> Config:

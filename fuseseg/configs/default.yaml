@@ -9,12 +9,23 @@ seed: 0
 data:
   # Data source: synthetic (generated street scenes, no files), kitti-raw (KITTI raw drives + tracklets, what
   # FuseSeg trains on), kitti-object (KITTI 3D object benchmark, labels from label_2 boxes) or squeezeseg-npy
-  # (SqueezeSeg's preprocessed lidar_2d/*.npy frames, no camera). One of: synthetic, kitti-raw, kitti-object,
-  # squeezeseg-npy.
+  # (SqueezeSeg's preprocessed lidar_2d/*.npy frames, no camera) or nuscenes_info (nuScenes frames of an
+  # mmdetection3d info file, every camera of the rig; labels from the 3D boxes). One of: synthetic, kitti-raw,
+  # kitti-object, squeezeseg-npy, nuscenes_info.
   source: synthetic
   # Data folder: kitti-raw: the folder holding the date folders (2011_09_26/...); kitti-object: the folder
-  # holding training/; squeezeseg-npy: the folder of .npy frames. Unused for synthetic.
+  # holding training/; squeezeseg-npy: the folder of .npy frames; nuscenes_info: the folder the info's files are
+  # found in (null: the info file's folder). Unused for synthetic.
   root: null
+  # nuscenes_info: the mmdetection3d info .pkl (a relative path is taken under root).
+  info_path: null
+  # The LiDAR whose beams are the range image's rows (their count is its height): a preset of
+  # fuseseg_geo.SensorSpec (hdl64e: KITTI's HDL-64E, nuscenes: nuScenes' 32-beam LIDAR_TOP, vlp16, vlp32c,
+  # os1_64), 'fit' (a table fitted to each sweep's own ring column, for a sensor without a preset) or a table
+  # {name, inclinations_deg (top beam first), heights_m}.
+  sensor: hdl64e
+  # nuscenes_info: the cameras to fuse, by name, in this order (empty: every camera of the info).
+  cameras: []
   # Training frames. kitti-raw and squeezeseg-npy: 'train', 'val' or 'all' (SqueezeSeg's split of KITTI raw,
   # shipped with fuseseg) or the path of a file with one frame name per line; kitti-object: 'all' or such a
   # file. Unused for synthetic.
