@@ -91,11 +91,8 @@ class DataConfig:
     root: str | None = _field(
         None,
         "Data folder: kitti-raw: the folder holding the date folders (2011_09_26/...); kitti-object: the folder "
-        "holding training/; squeezeseg-npy: the folder of .npy frames; nuscenes_info: the folder the info's files "
-        "are found in (null: the info file's folder). Unused for synthetic.",
-    )
-    info_path: str | None = _field(
-        None, "nuscenes_info: the mmdetection3d info .pkl (a relative path is taken under root)."
+        "holding training/; squeezeseg-npy: the folder of .npy frames; nuscenes_info: the nuScenes folder the info "
+        "files name their files in (null: each info file's own folder). Unused for synthetic.",
     )
     sensor: str | dict[str, Any] = field(
         default="hdl64e",
@@ -114,7 +111,8 @@ class DataConfig:
         "train",
         "Training frames. kitti-raw and squeezeseg-npy: 'train', 'val' or 'all' (SqueezeSeg's split of KITTI raw, "
         "shipped with fuseseg) or the path of a file with one frame name per line; kitti-object: 'all' or such a "
-        "file. Unused for synthetic.",
+        "file; nuscenes_info: an mmdetection3d info .pkl ('train' / 'val': root/nuscenes_infos_train.pkl / "
+        "_val.pkl, mmdetection3d's names; a relative path is taken under root). Unused for synthetic.",
     )
     val_split: str = _field("val", "Validation frames, as train_split.")
     synthetic_train_samples: int = _field(64, "synthetic: number of training scenes (scene seed synthetic_seed).")

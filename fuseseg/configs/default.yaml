@@ -14,11 +14,9 @@ data:
   # kitti-object, squeezeseg-npy, nuscenes_info.
   source: synthetic
   # Data folder: kitti-raw: the folder holding the date folders (2011_09_26/...); kitti-object: the folder
-  # holding training/; squeezeseg-npy: the folder of .npy frames; nuscenes_info: the folder the info's files are
-  # found in (null: the info file's folder). Unused for synthetic.
+  # holding training/; squeezeseg-npy: the folder of .npy frames; nuscenes_info: the nuScenes folder the info
+  # files name their files in (null: each info file's own folder). Unused for synthetic.
   root: null
-  # nuscenes_info: the mmdetection3d info .pkl (a relative path is taken under root).
-  info_path: null
   # The LiDAR whose beams are the range image's rows (their count is its height): a preset of
   # fuseseg_geo.SensorSpec (hdl64e: KITTI's HDL-64E, nuscenes: nuScenes' 32-beam LIDAR_TOP, vlp16, vlp32c,
   # os1_64), 'fit' (a table fitted to each sweep's own ring column, for a sensor without a preset) or a table
@@ -28,7 +26,8 @@ data:
   cameras: []
   # Training frames. kitti-raw and squeezeseg-npy: 'train', 'val' or 'all' (SqueezeSeg's split of KITTI raw,
   # shipped with fuseseg) or the path of a file with one frame name per line; kitti-object: 'all' or such a
-  # file. Unused for synthetic.
+  # file; nuscenes_info: an mmdetection3d info .pkl ('train' / 'val': root/nuscenes_infos_train.pkl / _val.pkl,
+  # mmdetection3d's names; a relative path is taken under root). Unused for synthetic.
   train_split: train
   # Validation frames, as train_split.
   val_split: val
