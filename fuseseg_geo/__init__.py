@@ -15,10 +15,13 @@ __version__ = "0.1.0"
 
 from fuseseg_geo.beams import beam_ids_from_scan_order, median_beam_elevations
 from fuseseg_geo.calibration import Correspondences, LidarCameraCalibration, read_calibration_file
+from fuseseg_geo.camera import Camera
 from fuseseg_geo.edge_sampling import depth_discontinuities, edge_aware_sampling
 from fuseseg_geo.hybrid import HybridField
 from fuseseg_geo.occlusion import OCCLUSION_REFERENCE_FOCAL_PX, camera_occlusion_mask
+from fuseseg_geo.pointcloud import read_point_cloud
 from fuseseg_geo.range_image import RangeImage, RangeProjector
+from fuseseg_geo.rig import CameraRig, RigCorrespondences, read_mmdet3d_info
 from fuseseg_geo.sampling import farthest_point_sampling
 from fuseseg_geo.sensors import SensorSpec
 from fuseseg_geo.spline import PolyharmonicSpline, polyharmonic_kernel
@@ -26,12 +29,15 @@ from fuseseg_geo.warp import SplineWarp, feature_pixel_centres, frame_to_grid
 
 __all__ = [
     "OCCLUSION_REFERENCE_FOCAL_PX",
+    "Camera",
+    "CameraRig",
     "Correspondences",
     "HybridField",
     "LidarCameraCalibration",
     "PolyharmonicSpline",
     "RangeImage",
     "RangeProjector",
+    "RigCorrespondences",
     "SensorSpec",
     "SplineWarp",
     "__version__",
@@ -45,4 +51,6 @@ __all__ = [
     "median_beam_elevations",
     "polyharmonic_kernel",
     "read_calibration_file",
+    "read_mmdet3d_info",
+    "read_point_cloud",
 ]

@@ -14,33 +14,16 @@ Convention:
 from __future__ import annotations
 
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from fuseseg_geo._checks import as_tensor, check_size
+from fuseseg_geo.camera import Camera, Correspondences, range_image_correspondences
 from fuseseg_geo.range_image import RangeImage
 
 __all__ = ["Correspondences", "LidarCameraCalibration", "read_calibration_file"]
-
-
-class Correspondences(NamedTuple):
-    """Range-image / camera-image correspondences of one range image.
-
-    Attributes:
-        range_xy: ``(M, 2)`` float32 range-pixel centres ``(col + 0.5, row + 0.5)`` of the ``M`` valid range
-            pixels, in row-major order.
-        image_xy: ``(M, 2)`` float32 image positions of their points (corner convention).
-        valid: ``(M,)`` bool, true where the point is in front of the camera and inside the image.
-        depth: ``(M,)`` float32 camera depth of the points (negative behind the camera).
-    """
-
-    range_xy: Tensor
-    image_xy: Tensor
-    valid: Tensor
-    depth: Tensor
 
 
 def read_calibration_file(path: str | Path) -> dict[str, np.ndarray]:
@@ -48,13 +31,19 @@ def read_calibration_file(path: str | Path) -> dict[str, np.ndarray]:
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
-        ValueError: a line is not ``key: numbers``.
+        ValueError: the file is not text (e.g. an image passed by mistake), or a line is not ``key: numbers``.
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"calibration file not found: {path}")
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a text calibration file (binary content, e.g. an image)") from None
+    if "\x00" in text:
+        raise ValueError(f"{path}: not a text calibration file (binary content, e.g. an image)")
     entries: dict[str, np.ndarray] = {}
-    for number, line in enumerate(path.read_text().splitlines(), 1):
+    for number, line in enumerate(text.splitlines(), 1):
         if not line.strip():
             continue
         key, sep, rest = line.partition(":")
@@ -86,6 +75,8 @@ def _homogeneous(matrix: Tensor) -> Tensor:
 
 class LidarCameraCalibration:
     """Calibration of one camera against the LiDAR (KITTI's P_rect, R_rect, Tr_velo_to_cam).
+
+    One way to make a :class:`~fuseseg_geo.Camera` (:meth:`camera`), for KITTI's files and rectified images.
 
     Args:
         p_rect: ``(3, 4)`` rectified camera projection (KITTI ``P2``).
@@ -193,22 +184,15 @@ class LidarCameraCalibration:
         Returns:
             :class:`Correspondences` with one entry per valid range pixel (row-major order).
         """
-        height, width = check_size(image_size, "image_size")
-        rows, cols = torch.nonzero(range_image.mask, as_tuple=True)
-        range_xy = torch.stack([cols, rows], 1).to(torch.float32) + 0.5
-        xyz = range_image.data[:3, rows, cols].T.to(torch.float64)
-        uv, depth = self.project(xyz)
-        image_xy = uv + 0.5
-        in_front = depth > 0
-        inside = (
-            in_front
-            & (image_xy[:, 0] >= 0)
-            & (image_xy[:, 0] < width)
-            & (image_xy[:, 1] >= 0)
-            & (image_xy[:, 1] < height)
-        )
-        image_xy = torch.where(in_front[:, None], image_xy, torch.zeros_like(image_xy))
-        return Correspondences(range_xy, image_xy.to(torch.float32), inside, depth.to(torch.float32))
+        return range_image_correspondences(range_image, self.project, image_size)
+
+    def camera(self, image_size: tuple[int, int] | None = None) -> Camera:
+        """This calibration as a :class:`~fuseseg_geo.Camera` of ``image_size`` ``(H, W)`` (default: the size the
+        files state); its projection equals :meth:`project` to float rounding."""
+        size = self.image_size if image_size is None else image_size
+        if size is None:
+            raise ValueError("image_size is needed: this calibration's files state no image size")
+        return Camera.from_calibration(self, size)
 
     def hflip(self, image_width: int) -> LidarCameraCalibration:
         """Calibration of the horizontally mirrored pair: LiDAR ``y -> -y`` and image ``u -> W - 1 - u``.
