@@ -62,6 +62,7 @@ def kernel_name(tmp_path_factory):
     return base, "fuseseg-notebook-test"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
 def test_notebook_runs_in_small_mode(path, kernel_name, monkeypatch):
     base, name = kernel_name

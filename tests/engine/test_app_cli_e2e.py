@@ -29,6 +29,7 @@ def _frame_args(name: str = "000000") -> list[str]:
     ]  # fmt: skip
 
 
+@pytest.mark.slow
 def test_train_evaluate_infer_resume(  # type: ignore[no-untyped-def]
     tiny_config: Path, tmp_path: Path, run_cli, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -61,6 +62,7 @@ def test_train_evaluate_infer_resume(  # type: ignore[no-untyped-def]
     assert load_checkpoint(run / "last.pt")["step"] == 4
 
 
+@pytest.mark.slow
 def test_ctrl_c_leaves_a_complete_checkpoint(tiny_config: Path, tmp_path: Path) -> None:
     last = tmp_path / "run" / "last.pt"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}

@@ -7,11 +7,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 from fuseseg.engine.checkpoint import load_checkpoint
 
 
+@pytest.mark.slow
 def test_two_processes_end_with_identical_weights(tiny_config: Path, tmp_path: Path) -> None:
     worker = Path(__file__).with_name("ddp_worker.py")
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from fuseseg.config import load_config
 from fuseseg.engine.trainer import Trainer
 from fuseseg_geo import samples
@@ -18,6 +20,7 @@ from fuseseg_geo import samples
 MAX_STEPS = 60  # it reached IoU 1.0 after 30 steps when written
 
 
+@pytest.mark.slow
 def test_overfit_one_kitti_frame_car_iou(tmp_path: Path) -> None:
     frames = tmp_path / "frames.txt"
     frames.write_text("000001\n")

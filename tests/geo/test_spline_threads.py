@@ -36,6 +36,7 @@ CHILD = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("threads", [1, 2, 4])
 def test_fit_returns_and_interpolates_at_any_thread_count(threads: int) -> None:
     try:

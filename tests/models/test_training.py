@@ -10,6 +10,7 @@ from fuseseg.models import SegmentationLoss, build_model
 INPUTS = ("range_image", "mask", "image", "corr_range_xy", "corr_image_xy", "corr_mask")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("name", "kwargs"), [("sqseg", {}), ("fuseseg", {"num_control_points": 48})])
 def test_loss_goes_down_on_a_real_frame(name: str, kwargs: dict, kitti_batch: dict) -> None:
     labels, mask = kitti_batch["labels"], kitti_batch["mask"]
