@@ -34,7 +34,6 @@ As on KITTI, a point inside several boxes takes the class of the smallest; every
 
 from __future__ import annotations
 
-import pickle
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,12 +41,19 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch.utils.data import Dataset
 
-from fuseseg.data.boxes import Boxes3D
+from fuseseg.data.boxes import Boxes3D, label_points
+from fuseseg.data.kitti_io import read_image
+from fuseseg.data.rig_sample import build_rig_sample, range_projector
+from fuseseg.data.sample import Transform
+from fuseseg_geo import Camera, CameraRig, SensorSpec, read_mmdet3d_info, read_point_cloud
 
 __all__ = [
     "NUSCENES_CLASS_MAP",
     "NuScenesInfo",
+    "NuScenesInfoDataset",
+    "info_file",
     "nuscenes_boxes",
     "read_nuscenes_info",
 ]
@@ -106,23 +112,17 @@ class NuScenesInfo:
 
 
 def read_nuscenes_info(path: str | Path) -> NuScenesInfo:
-    """Read an mmdetection3d nuScenes info file.
-
-    The file is a pickle: only open info files you trust (unpickling runs code the file names).
+    """Read an mmdetection3d nuScenes info file (:func:`fuseseg_geo.read_mmdet3d_info`: numpy data only, no code).
 
     Raises:
         FileNotFoundError: the file does not exist.
-        ValueError: it is not an mmdetection3d info (no ``metainfo.categories`` or ``data_list``, or a frame
-            lacks ``lidar_points`` / ``images`` / ``instances``).
+        ValueError: it is not an mmdetection3d info (not a data-only pickle, no ``metainfo.categories`` or
+            ``data_list``, or a frame lacks ``lidar_points`` / ``images`` / ``instances``).
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"nuScenes info file not found: {path} (expected mmdetection3d's .pkl)")
-    with path.open("rb") as handle:
-        try:
-            content = pickle.load(handle)
-        except Exception as error:  # pickle raises many types; all mean "not an info file"
-            raise ValueError(f"{path}: cannot unpickle it as an mmdetection3d info file ({error})") from error
+    content = read_mmdet3d_info(path)
     if not isinstance(content, Mapping) or "data_list" not in content or "metainfo" not in content:
         keys = sorted(content) if isinstance(content, Mapping) else type(content).__name__
         raise ValueError(f"{path}: expected an mmdetection3d info (metainfo, data_list), got {keys}")
@@ -191,3 +191,191 @@ def nuscenes_boxes(frame: Mapping[str, Any], categories: Mapping[str, int]) -> B
     bottom = torch.from_numpy(boxes[:, :3].copy())
     bottom[:, 2] -= size[:, 2] / 2  # gravity centre -> bottom centre (Boxes3D's convention)
     return Boxes3D.from_yaw(bottom, size, torch.from_numpy(boxes[:, 6].copy()), types)
+
+
+class NuScenesInfoDataset(Dataset[dict[str, Any]]):
+    """Frames of an mmdetection3d nuScenes info file as rig samples (:mod:`fuseseg.data.rig_sample`).
+
+    Each sample holds the LIDAR_TOP sweep (x, y, z, intensity; labels from the boxes), its range image with one
+    row per beam (rows from the sweep's ring column through ``sensor``'s table, row 0 the top beam) and every
+    camera of the frame (``cameras`` picks and orders them by name), with the correspondences of each.
+
+    Args:
+        info_path: the info ``.pkl``.
+        data_root: where its files are found (see the module docstring); the info file's folder when None.
+        frames: indices into ``data_list`` to load, in this order; every frame when None.
+        sensor: the LiDAR's beam table; nuScenes' 32-beam LIDAR_TOP (:meth:`fuseseg_geo.SensorSpec.nuscenes`) when
+            None.
+        range_width: range-image columns over ``fov_deg``.
+        fov_deg: azimuth field of view ``(min, max)`` in degrees around the sensor's forward axis; a full turn by
+            default (six cameras look all around).
+        cameras: camera names to use, in this order; every camera of the frame, in the info's order, when None.
+        image_scale: resize every camera image by this factor (the cameras follow, :meth:`Camera.resized`).
+        class_map: box type -> class id (:data:`NUSCENES_CLASS_MAP` by default).
+        transform: applied to every sample.
+
+    Raises:
+        FileNotFoundError: the info file or a file of a requested frame is missing (checked up front).
+        ValueError: an unknown camera name, a frame index out of range.
+    """
+
+    def __init__(
+        self,
+        info_path: str | Path,
+        data_root: str | Path | None = None,
+        *,
+        frames: Sequence[int] | None = None,
+        sensor: SensorSpec | None = None,
+        range_width: int = 1024,
+        fov_deg: tuple[float, float] = (-180.0, 180.0),
+        cameras: Sequence[str] | None = None,
+        image_scale: float = 1.0,
+        class_map: Mapping[str, int] | None = None,
+        transform: Transform | None = None,
+    ) -> None:
+        self.info = read_nuscenes_info(info_path)
+        self.root = Path(data_root) if data_root is not None else self.info.path.parent
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"nuScenes data root not found: {self.root}")
+        self.indices = list(range(len(self.info))) if frames is None else [int(i) for i in frames]
+        for i in self.indices:
+            self.info.frame(i)  # IndexError naming the file for a frame out of range
+        if not self.indices:
+            raise ValueError(f"no frames to load from {self.info.path}")
+        self.sensor = sensor or SensorSpec.nuscenes()
+        self.projector = range_projector(self.sensor, range_width, fov_deg)
+        self.cameras = None if cameras is None else list(cameras)
+        if image_scale <= 0:
+            raise ValueError(f"image_scale must be > 0, got {image_scale}")
+        self.image_scale = float(image_scale)
+        self.class_map = dict(NUSCENES_CLASS_MAP if class_map is None else class_map)
+        self.transform = transform
+        missing = [str(p) for i in self.indices for p in self._paths(i).values() if not p.is_file()]
+        if missing:
+            shown = ", ".join(missing[:4]) + (f" and {len(missing) - 4} more" if len(missing) > 4 else "")
+            raise FileNotFoundError(f"{len(missing)} nuScenes file(s) of {self.info.path} missing: {shown}")
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def camera_names(self, index: int = 0) -> list[str]:
+        """The cameras of sample ``index`` in the order of the sample's camera axis."""
+        available = self.info.camera_names(self.indices[index])
+        if self.cameras is None:
+            return available
+        unknown = [c for c in self.cameras if c not in available]
+        if unknown:
+            raise ValueError(f"cameras {unknown} are not in frame {self.indices[index]} of {self.info.path} "
+                             f"(it has {available})")  # fmt: skip
+        return self.cameras
+
+    def _find(self, name: str, folder: str) -> Path:
+        """A file of the info: as given, under the root, under nuScenes' ``samples/<sensor>/``, or by its name."""
+        given = Path(name)
+        for candidate in (
+            given,
+            self.root / given,
+            self.root / "samples" / folder / given.name,
+            self.root / given.name,
+        ):
+            if candidate.is_file():
+                return candidate
+        return self.root / given.name  # reported as missing
+
+    def _paths(self, index: int) -> dict[str, Path]:
+        frame = self.info.frame(self.indices[index])
+        paths = {"lidar": self._find(frame["lidar_points"]["lidar_path"], "LIDAR_TOP")}
+        for camera in self.camera_names(index):
+            paths[camera] = self._find(frame["images"][camera]["img_path"], camera)
+        return paths
+
+    def frame_files(self, index: int) -> list[Path]:
+        """The files sample ``index`` is made of (the info file, the sweep, the images), for caches."""
+        return [self.info.path, *self._paths(index).values()]
+
+    def rig(self, index: int) -> CameraRig:
+        """The cameras of sample ``index`` at the dataset's image scale (sizes from the images' files)."""
+        frame = self.info.frame(self.indices[index])
+        paths = self._paths(index)
+        cameras = []
+        for name in self.camera_names(index):
+            entry = frame["images"][name]
+            camera = Camera(
+                np.asarray(entry["cam2img"], dtype=np.float64)[:3, :3],
+                np.asarray(entry["lidar2cam"], dtype=np.float64),
+                _image_size(paths[name]),
+            )
+            cameras.append(
+                camera if self.image_scale == 1.0 else camera.resized(_scaled(camera.image_size, self.image_scale))
+            )
+        return CameraRig(cameras, names=self.camera_names(index))
+
+    def boxes(self, index: int) -> Boxes3D:
+        """The 3D boxes of sample ``index`` in the LiDAR frame."""
+        return nuscenes_boxes(self.info.frame(self.indices[index]), self.info.categories)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        if not -len(self) <= index < len(self):
+            raise IndexError(f"sample index {index} out of range for {len(self)} frames")
+        index %= len(self)
+        paths = self._paths(index)
+        cloud = read_point_cloud(paths["lidar"])
+        if "ring" not in cloud:
+            raise ValueError(f"{paths['lidar']}: no ring column; the nuScenes range image takes its rows from it")
+        points = torch.from_numpy(np.stack([cloud[k] for k in ("x", "y", "z", "intensity")], 1).astype(np.float32))
+        ring = torch.from_numpy(cloud["ring"].astype(np.int64))
+        point_labels = label_points(points, self.boxes(index), self.class_map, source=str(self.info.path))
+        rig = self.rig(index)
+        images = [_read_scaled(paths[name], camera.image_size) for name, camera in zip(rig.names, rig)]
+        name = paths["lidar"].name.removesuffix(".pcd.bin")
+        try:
+            sample = build_rig_sample(points, point_labels, images, rig, projector=self.projector, name=name,
+                                      beam_ids=ring)  # fmt: skip
+        except ValueError as error:  # e.g. ring numbers outside the sensor's beams: say which file
+            raise ValueError(f"{paths['lidar']}: {error}") from error
+        return self.transform(sample) if self.transform is not None else sample
+
+
+def _image_size(path: Path) -> tuple[int, int]:
+    """(H, W) of an image file, read from its header."""
+    import cv2
+
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise ValueError(f"{path}: cannot be decoded as an image")
+    return int(image.shape[0]), int(image.shape[1])
+
+
+def _scaled(size: tuple[int, int], scale: float) -> tuple[int, int]:
+    return max(1, round(size[0] * scale)), max(1, round(size[1] * scale))
+
+
+def _read_scaled(path: Path, size: tuple[int, int]) -> torch.Tensor:
+    """(3, H, W) RGB in [0, 1] at ``size`` (area averaging when shrinking, as the engine's image scaling)."""
+    import cv2
+
+    image = read_image(path)
+    if tuple(image.shape[1:]) == size:
+        return image
+    array = image.permute(1, 2, 0).contiguous().numpy()
+    shrink = size[0] < image.shape[1]
+    resized = cv2.resize(array, (size[1], size[0]), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    return torch.from_numpy(resized).permute(2, 0, 1).contiguous().clamp(0.0, 1.0)
+
+
+def info_file(root: str | Path | None, split: str) -> Path:
+    """The info file of ``data.train_split`` / ``val_split``: ``root/nuscenes_infos_<split>.pkl`` for ``"train"`` /
+    ``"val"`` (mmdetection3d's names), else the path given (a relative one under ``root`` when it is set).
+
+    Raises:
+        FileNotFoundError: ``"train"`` / ``"val"`` without a root.
+    """
+    if split in ("train", "val"):
+        if root is None:
+            raise FileNotFoundError(
+                f"data.root is not set: nuscenes_info looks for nuscenes_infos_{split}.pkl there (or set "
+                f"data.{split}_split to an info .pkl)"
+            )
+        return Path(root).expanduser() / f"nuscenes_infos_{split}.pkl"
+    path = Path(split).expanduser()
+    return path if path.is_absolute() or root is None else Path(root).expanduser() / path

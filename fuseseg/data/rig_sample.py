@@ -14,6 +14,7 @@ key                dtype      shape            meaning
 ``corr_mask``      bool       (K, M)           true for a real correspondence; false for the padding of a
                                                camera that sees fewer than ``M`` range pixels
 ``corr_depth``     float32    (K, M)           camera depth of each correspondence's point (> 0; 0 padding)
+``corr_range``     float32    (K, M)           its LiDAR range (the range channel of its pixel; 0 padding)
 ``focal_px``       float32    (K,)             horizontal focal length of each camera in pixels
 ``calibration``    float64    (K, 3, 4)        ``K [R | t]`` of each camera (its lens distortion is not part
                                                of it; the correspondences include it)
@@ -54,6 +55,7 @@ _CAMERA_PADDED: dict[str, float | bool] = {
     "corr_image_xy": 0.0,
     "corr_mask": False,
     "corr_depth": 0.0,
+    "corr_range": 0.0,
 }
 _POINT_PADDED: dict[str, float | int] = {"points": 0.0, "point_labels": IGNORE_INDEX, "point_pixel": -1}
 
@@ -166,6 +168,7 @@ def build_rig_sample(
         index = torch.full((height, width), -1, dtype=torch.int64)
         corr_range_xy, corr_image_xy = torch.zeros(k, 0, 2), torch.zeros(k, 0, 2)
         corr_depth, corr_mask = torch.zeros(k, 0), torch.zeros(k, 0, dtype=torch.bool)
+        corr_range = torch.zeros(k, 0)
     else:
         ri = projector(points[kept], beam_ids=None if beam_ids is None else beam_ids[kept])
         data, mask = ri.data.to(torch.float32), ri.mask
@@ -174,6 +177,8 @@ def build_rig_sample(
         found = cameras.correspondences(ri)  # one batched projection into every camera, (1, K, M, ...)
         corr_range_xy, corr_image_xy = found.target_xy[0].cpu(), found.source_xy[0].cpu()
         corr_depth, corr_mask = found.depth[0].cpu(), found.mask[0].cpu()
+        cols, rows = corr_range_xy.floor().long().unbind(-1)  # (K, M) each; padding reads pixel (0, 0)
+        corr_range = torch.where(corr_mask, data[3][rows, cols], torch.zeros(()))
 
     sizes = torch.tensor([tuple(image.shape[1:]) for image in images], dtype=torch.int64)
     stacked = torch.zeros(k, 3, int(sizes[:, 0].max()), int(sizes[:, 1].max()))
@@ -192,6 +197,7 @@ def build_rig_sample(
         "corr_image_xy": corr_image_xy,
         "corr_mask": corr_mask,
         "corr_depth": corr_depth,
+        "corr_range": corr_range,
         "focal_px": torch.tensor([camera.focal_length for camera in cameras], dtype=torch.float32),
         "points": points,
         "point_labels": labels_out,

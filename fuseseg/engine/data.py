@@ -25,7 +25,7 @@ from torch.utils.data import Dataset
 
 from fuseseg.config import DataConfig
 from fuseseg.data import Sample
-from fuseseg_geo import LidarCameraCalibration, RangeProjector
+from fuseseg_geo import LidarCameraCalibration
 
 __all__ = [
     "Augmented",
@@ -209,8 +209,26 @@ def _require_root(cfg: DataConfig) -> Path:
 
 def source_dataset(cfg: DataConfig, split: str) -> Dataset:
     """The raw data set of ``split`` ("train" or "val": the config's train_split / val_split) before preparation."""
-    projector = RangeProjector(64, cfg.range_width, tuple(cfg.fov_deg), mode="beam")
+    from fuseseg.data.rig_sample import range_projector, sensor_from_config
+
     which = cfg.train_split if split == "train" else cfg.val_split
+    if cfg.source == "nuscenes_info":
+        from fuseseg.data.nuscenes import NuScenesInfoDataset, info_file
+
+        return NuScenesInfoDataset(
+            info_file(cfg.root, which),
+            cfg.root,
+            sensor=None if cfg.sensor == "nuscenes" else sensor_from_config(cfg.sensor),
+            range_width=cfg.range_width,
+            fov_deg=(cfg.fov_deg[0], cfg.fov_deg[1]),
+            cameras=cfg.cameras or None,
+            image_scale=cfg.image_scale,
+        )
+    if cfg.source in ("synthetic", "squeezeseg-npy") and cfg.sensor != "hdl64e":
+        raise ValueError(f"data.source={cfg.source} holds KITTI's HDL-64E sweeps: data.sensor must be hdl64e")
+    if cfg.sensor == "fit":
+        raise ValueError(f"data.sensor='fit' needs a ring column, which {cfg.source} sweeps do not have")
+    projector = range_projector(sensor_from_config(cfg.sensor), cfg.range_width, cfg.fov_deg)
     if cfg.source == "synthetic":
         from fuseseg.data import SyntheticScenes
         from fuseseg.data.synthetic import kitti_calibration
@@ -285,7 +303,8 @@ def build_dataset(cfg: DataConfig, split: str, *, train: bool, seed: int = 0) ->
         FileNotFoundError: the data folder, a split file or a frame is missing (named in the message).
     """
     base = source_dataset(cfg, split)
-    scale = cfg.image_scale if cfg.source != "synthetic" else 1.0  # synthetic renders at the scaled size
+    # synthetic renders at the scaled size; nuscenes_info scales each camera's image as it reads it
+    scale = cfg.image_scale if cfg.source not in ("synthetic", "nuscenes_info") else 1.0
 
     def prepare(sample: Sample) -> Sample:
         return drop_points(scale_sample_image(sample, scale))
@@ -295,6 +314,9 @@ def build_dataset(cfg: DataConfig, split: str, *, train: bool, seed: int = 0) ->
         cache_file = Path(cfg.cache_dir).expanduser() / f"{cfg.source}-{split}-{_cache_key(cfg, split)}.pt"
     prepared = PreparedDataset(base, prepare, memory_cache=cfg.cache, cache_file=cache_file, describe=split)
     augment = None
+    if train and cfg.augment and cfg.source == "nuscenes_info":
+        # The paired flip mirrors one front camera about the LiDAR's x-z plane; a surround rig has no such pair.
+        raise ValueError("data.augment is not available for nuscenes_info (a rig of cameras): set data.augment=false")
     if train and cfg.augment:
         from fuseseg.data import PairedAugmentation
 

@@ -119,7 +119,7 @@ class TestInfoFile:
         with pytest.raises(ValueError, match="metainfo, data_list"):
             read_nuscenes_info(path)
         path.write_bytes(b"not a pickle")
-        with pytest.raises(ValueError, match="cannot unpickle"):
+        with pytest.raises(ValueError, match="not a readable mmdetection3d info"):
             read_nuscenes_info(path)
 
     def test_frame_index_out_of_range(self, info) -> None:
