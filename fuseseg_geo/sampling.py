@@ -1,7 +1,25 @@
-"""Control-point sampling: farthest point sampling on (range-image) coordinates."""
+"""Control-point sampling: farthest point sampling on (range-image) coordinates.
+
+Two exact implementations of the same rule (identical picks and final state, tested against each other):
+
+- ``dense``: every step updates every point's distance to its nearest pick, ``k`` full passes over ``(B, M)``.
+  A few whole-tensor operations per step: what runs on accelerators, and on CPU for small ``k`` or ``M``.
+- ``grid`` (CPU): the points are bucketed into square cells of about :data:`_CELL_POINTS` points (per sample, over
+  the first two coordinates), each cell keeping the bounding box of its points and the largest nearest-pick
+  distance among them. A new pick can lower a point's distance only if the cell's largest distance exceeds the
+  squared gap between the pick and the cell's box, so each step updates only those cells: after the first few
+  picks that is the pick's neighbourhood, a few hundred points instead of ``M``. The skip is exact, not a bound
+  on the error: the gap is computed with the same floating-point operations as the distances, and rounding is
+  monotonic, so the computed gap never exceeds a computed distance inside the box. Ties still go to the lowest
+  index (the cells keep their points in index order; equal cell maxima compare the indices).
+
+The distances are formed with separate multiplies and adds (no fused multiply-add) in both, so the two, and CPU
+and CUDA, round alike.
+"""
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -9,12 +27,24 @@ from fuseseg_geo._checks import check_finite, check_floating, check_mask, check_
 
 __all__ = ["farthest_point_sampling"]
 
+# Points per grid cell the bucketing aims at: fewer make more cells to test at every step, more make each updated
+# cell dearer (KITTI correspondences, B = 8, k = 48 ... 384: within noise from 96 to 256, 48 is 25 % slower).
+_CELL_POINTS = 128
+# Below these the grid's set-up and per-step bookkeeping cost more than the passes it saves.
+_GRID_MIN_K = 40
+_GRID_MIN_POINTS = 2048
+# Padding of the cells past this many slots per point (a very uneven spread of points) falls back to dense.
+_GRID_MAX_PADDING = 6.0
+
 
 def farthest_point_sampling(points: Tensor, k: int, mask: Tensor | None = None) -> Tensor:
     r"""Farthest point sampling of ``k`` points per sample, batched.
 
     Deterministic: each sample starts at its first valid point (lowest index), then repeatedly takes the valid
     point farthest (Euclidean) from all points taken so far, the lowest index winning ties.
+
+    On CPU, large inputs (``k >= 40`` and ``M >= 2048``) run a grid-accelerated form of the same rule that updates
+    only the cells a pick can change (module docstring); the picks are identical.
 
     Degenerate cases:
         - a sample with fewer than ``k`` valid points returns all its valid points first (in sampling order) and
@@ -47,39 +77,228 @@ def farthest_point_sampling(points: Tensor, k: int, mask: Tensor | None = None) 
     return _checked_farthest_point_sampling(points, k, valid)
 
 
-def _checked_farthest_point_sampling(points: Tensor, k: int, valid: Tensor) -> Tensor:
+def _checked_farthest_point_sampling(points: Tensor, k: int, valid: Tensor, method: str = "auto") -> Tensor:
     """:func:`farthest_point_sampling` on checked input (for callers that have validated it already)."""
     batch, num, _ = points.shape
     if num == 0:
         return torch.zeros(batch, k, dtype=torch.int64, device=points.device)
-    picks, _ = _farthest_point_sampling(points, k, valid)
+    picks, _ = _farthest_point_sampling(points, k, valid, method)
     num_valid = valid.sum(1, keepdim=True)
     slot = torch.arange(k, device=points.device)[None]
     return torch.where(slot < num_valid, picks, picks[:, :1])
 
 
-def _farthest_point_sampling(points: Tensor, k: int, valid: Tensor) -> tuple[Tensor, Tensor]:
+def _farthest_point_sampling(points: Tensor, k: int, valid: Tensor, method: str = "auto") -> tuple[Tensor, Tensor]:
     """The FPS loop on checked input: raw picks ``(B, k)`` and the final state ``(B, M)``.
 
     The state holds each point's squared distance to its nearest pick, -1 for taken and masked points; samplers
-    that continue FPS under other rules (:mod:`fuseseg_geo.edge_sampling`) start from it.
+    that continue FPS under other rules (:mod:`fuseseg_geo.edge_sampling`) start from it. After a sample's valid
+    points are exhausted its raw picks are 0. ``method``: ``"dense"``, ``"grid"`` (falls back to dense where the
+    grid cannot help: no coordinates, a very uneven spread) or ``"auto"`` (grid on CPU for large inputs).
     """
-    batch, num, _ = points.shape
+    _, num, dims = points.shape
     coords = torch.where(valid[..., None], points.detach(), torch.zeros((), dtype=points.dtype, device=points.device))
+    if method == "auto":
+        large = k >= _GRID_MIN_K and num >= _GRID_MIN_POINTS
+        method = "grid" if points.device.type == "cpu" and large else "dense"
+    if method == "grid" and dims > 0 and num > 0:
+        result = _grid_farthest_point_sampling(coords, k, valid)
+        if result is not None:
+            return result
+    elif method not in ("dense", "grid"):
+        raise ValueError(f"method must be 'auto', 'dense' or 'grid', got {method!r}")
+    return _dense_farthest_point_sampling(coords, k, valid)
+
+
+def _squared_distance(columns: list[Tensor], pick: list[Tensor]) -> Tensor:
+    """Sum over the coordinates of ``(column - pick) ** 2``, one rounding per multiply and per add (no FMA)."""
+    out = None
+    for column, value in zip(columns, pick):
+        diff = column - value
+        out = diff.mul_(diff) if out is None else out.add_(diff.mul_(diff))
+    assert out is not None
+    return out
+
+
+def _dense_farthest_point_sampling(coords: Tensor, k: int, valid: Tensor) -> tuple[Tensor, Tensor]:
+    """The full-pass FPS loop (module docstring) on masked-to-zero coordinates ``(B, M, D)``."""
+    batch, num, _ = coords.shape
     columns = [c.contiguous() for c in coords.unbind(-1)]  # (B, M) each: cheaper than (B, M, D) reductions
     # Masked points start at -1 and distances are >= 0, so they can never beat a valid point.
-    min_dist = torch.full((batch, num), float("inf"), dtype=points.dtype, device=points.device)
+    min_dist = torch.full((batch, num), float("inf"), dtype=coords.dtype, device=coords.device)
     min_dist.masked_fill_(~valid, -1.0)
-    picks = torch.empty(batch, k, dtype=torch.int64, device=points.device)
+    picks = torch.empty(batch, k, dtype=torch.int64, device=coords.device)
     current = valid.to(torch.int8).argmax(1)  # first valid point (0 for all-masked samples)
-    batch_index = torch.arange(batch, device=points.device)
-    dist = torch.empty_like(min_dist)
+    batch_index = torch.arange(batch, device=coords.device)
     for step in range(k):
         picks[:, step] = current
-        dist.zero_()
-        for column in columns:
-            dist.addcmul_(column - column[batch_index, current, None], column - column[batch_index, current, None])
-        torch.minimum(min_dist, dist, out=min_dist)
+        if columns:
+            dist = _squared_distance(columns, [column[batch_index, current, None] for column in columns])
+            torch.minimum(min_dist, dist, out=min_dist)
+        else:
+            min_dist.clamp_(max=0.0)  # zero-dimensional points are all coincident
         min_dist[batch_index, current] = -1.0  # taken points are never taken again, duplicates still can be
         current = min_dist.argmax(1)  # torch.argmax returns the first maximal index
     return picks, min_dist
+
+
+def _grid_farthest_point_sampling(coords: Tensor, k: int, valid: Tensor) -> tuple[Tensor, Tensor] | None:
+    """Grid-accelerated FPS (module docstring) on CPU; None where the cells would be too unevenly filled.
+
+    The loop runs in numpy: a step is about forty operations on arrays of a few thousand entries, where torch's
+    per-call overhead (3-15 us) would cost more than the arithmetic; numpy's elementwise operations round the
+    same (IEEE, one operation at a time).
+    """
+    if coords.device.type != "cpu" or coords.dtype not in _NUMPY_FLOATS:
+        return None
+    batch, num, dims = coords.shape
+    mask = valid.numpy()
+    values = [np.ascontiguousarray(c.numpy()) for c in coords.unbind(-1)]  # (B, M) each
+    layout = _cell_layout(values, mask)
+    if layout is None:
+        return None
+    cells, size, order, slots, counts = layout
+    rows = batch * cells
+    trash = rows * size  # one spare slot at the end: the masked points' "slot"
+    dtype = values[0].dtype
+
+    # Slot tables (B * C, P): coordinates, point index (num: padding), nearest-pick distance (-inf: padding).
+    # Masked points all write the trash slot, which no table row covers.
+    # Per cell: the bounding box of its points over the grid coordinates (empty cells: +inf / -inf, never
+    # reached), the largest distance and its first holder (the lowest index: slots are in index order).
+    grid_dims = min(dims, 2)
+    groups = np.flatnonzero(counts)  # the filled (sample, cell) groups of the sorted points, masked ones included
+    group_rows = groups - groups // (cells + 1)  # their table rows (a masked group's lands on the next sample's)
+    real = groups % (cells + 1) < cells
+    starts = (np.cumsum(counts) - counts)[groups]
+    columns, boxes = [], []
+    for d, value in enumerate(values):
+        ordered = value.reshape(-1)[order]
+        table = np.zeros(trash + 1, dtype=dtype)
+        table[slots] = ordered
+        columns.append(table[:trash].reshape(rows, size))
+        if d < grid_dims:
+            for reduce, empty in ((np.minimum, np.inf), (np.maximum, -np.inf)):
+                box = np.full(rows, empty, dtype=dtype)
+                box[group_rows[real]] = reduce.reduceat(ordered, starts)[real]
+                boxes.append(box.reshape(batch, cells))
+    ids = np.full(trash + 1, num, dtype=np.int64)
+    ids[slots] = order % num
+    ids = ids[:trash].reshape(rows, size)
+    state = np.full(trash + 1, -np.inf, dtype=dtype)
+    state[slots] = np.inf
+    table_state = state[:trash].reshape(rows, size)
+    target = np.empty(batch * num, dtype=np.int64)  # each point's slot
+    target[order] = slots
+    target = target.reshape(batch, num)
+    cell_max = table_state.max(1).reshape(batch, cells)
+    cell_first = ids[:, 0].reshape(batch, cells).copy()  # every filled cell starts at inf: its first slot
+    flat_max, flat_first = cell_max.reshape(-1), cell_first.reshape(-1)
+    row_batch = np.repeat(np.arange(batch), cells)
+    # The cell of each point within its sample (masked points: cell 0, any cell of the sample will do).
+    cell_of_point = np.where(mask, target // size - (np.arange(batch) * cells)[:, None], 0)
+    zero = dtype.type(0)
+
+    picks = np.empty((batch, k), dtype=np.int64)
+    current = mask.argmax(1)  # first valid point (0 for all-masked samples)
+    samples = np.arange(batch)
+    stale = True
+    for step in range(k):
+        picks[:, step] = current
+        pick = [value[samples, current][:, None] for value in values]  # (B, 1) per coordinate
+        state[target[samples, current]] = -1.0  # taken (the trash slot for masked picks)
+        bound = None
+        for d in range(grid_dims):
+            gap = np.maximum(boxes[2 * d] - pick[d], pick[d] - boxes[2 * d + 1])
+            np.maximum(gap, zero, out=gap)
+            gap *= gap
+            bound = gap if bound is None else np.add(bound, gap, out=bound)  # rounded as the distances
+        active = cell_max > bound
+        if stale:  # a pick at distance 0 leaves its own cell's maximum stale unless the cell is updated
+            active[samples, cell_of_point[samples, current]] = True
+        touched = np.flatnonzero(active)
+        owner = row_batch[touched]
+        dist = columns[0][touched] - pick[0][owner]
+        dist *= dist
+        for d in range(1, dims):
+            diff = columns[d][touched] - pick[d][owner]
+            diff *= diff
+            dist += diff
+        np.minimum(dist, table_state[touched], out=dist)
+        table_state[touched] = dist
+        slot = dist.argmax(1)  # the first of equal maxima: the lowest index in the cell
+        flat_max[touched] = dist[np.arange(touched.size), slot]
+        flat_first[touched] = ids[touched, slot]
+        top = cell_max.max(1)
+        current = np.where(cell_max == top[:, None], cell_first, num).min(1)
+        stale = bool(top.min() <= 0)
+        if stale:
+            current = np.where(top >= 0, current, 0)  # exhausted (all -1) or empty: 0, as the dense loop
+    final = np.where(mask, state[target], dtype.type(-1.0))
+    return torch.from_numpy(picks), torch.from_numpy(final)
+
+
+_NUMPY_FLOATS = (torch.float16, torch.float32, torch.float64)
+
+
+def _cell_layout(
+    values: list[np.ndarray], mask: np.ndarray
+) -> tuple[int, int, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Bucket each sample's valid points into square cells of about :data:`_CELL_POINTS` points.
+
+    Args:
+        values: per coordinate, ``(B, M)`` arrays; the first two choose the cells.
+        mask: ``(B, M)`` bool, the valid points.
+
+    Returns:
+        the cells per sample ``C``, the slots per cell ``P``, the flat point indices ``(B M,)`` in cell order
+        (cells row-major per sample, points in index order within a cell, a sample's masked points after its
+        cells), their flat slots in a ``(B C, P)`` table (masked points: the trash slot ``B C P``) and the number
+        of points per (sample, cell) group ``(B (C + 1),)``, the last of each sample holding its masked points;
+        None where the padding would exceed :data:`_GRID_MAX_PADDING` slots per point.
+    """
+    batch, num = mask.shape
+    # The cells only choose buckets, exactness is not at stake: float32 arithmetic (float64 stays float64).
+    grid = [v if v.dtype == np.float64 else v.astype(np.float32) for v in values[:2]]
+    count = mask.sum(1)
+    some = count > 0
+    everywhere = bool(mask.all())
+    low = np.stack([np.where(some, (g if everywhere else np.where(mask, g, np.inf)).min(1), 0.0) for g in grid], 1)
+    high = np.stack([np.where(some, (g if everywhere else np.where(mask, g, -np.inf)).max(1), 0.0) for g in grid], 1)
+    extent = high - low  # (B, G), float64
+    wanted = np.maximum(count / _CELL_POINTS, 1.0)  # cells per sample
+    with np.errstate(divide="ignore", invalid="ignore"):
+        if len(grid) == 2:
+            area = extent[:, 0] * extent[:, 1]
+            side = np.where(area > 0, np.sqrt(area / wanted), extent.max(1) / wanted)
+        else:
+            side = extent[:, 0] / wanted
+    side = np.where(side > 0, side, 1.0)  # coincident points: one cell
+    per_axis = (np.minimum(np.floor(extent / side[:, None]), num) + 1).astype(np.int64)  # (B, G) cells per axis
+    cell = np.zeros((batch, num), dtype=np.int64)
+    stride = np.ones(batch, dtype=np.int64)
+    for d, g in enumerate(grid):
+        scaled = (g - low[:, d : d + 1].astype(g.dtype)) * (1.0 / side[:, None]).astype(g.dtype)
+        index = scaled.astype(np.int64)  # truncation: floor for the valid points, which are >= low
+        np.clip(index, 0, per_axis[:, d : d + 1] - 1, out=index)
+        index *= stride[:, None]
+        cell += index
+        stride = stride * per_axis[:, d]
+    cells = int(stride.max())
+    if not everywhere:
+        cell = np.where(mask, cell, cells)  # masked points go after the sample's cells
+    key = (cell + (np.arange(batch) * (cells + 1))[:, None]).reshape(-1)
+    if batch * (cells + 1) < 2**15:  # numpy sorts 16-bit keys by radix: a third of the time of int64
+        key = key.astype(np.int16)
+    order = np.argsort(key, kind="stable")  # by sample, cell, then index
+    per_cell = np.bincount(key, minlength=batch * (cells + 1))
+    size = int(per_cell.reshape(batch, cells + 1)[:, :cells].max()) if cells else 0
+    if size == 0 or batch * cells * size > _GRID_MAX_PADDING * max(int(count.sum()), 1) + 1024:
+        return None
+    sorted_key = key[order].astype(np.int64)
+    start = np.cumsum(per_cell) - per_cell
+    rank = np.arange(batch * num) - start[sorted_key]
+    sample = sorted_key // (cells + 1)
+    slots = (sorted_key - sample) * size + rank  # row b C + c of the table
+    slots = np.where(sorted_key - sample * (cells + 1) < cells, slots, batch * cells * size)
+    return cells, size, order, slots, per_cell

@@ -3,6 +3,7 @@ import pytest
 import torch
 
 from fuseseg_geo import farthest_point_sampling
+from fuseseg_geo.sampling import _farthest_point_sampling
 
 
 def _reference_fps(points: np.ndarray, k: int, mask: np.ndarray) -> list[int]:
@@ -85,3 +86,76 @@ class TestFarthestPointSampling:
             farthest_point_sampling(torch.rand(1, 5, 2), 2, torch.ones(1, 5))
         with pytest.raises(ValueError, match="non-finite"):
             farthest_point_sampling(torch.tensor([[[float("nan"), 0.0]]]), 1)
+
+
+class TestGridFarthestPointSampling:
+    """The CPU grid form against the dense loop: identical picks and identical final state, bit for bit."""
+
+    @staticmethod
+    def _both(points: torch.Tensor, k: int, mask: torch.Tensor | None = None):
+        valid = torch.ones(points.shape[:2], dtype=torch.bool) if mask is None else mask
+        dense = _farthest_point_sampling(points, k, valid, "dense")
+        grid = _farthest_point_sampling(points, k, valid, "grid")
+        return dense, grid
+
+    def test_real_frames_batched_with_masks(self, frames):
+        xy = [f.target_xy[0] for f in frames.values()]
+        num = max(len(x) for x in xy)
+        points = torch.zeros(len(xy), num, 2)
+        mask = torch.zeros(len(xy), num, dtype=torch.bool)
+        for b, x in enumerate(xy):
+            points[b, : len(x)], mask[b, : len(x)] = x, True
+        mask[0, ::7] = False  # holes inside a sample too
+        (dense, dense_state), (grid, grid_state) = self._both(points, 384, mask)
+        assert torch.equal(dense, grid)
+        assert torch.equal(dense_state, grid_state)
+        for b in range(len(xy)):  # and the independent reference
+            expected = _reference_fps(points[b].double().numpy(), 96, mask[b].numpy())
+            assert grid[b, :96].tolist() == expected
+
+    def test_lattice_ties_go_to_the_lowest_index(self):
+        # Pixel centres of a shuffled lattice: many equal distances, so the tie rule decides most picks.
+        gen = torch.Generator().manual_seed(3)
+        ys, xs = torch.meshgrid(torch.arange(40.0), torch.arange(120.0), indexing="ij")
+        lattice = torch.stack([xs, ys], -1).reshape(-1, 2) + 0.5
+        points = torch.stack([lattice[torch.randperm(len(lattice), generator=gen)] for _ in range(2)])
+        (dense, dense_state), (grid, grid_state) = self._both(points, 200)
+        assert torch.equal(dense, grid) and torch.equal(dense_state, grid_state)
+        expected = _reference_fps(points[1].double().numpy(), 200, np.ones(len(lattice), dtype=bool))
+        assert grid[1].tolist() == expected
+
+    @pytest.mark.parametrize("dims", [1, 3])
+    @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+    def test_other_dimensions_and_dtypes(self, dims, dtype):
+        points = torch.rand(3, 3000, dims, generator=torch.Generator().manual_seed(4), dtype=dtype) * 100
+        (dense, dense_state), (grid, grid_state) = self._both(points, 64)
+        assert torch.equal(dense, grid) and torch.equal(dense_state, grid_state)
+
+    def test_exhausted_duplicates_and_empty_samples(self):
+        points = torch.rand(3, 2500, 2, generator=torch.Generator().manual_seed(5)) * 50
+        points[1, 1000:] = points[1, 0]  # mostly one point: distance-0 picks once the rest is taken
+        mask = torch.ones(3, 2500, dtype=torch.bool)
+        mask[0, 30:] = False  # fewer valid points than picks
+        mask[2] = False  # none
+        (dense, dense_state), (grid, grid_state) = self._both(points, 1200, mask)
+        assert torch.equal(dense, grid) and torch.equal(dense_state, grid_state)
+        public = farthest_point_sampling(points, 1200, mask)
+        assert public[0, :30].unique().numel() == 30 and bool((public[0, 30:] == public[0, 0]).all())
+        assert bool((public[2] == 0).all())
+        assert public[1].unique().numel() == 1200  # the duplicates are distinct indices
+
+    def test_uneven_spread_falls_back_to_dense(self):
+        points = torch.zeros(1, 4000, 2)
+        points[0, :3999] = torch.rand(3999, 2, generator=torch.Generator().manual_seed(6))
+        points[0, 3999] = 1e6  # one far point: every other point in one cell
+        (dense, dense_state), (grid, grid_state) = self._both(points, 50)
+        assert torch.equal(dense, grid) and torch.equal(dense_state, grid_state)
+
+    def test_public_function_uses_the_same_rule(self, frames):
+        xy = frames["000000"].target_xy.expand(2, -1, -1)
+        valid = torch.ones(xy.shape[:2], dtype=torch.bool)
+        assert torch.equal(farthest_point_sampling(xy, 128), _farthest_point_sampling(xy, 128, valid, "dense")[0])
+
+    def test_bad_method(self):
+        with pytest.raises(ValueError, match="method"):
+            _farthest_point_sampling(torch.rand(1, 5, 2), 2, torch.ones(1, 5, dtype=torch.bool), "fast")
