@@ -1,8 +1,9 @@
 """The ``fuseseg`` command line: ``train``, ``evaluate``, ``infer``, ``bench``, ``rgb-lookup``, ``demo``.
 
 Every subcommand prints its options with their defaults under ``--help``. User errors (a bad configuration, a
-missing file, an unusable checkpoint) end with one ``fuseseg <command>: error: ...`` line and exit status 2;
-an interrupted run exits with 130 after saying where its last checkpoint is.
+missing file, an unusable checkpoint, a refused write) end with one ``fuseseg <command>: error: ...`` line and
+exit status 2; an interrupted run exits with 130 after saying where its last checkpoint is; ``infer`` over a
+folder writes every good frame and exits with 1 after listing the frames that failed.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ if TYPE_CHECKING:  # the CLI imports torch and the engine lazily, so that --help
 
 __all__ = ["build_parser", "main"]
 
+EXIT_FRAMES_FAILED = 1
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
 
@@ -96,6 +98,15 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="CHECKPOINT",
         help="continue a run: from CHECKPOINT, or from OUT_DIR/last.pt when no path is given",
+    )
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace the run in OUT_DIR (its checkpoints and logs are deleted)"
+    )
+    p.add_argument(
+        "--allow-changed",
+        action="store_true",
+        help="with --resume: continue although training keys (lr, seed, data, batch size, ...) differ from the "
+        "checkpoint's; every change is applied and recorded in OUT_DIR/changes.jsonl",
     )
     p.add_argument("--print-config", action="store_true", help="print the resolved, commented configuration and exit")
 
@@ -180,6 +191,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
 
     p = sub.add_parser(
+        "convert-checkpoint",
+        help="convert a checkpoint of the first format (a plain pickle) into the current, verifiable one",
+        formatter_class=_Formatter,
+        description="Reads a fuseseg-checkpoint-v1 file with torch's restricted unpickler (only tensors and the "
+        "numpy arrays of its RNG states: nothing in it can run) and writes it as a checksummed checkpoint.",
+    )
+    p.add_argument("source", type=Path, help="the old checkpoint")
+    p.add_argument("target", type=Path, help="the new checkpoint (a new file)")
+
+    p = sub.add_parser(
         "demo",
         help="the whole system on synthetic data in under 10 minutes (no data set needed)",
         formatter_class=_Formatter,
@@ -215,7 +236,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 raise FileNotFoundError(f"--resume: no checkpoint {Path(cfg.train.out_dir) / 'last.pt'}")
         elif args.resume:
             resume = Path(args.resume)
-        trainer = Trainer(cfg, world, resume)
+        trainer = Trainer(cfg, world, resume, overwrite=args.overwrite, allow_changed=args.allow_changed)
         if world.is_main:
             where = f"{world.world_size} processes" if world.distributed else str(world.device)
             start = f" from step {trainer.step}" if resume else ""
@@ -253,19 +274,13 @@ def _checkpoint_config(path: Path, config: str | None, overrides: Sequence[str])
 
 def _load_trained(ckpt: dict[str, Any], cfg: Config, path: Path, device: torch.device) -> torch.nn.Module:
     """The checkpoint's model, checked against the configuration, in eval mode on ``device``."""
-    from fuseseg.engine.checkpoint import CheckpointError
-    from fuseseg.engine.modeling import build_from_config
-    from fuseseg.engine.trainer import check_compatible
+    from fuseseg.engine.checkpoint import model_from_checkpoint
 
     # The warp has no parameters: evaluating with other control points or warp options is allowed, and said.
-    for note in check_compatible(ckpt, cfg, path, warp_may_differ=True):
+    model, notes = model_from_checkpoint(ckpt, cfg, path, device, warp_may_differ=True)
+    for note in notes:
         print(f"fuseseg: {note}", file=sys.stderr)
-    model = build_from_config(cfg.model)
-    try:
-        model.load_state_dict(ckpt["model"])
-    except RuntimeError as e:
-        raise CheckpointError(f"checkpoint {path} does not fit a {ckpt['variant']} model: {e}") from e
-    return model.to(device).eval()
+    return model
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
@@ -293,7 +308,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 def _cmd_infer(args: argparse.Namespace) -> int:
     from fuseseg.engine.distributed import resolve_device
-    from fuseseg.engine.infer import Frame, find_frames, infer_frame, load_model
+    from fuseseg.engine.infer import Frame, find_frames, infer_frame, infer_frames, load_model
 
     if args.input is not None:
         if any(x is not None for x in (args.velodyne, args.image, args.calib)):
@@ -309,11 +324,22 @@ def _cmd_infer(args: argparse.Namespace) -> int:
     with warnings.catch_warnings():
         warnings.simplefilter("always")
         model, cfg = load_model(args.checkpoint, args.variant, device)
-    for frame in frames:
-        info = infer_frame(model, cfg, frame, args.out, device, pictures=not args.no_pictures)
+
+    def report(frame: Frame, info: dict[str, Any]) -> None:
         names = ("unknown", "car", "pedestrian", "cyclist")
         counts = ", ".join(f"{n} {c}" for n, c in zip(names, info["class_counts"]))
-        print(f"{frame.stem}: {info['points']} points ({counts}) -> {info['labels']}")
+        print(f"{frame.stem}: {info['points']} points ({counts}) -> {info['labels']}", flush=True)
+
+    if args.input is None:  # one frame: its error is the command's error
+        report(frames[0], infer_frame(model, cfg, frames[0], args.out, device, pictures=not args.no_pictures))
+        return 0
+    failures = infer_frames(model, cfg, frames, args.out, device, pictures=not args.no_pictures, report=report)
+    for failure in failures:
+        print(f"fuseseg infer: failed: {failure.frame.velodyne}: {failure.reason}", file=sys.stderr)
+    if failures:
+        print(f"fuseseg infer: {len(failures)} of {len(frames)} frames failed (listed above); the other "
+              f"{len(frames) - len(failures)} were written", file=sys.stderr)  # fmt: skip
+        return EXIT_FRAMES_FAILED
     return 0
 
 
@@ -344,11 +370,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     table = format_bench(rows, device_name(device))
     print(table, end="")
     if args.out:
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "bench.md").write_text(table)
+        from fuseseg.engine.atomic import write_text
+
+        write_text(args.out / "bench.md", table)
         settings = {k: str(v) for k, v in vars(args).items() if k != "func"}
-        (args.out / "bench.json").write_text(json.dumps({"device": device_name(device), "args": settings,
-                                                          "rows": rows}, indent=2))  # fmt: skip
+        write_text(args.out / "bench.json", json.dumps({"device": device_name(device), "args": settings,
+                                                        "rows": rows}, indent=2))  # fmt: skip
     return 0
 
 
@@ -382,6 +409,13 @@ def _cmd_rgb_lookup(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_convert_checkpoint(args: argparse.Namespace) -> int:
+    from fuseseg.engine.checkpoint import convert_checkpoint
+
+    print(f"written: {convert_checkpoint(args.source, args.target)}")
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from fuseseg.demo import run_demo
 
@@ -395,6 +429,7 @@ _COMMANDS = {
     "infer": _cmd_infer,
     "bench": _cmd_bench,
     "rgb-lookup": _cmd_rgb_lookup,
+    "convert-checkpoint": _cmd_convert_checkpoint,
     "demo": _cmd_demo,
 }
 
@@ -406,6 +441,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     checkpoints and invalid values. Anything else is a bug and propagates with its traceback.
     """
     from fuseseg.config import ConfigError
+    from fuseseg.engine.atomic import OutputError
     from fuseseg.engine.checkpoint import CheckpointError
     from fuseseg.engine.trainer import TrainingError
 
@@ -413,7 +449,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return _COMMANDS[args.command](args)
-    except (ConfigError, CheckpointError, FileNotFoundError, TrainingError, ValueError) as e:
+    except (ConfigError, CheckpointError, FileNotFoundError, TrainingError, ValueError, OutputError) as e:
         print(f"fuseseg {args.command}: error: {e}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

@@ -124,6 +124,7 @@ def _loss_curve(out: Path, runs: dict[str, Path]) -> Path:
 def run_demo(out: str | Path = "demo_out", budget_min: float = 9.0, quick: bool = False) -> dict[str, Any]:
     """Run the demo; see the module docstring. Returns the evaluation rows and the wall time."""
     from fuseseg.config import load_config
+    from fuseseg.engine.checkpoint import load_checkpoint
     from fuseseg.engine.data import build_dataset
     from fuseseg.engine.evaluate import evaluate_model
     from fuseseg.engine.metrics import write_results
@@ -162,7 +163,7 @@ def run_demo(out: str | Path = "demo_out", budget_min: float = 9.0, quick: bool 
         if result.status != "finished":
             _say(f"      stopped at step {result.step} ({result.status}): the machine is slower than budgeted")
         model = build_from_config(cfg.model)
-        model.load_state_dict(torch.load(run_dir / "last.pt", weights_only=False)["model"])
+        model.load_state_dict(load_checkpoint(run_dir / "last.pt")["model"])  # verified, runs no code
         models[variant], runs[variant] = model.eval(), run_dir
         ev = evaluate_model(model, val, batch_size=cfg.eval.batch_size)
         s = ev["all"].summary()

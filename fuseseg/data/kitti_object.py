@@ -21,8 +21,9 @@ import torch
 from torch.utils.data import Dataset
 
 from fuseseg.data.boxes import KITTI_CLASS_MAP, Boxes3D, label_points, read_kitti_labels
-from fuseseg.data.kitti_io import check_image_size, read_image, read_velodyne
+from fuseseg.data.kitti_io import read_image, read_velodyne
 from fuseseg.data.sample import IGNORE_INDEX, Sample, Transform, build_sample
+from fuseseg.data.validation import check_frame
 from fuseseg_geo import LidarCameraCalibration, RangeProjector
 
 __all__ = ["KittiObjectDataset"]
@@ -127,7 +128,7 @@ class KittiObjectDataset(Dataset[Sample]):
         calibration = self.calibration(index)
         points = read_velodyne(paths["velodyne"])
         image = read_image(paths["image_2"])
-        check_image_size(image, calibration.p_rect, paths["image_2"], tolerance=self.image_size_tolerance)
+        check_frame(image, calibration, paths["image_2"], paths["calib"], tolerance=self.image_size_tolerance)
         if self.with_labels:
             boxes = self.boxes(index, calibration)
             point_labels = label_points(points, boxes, self.class_map, source=str(paths["label_2"]))

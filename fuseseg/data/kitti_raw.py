@@ -29,10 +29,11 @@ from pathlib import Path
 from torch.utils.data import Dataset
 
 from fuseseg.data.boxes import KITTI_CLASS_MAP, Boxes3D, label_points
-from fuseseg.data.kitti_io import check_image_size, read_image, read_velodyne
+from fuseseg.data.kitti_io import read_image, read_velodyne
 from fuseseg.data.sample import Sample, Transform, build_sample
 from fuseseg.data.splits import RawFrameId, parse_frame_name, read_split_file, split_names
 from fuseseg.data.tracklets import Tracklet, boxes_at_frame, read_tracklets
+from fuseseg.data.validation import check_frame
 from fuseseg_geo import LidarCameraCalibration, RangeProjector, read_calibration_file
 
 __all__ = ["KittiRawDataset", "raw_frame_paths"]
@@ -160,7 +161,7 @@ class KittiRawDataset(Dataset[Sample]):
         calibration, stated_size = self._calibration(paths)
         points = read_velodyne(paths["velodyne"])
         image = read_image(paths["image"])
-        check_image_size(image, calibration.p_rect, paths["image"], expected_size=stated_size)
+        check_frame(image, calibration, paths["image"], paths["cam_to_cam"], expected_size=stated_size)
         point_labels = label_points(points, self.boxes(index), self.class_map, source=str(paths["tracklets"]))
         try:
             sample = build_sample(points, point_labels, image, calibration, projector=self.projector, name=frame.name)

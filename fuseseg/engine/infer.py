@@ -9,11 +9,18 @@ prediction) and ``<stem>.image.png`` (the predicted classes of the points drawn 
 Inputs: one frame (``--velodyne``, ``--image``, ``--calib``) or a folder in the KITTI object layout
 (``velodyne/``, ``image_2/``, ``calib/``, possibly under ``training/`` or ``testing/``). A KITTI raw calibration is
 accepted too: ``--calib .../calib_cam_to_cam.txt`` with ``calib_velo_to_cam.txt`` beside it.
+
+Every frame passes the data sets' checks (:func:`fuseseg.data.validation.check_frame`: the image fits the
+calibration, the calibration can project), and a prediction that is not finite is refused, so a bad frame is an
+error naming its file, never labels computed from wrong correspondences. Over a folder, :func:`infer_frames`
+predicts every good frame, collects the bad ones (file and reason) and reports them at the end. Outputs are
+written atomically (:mod:`fuseseg.engine.atomic`): a killed run leaves each file either as it was or complete.
 """
 
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,7 +34,8 @@ from fuseseg.engine.checkpoint import load_checkpoint
 from fuseseg.engine.data import drop_points, scale_sample_image
 from fuseseg.engine.modeling import build_from_config, model_inputs, seed_everything
 
-__all__ = ["Frame", "find_frames", "infer_frame", "load_model", "read_frame"]
+__all__ = ["FRAME_ERRORS", "Frame", "FrameFailure", "find_frames", "infer_frame", "infer_frames", "load_model",
+           "read_frame"]  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -46,8 +54,11 @@ class Frame:
 def find_frames(folder: Path) -> list[Frame]:
     """Frames of a KITTI-object-style folder (``velodyne/``, ``image_2/``, ``calib/``; or ``training/`` above).
 
+    A frame that lacks its image or calibration is listed all the same: predicting it fails with the missing
+    file named, and :func:`infer_frames` reports it among the failed frames.
+
     Raises:
-        FileNotFoundError: no ``velodyne/*.bin`` found, or a frame lacks its image or calibration.
+        FileNotFoundError: the folder or its ``velodyne/*.bin`` sweeps are missing.
     """
     folder = Path(folder)
     if not folder.is_dir():
@@ -57,16 +68,10 @@ def find_frames(folder: Path) -> list[Frame]:
             break
     else:
         raise FileNotFoundError(f"{folder} holds no velodyne/ folder (expected the KITTI object layout)")
-    frames, missing = [], []
-    for bin_path in sorted((base / "velodyne").glob("*.bin")):
-        image, calib = base / "image_2" / f"{bin_path.stem}.png", base / "calib" / f"{bin_path.stem}.txt"
-        absent = [str(p) for p in (image, calib) if not p.is_file()]
-        if absent:
-            missing.append(f"{bin_path.stem}: {', '.join(absent)}")
-        else:
-            frames.append(Frame(bin_path, image, calib))
-    if missing:
-        raise FileNotFoundError(f"{len(missing)} frames lack files: " + "; ".join(missing[:3]))
+    frames = [
+        Frame(bin_path, base / "image_2" / f"{bin_path.stem}.png", base / "calib" / f"{bin_path.stem}.txt")
+        for bin_path in sorted((base / "velodyne").glob("*.bin"))
+    ]
     if not frames:
         raise FileNotFoundError(f"no .bin sweeps in {base / 'velodyne'}")
     return frames
@@ -90,6 +95,7 @@ def read_frame(frame: Frame, cfg: Config) -> dict[str, Any]:
     """The sample of a frame (unlabelled), projected as the model's configuration says."""
     from fuseseg.data import IGNORE_INDEX, build_sample
     from fuseseg.data.kitti_io import read_image, read_velodyne
+    from fuseseg.data.validation import check_frame
     from fuseseg_geo import RangeProjector
 
     for p in (frame.velodyne, frame.image):
@@ -98,6 +104,7 @@ def read_frame(frame: Frame, cfg: Config) -> dict[str, Any]:
     points = read_velodyne(frame.velodyne)
     image = read_image(frame.image)
     calib = read_calibration(frame.calib)
+    check_frame(image, calib, frame.image, frame.calib)
     projector = RangeProjector(64, cfg.data.range_width, tuple(cfg.data.fov_deg), mode="beam")
     labels = torch.full((points.shape[0],), IGNORE_INDEX, dtype=torch.int64)
     sample = build_sample(points, labels, image, calib, projector=projector, name=frame.stem)
@@ -112,7 +119,7 @@ def load_model(
     Raises:
         CheckpointError: unreadable checkpoint, or ``variant`` given and different from the checkpoint's.
     """
-    from fuseseg.engine.checkpoint import CheckpointError
+    from fuseseg.engine.checkpoint import CheckpointError, model_from_checkpoint
 
     if checkpoint is not None:
         ckpt = load_checkpoint(checkpoint, map_location="cpu")
@@ -121,11 +128,7 @@ def load_model(
                 f"--variant {variant} but checkpoint {checkpoint} holds a {ckpt['variant']!r} model; drop --variant"
             )
         cfg = config_from_dict(ckpt["config"], f" (in the configuration stored in {checkpoint})")
-        model = build_from_config(cfg.model)
-        try:
-            model.load_state_dict(ckpt["model"])
-        except RuntimeError as e:
-            raise CheckpointError(f"checkpoint {checkpoint} does not fit a {cfg.model.variant} model: {e}") from e
+        model, _ = model_from_checkpoint(ckpt, cfg, checkpoint, device)
     else:
         if variant is None:
             raise ValueError("give --checkpoint PATH or --variant NAME")
@@ -143,6 +146,9 @@ def predict(model: nn.Module, sample: dict[str, Any], device: torch.device) -> t
 
     batch = collate([drop_points(sample)])  # type: ignore[arg-type]
     logits = model(**model_inputs(batch, device, model))
+    if not bool(torch.isfinite(logits).all()):  # argmax of NaN is class 0 everywhere: labels that look valid
+        bad = int((~torch.isfinite(logits)).sum())
+        raise ValueError(f"the model's output holds {bad} NaN / infinite values for this frame; no labels written")
     pixels = logits.argmax(1)[0].cpu()
     pixel = sample["point_pixel"]
     has = pixel[:, 0] >= 0
@@ -160,13 +166,14 @@ def infer_frame(
         The paths written and the class counts.
     """
     from fuseseg.engine import viz
+    from fuseseg.engine.atomic import write_with
 
     sample = read_frame(frame, cfg)
     pixels, per_point = predict(model, sample, device)
     out = Path(out_dir) if out_dir is not None else frame.velodyne.parent
-    out.mkdir(parents=True, exist_ok=True)
     label_path = out / f"{frame.stem}.label.npy"
-    np.save(label_path, per_point.astype(np.int64))
+    labels = per_point.astype(np.int64)
+    write_with(label_path, lambda f: np.save(f, labels))
     written = {"labels": label_path}
     if pictures:
         mask = sample["mask"].numpy()
@@ -184,3 +191,57 @@ def infer_frame(
         written["image_png"] = viz.save_png(out / f"{frame.stem}.image.png", viz.stack([img, viz.legend(img.shape[1])]))
     counts = np.bincount(per_point, minlength=4).tolist()
     return {"frame": frame.stem, "points": int(per_point.shape[0]), "class_counts": counts, **written}
+
+
+#: The errors that make one frame fail (bad or missing input, a refused write) without stopping a folder.
+FRAME_ERRORS: tuple[type[BaseException], ...] = (ValueError, OSError)
+
+
+@dataclass(frozen=True)
+class FrameFailure:
+    """A frame that could not be predicted, and why."""
+
+    frame: Frame
+    reason: str
+
+
+def infer_frames(
+    model: nn.Module,
+    cfg: Config,
+    frames: list[Frame],
+    out_dir: Path | None,
+    device: torch.device,
+    pictures: bool = True,
+    report: Callable[[Frame, dict[str, Any]], None] | None = None,
+) -> list[FrameFailure]:
+    """Predict every frame; a bad frame is recorded and the next one goes on.
+
+    Args:
+        report: called with each predicted frame and what :func:`infer_frame` returned.
+
+    Returns:
+        The frames that failed (empty when all succeeded).
+
+    Raises:
+        OutputError: an output folder refuses every write (a full disk or read-only folder fails every frame
+            alike: it stops at the first one instead of failing them all).
+    """
+    from fuseseg.engine.atomic import OutputError, clean_stale_temporaries
+
+    failures: list[FrameFailure] = []
+    cleaned: set[Path] = set()
+    for frame in frames:
+        folder = Path(out_dir) if out_dir is not None else frame.velodyne.parent
+        if folder not in cleaned:
+            cleaned.add(folder)
+            clean_stale_temporaries(folder)
+        try:
+            info = infer_frame(model, cfg, frame, out_dir, device, pictures=pictures)
+        except OutputError:
+            raise
+        except FRAME_ERRORS as error:
+            failures.append(FrameFailure(frame, str(error).splitlines()[0] if str(error) else type(error).__name__))
+            continue
+        if report is not None:
+            report(frame, info)
+    return failures

@@ -167,9 +167,10 @@ def format_table(rows: Sequence[Mapping[str, Any]], title: str | None = None, ru
 
 def write_results(out_dir: str | Path, stem: str, rows: Sequence[Mapping[str, Any]], title: str | None = None) -> str:
     """Write ``<stem>.md`` (the table) and ``<stem>.json`` (every number) to ``out_dir``; return the table."""
+    from fuseseg.engine.atomic import write_text  # each file complete or as it was, also when killed
+
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     table = format_table(rows, title, runtime=any(r.get("ms") is not None for r in rows))
-    (out / f"{stem}.md").write_text(table)
-    (out / f"{stem}.json").write_text(json.dumps({"title": title, "rows": list(rows)}, indent=2, default=float))
+    write_text(out / f"{stem}.md", table)
+    write_text(out / f"{stem}.json", json.dumps({"title": title, "rows": list(rows)}, indent=2, default=float))
     return table

@@ -11,18 +11,33 @@ them. On CPU with deterministic kernels, N steps in one go and N/2 + resume + N/
 Stopping: the first Ctrl-C (SIGINT) finishes the current step, writes a checkpoint and exits with status 130; a
 second one aborts at once. Checkpoint writes are atomic, so either way the last good checkpoint stays intact.
 
+Guarded runs: a folder that holds a run is continued only with ``resume`` and replaced only with ``overwrite``;
+while a trainer lives, it holds the folder's lock (:mod:`fuseseg.engine.run_folder`), so a second process
+cannot write the same folder. Resuming refuses a configuration that differs from the checkpoint's in any key
+that shapes the training (:data:`RESUME_FREE_KEYS` may change: the length of the run, logging, threads, ...)
+unless ``allow_changed``; then every changed key is recorded in ``changes.jsonl`` and in the checkpoint, and
+applied: a new learning rate, momentum, weight decay or schedule takes effect from the resumed step on (the
+schedule's decays so far are kept), another optimiser starts with a fresh state, another batch size, data set
+or process count continues the epoch after the frames already seen (the rest of the epoch when fewer than a
+batch remain), another seed orders the epochs from here on.
+
 Files in ``train.out_dir``: ``config.yaml`` (the resolved configuration), ``last.pt`` (latest checkpoint),
 ``best.pt`` (best validation mean IoU), ``metrics.jsonl`` and ``metrics.csv`` (one record per epoch),
-``steps.jsonl`` (loss, learning rate and throughput every ``log_every`` steps: the loss curve).
+``steps.jsonl`` (loss, learning rate and throughput every ``log_every`` steps: the loss curve), ``changes.jsonl``
+(keys changed at a resume). Every file but the appended logs is written atomically; a log line cut short by a
+kill is dropped (and said) when the run resumes.
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import signal
+import sys
 import time
+import weakref
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,8 +47,17 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
-from fuseseg.config import WARP_KEYS, Config, ModelConfig, config_to_dict, dump_yaml
-from fuseseg.engine.checkpoint import CheckpointError, capture_rng, load_checkpoint, restore_rng, save_checkpoint
+from fuseseg.config import Config, config_to_dict, dump_yaml
+from fuseseg.engine.atomic import append_line, clean_stale_temporaries, write_text
+from fuseseg.engine.checkpoint import (
+    WARP_ONLY_KEYS,
+    CheckpointError,
+    capture_rng,
+    check_compatible,
+    load_checkpoint,
+    restore_rng,
+    save_checkpoint,
+)
 from fuseseg.engine.data import build_dataset
 from fuseseg.engine.distributed import World, all_reduce_sum
 from fuseseg.engine.evaluate import evaluate_model
@@ -45,8 +69,9 @@ from fuseseg.engine.modeling import (
     seed_everything,
     set_deterministic,
 )
+from fuseseg.engine.run_folder import RunFolderError, RunLock, check_run_folder, clear_run
 
-__all__ = ["EPOCH_FIELDS", "TrainResult", "Trainer", "TrainingError", "check_compatible"]
+__all__ = ["EPOCH_FIELDS", "RESUME_FREE_KEYS", "TrainResult", "Trainer", "TrainingError", "changed_keys"]
 
 #: Columns of metrics.csv (and keys of every metrics.jsonl record).
 EPOCH_FIELDS = (
@@ -63,8 +88,53 @@ EPOCH_FIELDS = (
 )
 
 
+#: Keys a resumed run may change freely: how long it runs, what it logs and where, how it loads and evaluates.
+RESUME_FREE_KEYS = frozenset(
+    {
+        "train.steps",
+        "train.max_time_s",
+        "train.progress",
+        "train.log_every",
+        "train.checkpoint_every",
+        "train.eval_every_epochs",
+        "train.threads",
+        "train.device",
+        "train.out_dir",
+        "data.num_workers",
+        "data.cache",
+        "data.cache_dir",
+        "eval.batch_size",
+        "eval.only_in_image",
+    }
+)
+# Checked by check_compatible (the weights depend on them, or the warp that was trained with): never "allowed".
+_MODEL_KEYS = frozenset(f"model.{k}" for k in ("variant", "crf", "crf_iterations", *WARP_ONLY_KEYS))
+
+
 class TrainingError(RuntimeError):
     """Training cannot go on (e.g. the loss became non-finite)."""
+
+
+def _flatten(values: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in values.items():
+        if isinstance(value, dict) and key != "synthetic_options":
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def changed_keys(stored: dict[str, Any], cfg: Config) -> dict[str, tuple[Any, Any]]:
+    """``{key: (checkpoint's value, configuration's value)}`` for every key that shapes the training and differs.
+
+    Keys of :data:`RESUME_FREE_KEYS` and the model keys :func:`~fuseseg.engine.checkpoint.check_compatible`
+    judges are left out; a key the checkpoint's configuration does not hold (written before it existed) is too.
+    """
+    old, new = _flatten(stored), _flatten(config_to_dict(cfg))
+    skip = RESUME_FREE_KEYS | _MODEL_KEYS
+    norm = lambda v: list(v) if isinstance(v, tuple) else v  # noqa: E731  # YAML / JSON give lists
+    return {k: (old[k], new[k]) for k in new if k in old and k not in skip and norm(old[k]) != norm(new[k])}
 
 
 @dataclass
@@ -86,53 +156,13 @@ class _BatchSampler(Sampler[list[int]]):
         self.sampler, self.batch_size, self.start = sampler, batch_size, start
 
     def __len__(self) -> int:
-        return len(self.sampler) // self.batch_size - self.start  # type: ignore[arg-type]
+        return max(0, len(self.sampler) // self.batch_size - self.start)  # type: ignore[arg-type]
 
     def __iter__(self) -> Iterator[list[int]]:
         order = list(self.sampler)
         full = len(order) // self.batch_size  # drop the last incomplete batch: every step sees a full batch
         for b in range(self.start, full):
             yield order[b * self.batch_size : (b + 1) * self.batch_size]
-
-
-#: Model keys that only shape the parameter-free warp: an evaluation may change them (the miniature's Table 3 does).
-WARP_ONLY_KEYS = ("num_control_points", "spline_order", *WARP_KEYS)
-
-
-def check_compatible(checkpoint: dict[str, Any], cfg: Config, path: Path, warp_may_differ: bool = False) -> list[str]:
-    """Refuse a checkpoint of another model than the configuration asks for.
-
-    Args:
-        checkpoint: a loaded checkpoint.
-        cfg: the configuration that is to use it.
-        path: its file, for the messages.
-        warp_may_differ: accept other values of :data:`WARP_ONLY_KEYS` (the warp has no parameters, so the weights
-            load either way): evaluating a model with another warp is an experiment, resuming its training is not.
-
-    Returns:
-        One line per accepted difference (empty when ``warp_may_differ`` is false or nothing differs).
-    """
-    stored = checkpoint["config"]["model"]
-    if checkpoint["variant"] != cfg.model.variant:
-        raise CheckpointError(
-            f"checkpoint {path} holds a {checkpoint['variant']!r} model but the configuration asks for "
-            f"{cfg.model.variant!r}: set model.variant={checkpoint['variant']} or start a new run (another out_dir)"
-        )
-    defaults = ModelConfig()
-    notes = []
-    for key in ("num_control_points", "spline_order", "crf", "crf_iterations", *WARP_KEYS):
-        # A checkpoint written before a key existed was trained with its default (the warp options: the paper's).
-        value = stored.get(key, getattr(defaults, key)) if key in WARP_KEYS else stored.get(key)
-        wanted = getattr(cfg.model, key)
-        if value == wanted:
-            continue
-        if warp_may_differ and key in WARP_ONLY_KEYS:
-            notes.append(f"checkpoint {path} was trained with model.{key}={value!r}; using {wanted!r}")
-            continue
-        raise CheckpointError(
-            f"checkpoint {path} was trained with model.{key}={value!r}, the configuration says {wanted!r}"
-        )
-    return notes
 
 
 def _unwrap(model: nn.Module) -> nn.Module:
@@ -146,12 +176,42 @@ class Trainer:
         cfg: the configuration.
         world: the torchrun world (one process by default).
         resume: continue from this checkpoint (``True``: ``out_dir/last.pt``).
+        overwrite: replace the run in ``out_dir`` (its checkpoints and logs are deleted).
+        allow_changed: resume although training keys differ from the checkpoint's (recorded; see the module
+            docstring).
+
+    Raises:
+        RunFolderError: ``out_dir`` holds a run and neither ``resume`` nor ``overwrite`` is set, or another
+            process is writing it.
+        CheckpointError: the checkpoint cannot be resumed with this configuration (the message names every
+            differing key).
     """
 
-    def __init__(self, cfg: Config, world: World | None = None, resume: Path | bool | None = None) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        world: World | None = None,
+        resume: Path | bool | None = None,
+        *,
+        overwrite: bool = False,
+        allow_changed: bool = False,
+    ) -> None:
         self.cfg = cfg
         self.world = world or World()
         self.out_dir = Path(cfg.train.out_dir)
+        self.allow_changed = allow_changed
+        self.changes: list[dict[str, Any]] = []
+        self._lock = RunLock(self.out_dir)
+        self._take_folder(bool(resume), overwrite)
+        try:
+            self._set_up(resume)
+        except BaseException:
+            self.close()  # nothing was trained: the folder is free again at once
+            raise
+
+    # ------------------------------------------------------------------------------------------------ set-up
+    def _set_up(self, resume: Path | bool | None) -> None:
+        cfg = self.cfg
         if cfg.train.batch_size % self.world.world_size:
             raise ValueError(
                 f"train.batch_size {cfg.train.batch_size} is not divisible by the {self.world.world_size} processes"
@@ -208,7 +268,36 @@ class Trainer:
         if resume:
             self._resume(self.out_dir / "last.pt" if resume is True else Path(resume))
 
-    # ------------------------------------------------------------------------------------------------ set-up
+    def _take_folder(self, resume: bool, overwrite: bool) -> None:
+        """The guard and the lock (rank 0 locks; every rank stops if it could not)."""
+        check_run_folder(self.out_dir, resume, overwrite)
+        error: RunFolderError | None = None
+        if self.world.is_main:
+            try:
+                self._lock.acquire()
+            except RunFolderError as e:
+                error = e
+        if self._agree(error is not None):
+            raise error or RunFolderError(f"rank 0 could not lock {self.out_dir}")
+        weakref.finalize(self, self._lock.release)  # a trainer dropped without fit() frees the folder too
+        if not self.world.is_main:
+            return
+        if self._lock.took_over:
+            info = self._lock.took_over
+            print(f"fuseseg: {self.out_dir}: took over the lock of process {info.get('pid')} (no longer running)",
+                  file=sys.stderr)  # fmt: skip
+        for path in clean_stale_temporaries(self.out_dir):
+            print(f"fuseseg: removed {path} (left by an interrupted write)", file=sys.stderr)
+        if overwrite:
+            removed = clear_run(self.out_dir)
+            if removed:
+                print(f"fuseseg: --overwrite: deleted {', '.join(p.name for p in removed)} in {self.out_dir}",
+                      file=sys.stderr)  # fmt: skip
+
+    def close(self) -> None:
+        """Release the run folder (also done at the end of :meth:`fit` and when the trainer is collected)."""
+        self._lock.release()
+
     def _has_val(self) -> bool:
         if self.cfg.data.source == "synthetic":
             return self.cfg.data.synthetic_val_samples > 0
@@ -227,45 +316,115 @@ class Trainer:
         for key in ("optimizer", "scheduler", "step", "epoch", "batch_in_epoch", "rng"):
             if key not in ckpt:
                 raise CheckpointError(f"checkpoint {path} cannot resume training: it lacks {key!r} (an export?)")
+        changed = changed_keys(ckpt["config"], self.cfg)
+        stored_world = int(ckpt.get("world_size", 1))
+        if stored_world != self.world.world_size:
+            changed["processes (torchrun)"] = (stored_world, self.world.world_size)
+        fresh_optimizer = not self._optimizer_state_fits(ckpt["optimizer"])
+        if fresh_optimizer and "optim.name" not in changed:
+            changed["optimizer state"] = ("of another optimiser", self.cfg.optim.name)
+        if changed and not self.allow_changed:
+            listed = ", ".join(f"{k} ({a!r} -> {b!r})" for k, (a, b) in changed.items())
+            raise CheckpointError(
+                f"cannot resume from {path}: the configuration differs from the run's in {listed}. Resume with the "
+                f"run's values (its configuration is in the checkpoint and in {self.out_dir / 'config.yaml'}), or "
+                "pass --allow-changed to continue with the new ones (each change is recorded in changes.jsonl)"
+            )
         _unwrap(self.model).load_state_dict(ckpt["model"])
-        self.optimizer.load_state_dict(ckpt["optimizer"])
+        if not fresh_optimizer:
+            self.optimizer.load_state_dict(ckpt["optimizer"])
         self.scheduler.load_state_dict(ckpt["scheduler"])
-        if "scaler" in ckpt:
+        if ckpt.get("scaler"):  # empty when saved without fp16 autocast
             self.scaler.load_state_dict(ckpt["scaler"])
         self.step, self.epoch, self.batch_in_epoch = int(ckpt["step"]), int(ckpt["epoch"]), int(ckpt["batch_in_epoch"])
         self.epoch_loss = list(ckpt.get("epoch_loss", [0.0, 0]))
         self.best = float(ckpt.get("best", -math.inf))
         self.history = list(ckpt.get("history", []))
+        self.changes = list(ckpt.get("changes", []))
         # Each process restores its own generators (dropout masks differ per rank and must continue as they were).
         rng = ckpt["rng"]
-        restore_rng(rng[self.world.rank] if isinstance(rng, list) else rng)
+        restore_rng(rng[min(self.world.rank, len(rng) - 1)] if isinstance(rng, list) else rng)
         self.last_checkpoint = path
+        notes: list[str] = []
+        if changed:
+            notes = self._apply_changes(ckpt, changed, fresh_optimizer)
+            record = {"step": self.step, "checkpoint": str(path), "changed": {k: list(v) for k, v in changed.items()},
+                      "notes": notes}  # fmt: skip
+            self.changes.append(record)
         if self.world.is_main:
             self._trim_logs()
+            if changed:
+                append_line(self.out_dir / "changes.jsonl", json.dumps(record, default=str))
+                for key, (a, b) in changed.items():
+                    print(f"fuseseg: resuming with {key} {a!r} -> {b!r} (--allow-changed; recorded)", file=sys.stderr)
+                for note in notes:
+                    print(f"fuseseg: {note}", file=sys.stderr)
+
+    def _optimizer_state_fits(self, state: dict[str, Any]) -> bool:
+        """Whether a stored optimiser state is one of this optimiser (SGD's has momentum, AdamW's betas)."""
+        groups = state.get("param_groups") or [{}]
+        ours = self.optimizer.param_groups
+        return len(groups) == len(ours) and all(set(g) == set(o) for g, o in zip(groups, ours))
+
+    def _apply_changes(self, ckpt: dict[str, Any], changed: dict[str, Any], fresh_optimizer: bool) -> list[str]:
+        """Make the resumed state follow the new configuration (see the module docstring); returns what was done."""
+        o, notes = self.cfg.optim, []
+        if fresh_optimizer:
+            was = ckpt["config"]["optim"].get("name", "another optimiser")
+            notes.append(f"the optimiser's state (momentum / moments) starts fresh: the run used {was}")
+        for group in self.optimizer.param_groups:
+            group["weight_decay"] = o.weight_decay
+            if "momentum" in group:
+                group["momentum"] = o.momentum
+            if "betas" in group:
+                group["betas"] = tuple(o.betas)
+        # The schedule: the new base rate and decay, with the decays due by this step (StepLR's closed form).
+        self.scheduler.step_size, self.scheduler.gamma = o.lr_step, o.lr_gamma
+        self.scheduler.base_lrs = [o.lr for _ in self.optimizer.param_groups]
+        rate = o.lr * o.lr_gamma ** (self.scheduler.last_epoch // o.lr_step)
+        for group in self.optimizer.param_groups:
+            group["lr"] = rate
+        self.scheduler._last_lr = [rate for _ in self.optimizer.param_groups]  # what get_last_lr() reports
+        old_batch = int(ckpt["config"]["train"]["batch_size"])
+        if any(k.startswith(("data.", "train.batch_size", "processes")) for k in changed) or "seed" in changed:
+            seen = self.batch_in_epoch * old_batch  # frames of this epoch already trained on, counted globally
+            batch = -(-seen // self.cfg.train.batch_size)  # the next batch that holds no frame seen this epoch
+            if batch >= self.steps_per_epoch:
+                notes.append(f"epoch {self.epoch + 1} ends here: fewer than a batch of its frames remain")
+                self.epoch, self.batch_in_epoch, self.epoch_loss = self.epoch + 1, 0, [0.0, 0]
+            elif batch != self.batch_in_epoch:
+                notes.append(f"epoch {self.epoch + 1} continues at batch {batch + 1} of {self.steps_per_epoch} "
+                             f"({seen} of its frames were trained on in batches of {old_batch})")  # fmt: skip
+                self.batch_in_epoch = batch
+        return notes
 
     def _trim_logs(self) -> None:
-        """Drop log records past the resumed step (written after the checkpoint by the interrupted run)."""
+        """Drop log records past the resumed step (written after the checkpoint by the interrupted run).
+
+        A last line cut short (the run was killed while appending) is dropped with a note; a damaged line
+        elsewhere is an error naming the file and line.
+        """
         for name in ("steps.jsonl", "metrics.jsonl"):
             path = self.out_dir / name
             if path.is_file():
-                kept = [ln for ln in path.read_text().splitlines() if ln and json.loads(ln)["step"] <= self.step]
-                path.write_text("".join(ln + "\n" for ln in kept))
+                write_text(path, "".join(json.dumps(r) + "\n" for r in _read_jsonl(path) if r["step"] <= self.step))
         csv_path = self.out_dir / "metrics.csv"
         if csv_path.is_file():
-            rows = [r for r in csv.DictReader(csv_path.open()) if int(r["step"]) <= self.step]
+            with csv_path.open(newline="") as f:
+                rows = [r for r in csv.DictReader(f) if r.get("step", "").isdigit() and int(r["step"]) <= self.step]
             self._write_csv(rows)
 
     # ------------------------------------------------------------------------------------------------ logging
     def _write_csv(self, rows: list[dict[str, Any]]) -> None:
-        with (self.out_dir / "metrics.csv").open("w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=EPOCH_FIELDS, extrasaction="ignore")
-            writer.writeheader()
-            writer.writerows(rows)
+        text = io.StringIO()
+        writer = csv.DictWriter(text, fieldnames=EPOCH_FIELDS, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+        write_text(self.out_dir / "metrics.csv", text.getvalue())
 
     def _append_jsonl(self, name: str, record: dict[str, Any]) -> None:
         if self.world.is_main:
-            with (self.out_dir / name).open("a") as f:
-                f.write(json.dumps(record) + "\n")
+            append_line(self.out_dir / name, json.dumps(record))
 
     # ------------------------------------------------------------------------------------------------ checkpoint
     def _payload(self) -> dict[str, Any]:
@@ -289,6 +448,7 @@ class Trainer:
             "config": config_to_dict(self.cfg),
             "rng": rng,
             "world_size": self.world.world_size,
+            "changes": self.changes,
         }
 
     def save(self, name: str = "last.pt") -> Path | None:
@@ -400,8 +560,7 @@ class Trainer:
         """Train until ``train.steps`` (or a stop request / the time limit); see the module docstring."""
         cfg = self.cfg
         if self.world.is_main:
-            self.out_dir.mkdir(parents=True, exist_ok=True)
-            (self.out_dir / "config.yaml").write_text(dump_yaml(cfg))
+            write_text(self.out_dir / "config.yaml", dump_yaml(cfg))
         previous = signal.getsignal(signal.SIGINT)
         try:
             signal.signal(signal.SIGINT, self._on_sigint)
@@ -414,6 +573,7 @@ class Trainer:
         finally:
             if previous is not None:
                 signal.signal(signal.SIGINT, previous)
+            self.close()
         val = self.history[-1] if self.history else None
         return TrainResult(self.step, self.epoch, status, self.last_checkpoint, val, self.history)
 
@@ -429,6 +589,8 @@ class Trainer:
         window_start, window_steps, window_loss = time.perf_counter(), 0, 0.0
         try:
             while self.step < cfg.train.steps and status == "finished":
+                if self.batch_in_epoch >= self.steps_per_epoch:  # nothing left of this epoch: the next one
+                    self.epoch, self.batch_in_epoch, self.epoch_loss = self.epoch + 1, 0, [0.0, 0]
                 for batch in self._loader():
                     loss = self._train_step(batch)
                     self.step += 1
@@ -527,9 +689,32 @@ class Trainer:
             self.save("best.pt")
 
 
-def train(cfg: Config, world: World | None = None, resume: Path | bool | None = None) -> TrainResult:
-    """Build a :class:`Trainer` and run it."""
-    return Trainer(cfg, world, resume).fit()
+def train(cfg: Config, world: World | None = None, resume: Path | bool | None = None, **options: bool) -> TrainResult:
+    """Build a :class:`Trainer` (``options``: ``overwrite``, ``allow_changed``) and run it."""
+    return Trainer(cfg, world, resume, **options).fit()
+
+
+def _read_jsonl(path: Path) -> list[dict[str, Any]]:
+    """The records of a JSON-lines log; a last line cut short is dropped (and said)."""
+    lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+    records = []
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+            if not isinstance(record, dict) or not isinstance(record.get("step"), int):
+                raise ValueError("not a record with a step")
+        except ValueError as error:
+            if number == len(lines):
+                print(f"fuseseg: {path}: dropped line {number}, cut short by an interrupted write", file=sys.stderr)
+                break
+            raise TrainingError(
+                f"{path}: line {number} is damaged ({error}); fix or delete the line (it is a log: the checkpoint "
+                "does not depend on it) and resume"
+            ) from None
+        records.append(record)
+    return records
 
 
 def build_eval_set(cfg: Config) -> Dataset:

@@ -181,12 +181,19 @@ def loss_curve(
 
 
 def save_png(path: str | Path, img: np.ndarray) -> Path:
-    """Write a BGR uint8 picture as PNG (creating the folder)."""
+    """Write a BGR uint8 picture as PNG (creating the folder), atomically (:mod:`fuseseg.engine.atomic`).
+
+    Raises:
+        ValueError: OpenCV cannot encode ``img`` as PNG.
+        OutputError: the disk refused the write (the previous file is unchanged).
+    """
+    from fuseseg.engine.atomic import write_bytes
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), img):
-        raise OSError(f"could not write {path}")
-    return path
+    ok, encoded = cv2.imencode(".png", img)
+    if not ok:
+        raise ValueError(f"cannot encode a picture of shape {img.shape} ({img.dtype}) as PNG for {path}")
+    return write_bytes(path, encoded.tobytes())
 
 
 def warped_image_picture(sample: dict, num_control_points: int = 48, row_scale: int = 3) -> tuple[np.ndarray, Tensor]:

@@ -17,7 +17,7 @@ from fuseseg.engine.checkpoint import (
     restore_rng,
     save_checkpoint,
 )
-from fuseseg.engine.trainer import check_compatible
+from fuseseg.engine.checkpoint import check_compatible
 
 
 def _payload(value: float = 1.0, variant: str = "sqseg") -> dict:

@@ -81,7 +81,7 @@ def test_paper_schedule_halves_the_rate(tiny_config: Path) -> None:
 
 
 def test_time_limit_stops_with_a_checkpoint(tiny_config: Path) -> None:
-    cfg = load_config(tiny_config, ["model.variant=sqseg", "train.steps=100", "train.max_time_s=0"])
+    cfg = load_config(tiny_config, ["model.variant=sqseg", "train.steps=100", "train.max_time_s=1e-9"])
     result = Trainer(cfg).fit()
     assert result.status == "time limit" and result.step == 1
     assert load_checkpoint(Path(cfg.train.out_dir) / "last.pt")["step"] == 1
@@ -144,7 +144,7 @@ def test_a_train_step_with_each_warp_option(tiny_config: Path, option: str) -> N
 
 def test_checkpoints_remember_the_warp_options(tiny_config: Path) -> None:
     from fuseseg.engine.checkpoint import CheckpointError
-    from fuseseg.engine.trainer import check_compatible
+    from fuseseg.engine.checkpoint import check_compatible
 
     model = {"variant": "fuseseg", "num_control_points": 48, "spline_order": 1, "crf": False, "crf_iterations": 3}
     old = {"variant": "fuseseg", "config": {"model": model}}  # written before the warp options existed
