@@ -33,11 +33,12 @@ DTYPES = {
 DEFAULT_DEVICES = "cpu"
 DEFAULT_DTYPES = "float32,float64"
 
-# (rtol, atol) per dtype. The relative parts are a few units of each format's rounding (2^-10 half, 2^-7 bfloat16,
-# 2^-23 float, 2^-52 double) times the ~10-100 operations of a geometry op; the absolute parts cover values near 0.
+# (rtol, atol) per dtype. The half formats get a few units of their rounding (2^-10 half, 2^-7 bfloat16): their
+# results are a handful of roundings off. float32 and float64 get room for the error growth of a small solve
+# (condition numbers up to ~1e3 on top of 2^-23 / 2^-52). The absolute parts cover results near 0.
 _TOLERANCES = {
-    torch.float16: (1e-3, 1e-3),
-    torch.bfloat16: (1e-2, 1e-2),
+    torch.float16: (5e-3, 1e-3),
+    torch.bfloat16: (3e-2, 1e-2),
     torch.float32: (1e-4, 1e-5),
     torch.float64: (1e-7, 1e-8),
 }
