@@ -52,7 +52,7 @@ DATA_SOURCES = ("synthetic", "kitti-raw", "kitti-object", "squeezeseg-npy", "nus
 # data.sensor: the presets of fuseseg_geo.SensorSpec by constructor name, and "fit" (a table per sweep from its
 # ring column); a test keeps them equal to SensorSpec's (this module does not import torch).
 SENSOR_PRESETS = ("hdl64e", "nuscenes", "vlp16", "vlp32c", "os1_64")
-SENSOR_TABLE_KEYS = ("name", "inclinations_deg", "heights_m")
+SENSOR_TABLE_KEYS = ("name", "inclinations_deg", "heights_m", "rings")
 VARIANTS = ("sqseg", "sqseg_rgb", "fuseseg_rrgb", "fuseseg")
 # The warp options of fuseseg.models.FuseSeg (fuseseg_geo.SplineWarp), the paper's first; kept equal to
 # fuseseg.models.fuseseg.WARP_* by a test (this module does not import torch).
@@ -100,8 +100,15 @@ class DataConfig:
             "The LiDAR whose beams are the range image's rows (their count is its height): a preset of "
             "fuseseg_geo.SensorSpec (hdl64e: KITTI's HDL-64E, nuscenes: nuScenes' 32-beam LIDAR_TOP, vlp16, vlp32c, "
             "os1_64), 'fit' (a table fitted to each sweep's own ring column, for a sensor without a preset) or a "
-            "table {name, inclinations_deg (top beam first), heights_m}."
+            "table {name, inclinations_deg (top beam first), heights_m, rings (optional: the ring number of each "
+            "row)}."
         ),
+    )
+    azimuth_origin_deg: float | None = _field(
+        None,
+        "Azimuth of the sensor's forward direction in its own frame (the range image's centre column for a "
+        "symmetric fov_deg): 0 for x forward (KITTI), 90 for y forward (nuScenes). null: the source's own (90 for "
+        "nuscenes_info, 0 otherwise).",
     )
     cameras: list[str] = field(
         default_factory=list,
@@ -411,7 +418,7 @@ def _validate_sensor(sensor: str | dict[str, Any]) -> None:
     missing = [k for k in SENSOR_TABLE_KEYS[1:] if k not in sensor]
     if unknown or missing:
         raise ConfigError(
-            f"data.sensor: a table needs the keys inclinations_deg and heights_m (and optionally name); "
+            f"data.sensor: a table needs the keys inclinations_deg and heights_m (and optionally name, rings); "
             f"got {sorted(sensor)}"
         )
 

@@ -20,8 +20,12 @@ data:
   # The LiDAR whose beams are the range image's rows (their count is its height): a preset of
   # fuseseg_geo.SensorSpec (hdl64e: KITTI's HDL-64E, nuscenes: nuScenes' 32-beam LIDAR_TOP, vlp16, vlp32c,
   # os1_64), 'fit' (a table fitted to each sweep's own ring column, for a sensor without a preset) or a table
-  # {name, inclinations_deg (top beam first), heights_m}.
+  # {name, inclinations_deg (top beam first), heights_m, rings (optional: the ring number of each row)}.
   sensor: hdl64e
+  # Azimuth of the sensor's forward direction in its own frame (the range image's centre column for a symmetric
+  # fov_deg): 0 for x forward (KITTI), 90 for y forward (nuScenes). null: the source's own (90 for
+  # nuscenes_info, 0 otherwise).
+  azimuth_origin_deg: null
   # nuscenes_info: the cameras to fuse, by name, in this order (empty: every camera of the info).
   cameras: []
   # Training frames. kitti-raw and squeezeseg-npy: 'train', 'val' or 'all' (SqueezeSeg's split of KITTI raw,

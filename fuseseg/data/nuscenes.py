@@ -45,11 +45,12 @@ from torch.utils.data import Dataset
 
 from fuseseg.data.boxes import Boxes3D, label_points
 from fuseseg.data.kitti_io import read_image
-from fuseseg.data.rig_sample import build_rig_sample, range_projector
+from fuseseg.data.rig_sample import build_rig_sample, range_projector, resize_image
 from fuseseg.data.sample import Transform
 from fuseseg_geo import Camera, CameraRig, SensorSpec, read_mmdet3d_info, read_point_cloud
 
 __all__ = [
+    "NUSCENES_AZIMUTH_ORIGIN_DEG",
     "NUSCENES_CLASS_MAP",
     "NuScenesInfo",
     "NuScenesInfoDataset",
@@ -75,6 +76,8 @@ NUSCENES_CLASS_MAP: Mapping[str, int] = {
 }
 """nuScenes box types -> class ids of :data:`fuseseg.data.CLASS_NAMES` (see the module docstring)."""
 
+#: nuScenes' LiDAR frame is x right, y forward, z up: its forward direction lies at azimuth 90 deg.
+NUSCENES_AZIMUTH_ORIGIN_DEG = 90.0
 #: ``attr_label`` of mmdetection3d's nuScenes infos (its ``nus_attributes`` order) for the two cycle attributes.
 _WITH_RIDER, _WITHOUT_RIDER = 0, 1
 _CYCLES = ("bicycle", "motorcycle")
@@ -211,6 +214,8 @@ class NuScenesInfoDataset(Dataset[dict[str, Any]]):
             default (six cameras look all around).
         cameras: camera names to use, in this order; every camera of the frame, in the info's order, when None.
         image_scale: resize every camera image by this factor (the cameras follow, :meth:`Camera.resized`).
+        azimuth_origin_deg: the forward direction's azimuth in the LiDAR frame: 90, nuScenes' y axis, puts the
+            front camera in the middle of a symmetric field of view.
         class_map: box type -> class id (:data:`NUSCENES_CLASS_MAP` by default).
         transform: applied to every sample.
 
@@ -230,6 +235,7 @@ class NuScenesInfoDataset(Dataset[dict[str, Any]]):
         fov_deg: tuple[float, float] = (-180.0, 180.0),
         cameras: Sequence[str] | None = None,
         image_scale: float = 1.0,
+        azimuth_origin_deg: float = NUSCENES_AZIMUTH_ORIGIN_DEG,
         class_map: Mapping[str, int] | None = None,
         transform: Transform | None = None,
     ) -> None:
@@ -243,7 +249,7 @@ class NuScenesInfoDataset(Dataset[dict[str, Any]]):
         if not self.indices:
             raise ValueError(f"no frames to load from {self.info.path}")
         self.sensor = sensor or SensorSpec.nuscenes()
-        self.projector = range_projector(self.sensor, range_width, fov_deg)
+        self.projector = range_projector(self.sensor, range_width, fov_deg, azimuth_origin_deg)
         self.cameras = None if cameras is None else list(cameras)
         if image_scale <= 0:
             raise ValueError(f"image_scale must be > 0, got {image_scale}")
@@ -326,7 +332,7 @@ class NuScenesInfoDataset(Dataset[dict[str, Any]]):
         ring = torch.from_numpy(cloud["ring"].astype(np.int64))
         point_labels = label_points(points, self.boxes(index), self.class_map, source=str(self.info.path))
         rig = self.rig(index)
-        images = [_read_scaled(paths[name], camera.image_size) for name, camera in zip(rig.names, rig)]
+        images = [resize_image(read_image(paths[name]), camera.image_size) for name, camera in zip(rig.names, rig)]
         name = paths["lidar"].name.removesuffix(".pcd.bin")
         try:
             sample = build_rig_sample(points, point_labels, images, rig, projector=self.projector, name=name,
@@ -348,19 +354,6 @@ def _image_size(path: Path) -> tuple[int, int]:
 
 def _scaled(size: tuple[int, int], scale: float) -> tuple[int, int]:
     return max(1, round(size[0] * scale)), max(1, round(size[1] * scale))
-
-
-def _read_scaled(path: Path, size: tuple[int, int]) -> torch.Tensor:
-    """(3, H, W) RGB in [0, 1] at ``size`` (area averaging when shrinking, as the engine's image scaling)."""
-    import cv2
-
-    image = read_image(path)
-    if tuple(image.shape[1:]) == size:
-        return image
-    array = image.permute(1, 2, 0).contiguous().numpy()
-    shrink = size[0] < image.shape[1]
-    resized = cv2.resize(array, (size[1], size[0]), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-    return torch.from_numpy(resized).permute(2, 0, 1).contiguous().clamp(0.0, 1.0)
 
 
 def info_file(root: str | Path | None, split: str) -> Path:

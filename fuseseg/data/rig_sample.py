@@ -46,7 +46,9 @@ __all__ = [
     "collate_rig",
     "is_rig_sample",
     "range_projector",
+    "resize_image",
     "sensor_from_config",
+    "single_camera",
 ]
 
 _FIXED_KEYS = ("range_image", "mask", "labels", "index", "calibration", "focal_px", "image_size")
@@ -66,7 +68,8 @@ def sensor_from_config(value: str | Mapping[str, Any], points: Any = None, ring:
     Args:
         value: a preset (``"hdl64e"``, ``"nuscenes"``, ...: a constructor of ``SensorSpec``), ``"fit"`` (a table
             fitted to ``points`` and their ``ring`` column, :meth:`SensorSpec.fit`) or a mapping with
-            ``inclinations_deg`` (top beam first), ``heights_m`` and optionally ``name``.
+            ``inclinations_deg`` (top beam first), ``heights_m`` and optionally ``name`` and ``rings`` (the ring
+            number of each row).
         points: ``(N, >=3)`` the sweep, for ``"fit"``.
         ring: ``(N,)`` its ring column, for ``"fit"``.
 
@@ -76,8 +79,12 @@ def sensor_from_config(value: str | Mapping[str, Any], points: Any = None, ring:
     from fuseseg_geo import SensorSpec
 
     if isinstance(value, Mapping):
+        rings = value.get("rings")
         return SensorSpec(
-            str(value.get("name", "configured")), tuple(value["inclinations_deg"]), tuple(value["heights_m"])
+            str(value.get("name", "configured")),
+            tuple(value["inclinations_deg"]),
+            tuple(value["heights_m"]),
+            None if rings is None else tuple(int(r) for r in rings),
         )
     if value == "fit":
         if points is None or ring is None:
@@ -89,12 +96,41 @@ def sensor_from_config(value: str | Mapping[str, Any], points: Any = None, ring:
     return preset()
 
 
-def range_projector(sensor: SensorSpec, width: int, fov_deg: Sequence[float]) -> RangeProjector:
-    """A beam-mode projector with one row per beam of ``sensor`` (rows from the sweep's ring column)."""
+def range_projector(
+    sensor: SensorSpec, width: int, fov_deg: Sequence[float], azimuth_origin_deg: float = 0.0
+) -> RangeProjector:
+    """A beam-mode projector with one row per beam of ``sensor`` (rows from the sweep's ring column).
+
+    Args:
+        sensor: the LiDAR's beam table.
+        width: columns over ``fov_deg``.
+        fov_deg: ``(min, max)`` azimuth in degrees around the forward direction.
+        azimuth_origin_deg: the forward direction's azimuth in the LiDAR frame (0: x forward, 90: y forward).
+    """
     from fuseseg_geo import RangeProjector
 
-    return RangeProjector(sensor.num_beams, int(width), fov_deg=(float(fov_deg[0]), float(fov_deg[1])), mode="beam",
-                          sensor=sensor)  # fmt: skip
+    return RangeProjector(
+        sensor.num_beams,
+        int(width),
+        fov_deg=(float(fov_deg[0]), float(fov_deg[1])),
+        mode="beam",
+        sensor=sensor,
+        azimuth_origin_deg=float(azimuth_origin_deg),
+    )
+
+
+def resize_image(image: Tensor, size: tuple[int, int]) -> Tensor:
+    """``(3, H, W)`` image resized to ``size`` ``(H', W')``: area averaging when shrinking (no aliasing of thin
+    structures), bilinear when growing, as the engine's image scaling; the camera follows with
+    :meth:`fuseseg_geo.Camera.resized`."""
+    if tuple(image.shape[1:]) == tuple(size):
+        return image
+    import cv2  # only needed here
+
+    array = image.permute(1, 2, 0).contiguous().numpy()
+    shrink = size[0] < image.shape[1]
+    resized = cv2.resize(array, (size[1], size[0]), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    return torch.from_numpy(resized).permute(2, 0, 1).contiguous().clamp(0.0, 1.0)
 
 
 def is_rig_sample(sample: Any) -> bool:
@@ -205,6 +241,26 @@ def build_rig_sample(
         "calibration": torch.stack([camera_projection(camera).cpu() for camera in cameras]),
         "name": name,
     }
+
+
+def single_camera(sample: dict[str, Any], camera: int = 0) -> dict[str, Any]:
+    """The one-camera sample (:class:`fuseseg.data.Sample`) of camera ``camera`` of a rig sample.
+
+    Raises:
+        IndexError: no such camera.
+    """
+    count = int(sample["image"].shape[0])
+    if not -count <= camera < count:
+        raise IndexError(f"camera {camera} out of range for a rig sample of {count} cameras")
+    out = {k: v for k, v in sample.items() if k != "image_size"}
+    height, width = (int(v) for v in sample["image_size"][camera])
+    out["image"] = sample["image"][camera, :, :height, :width].contiguous()
+    used = sample["corr_mask"][camera]
+    for key in _CAMERA_PADDED:
+        out[key] = sample[key][camera][used]
+    out["focal_px"] = sample["focal_px"][camera]
+    out["calibration"] = sample["calibration"][camera]
+    return out
 
 
 def collate_rig(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:

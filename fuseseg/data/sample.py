@@ -254,6 +254,10 @@ def collate(samples: Sequence[Sample]) -> Batch:
     """
     if len(samples) == 0:
         raise ValueError("collate needs at least one sample, got an empty list")
+    if samples[0]["image"].ndim == 4:  # samples of a camera rig, (K, 3, H, W) images: fuseseg.data.rig_sample
+        from fuseseg.data.rig_sample import collate_rig
+
+        return collate_rig(samples)  # type: ignore[arg-type, return-value]
     for i, s in enumerate(samples):
         missing = [k for k in SAMPLE_KEYS if k not in s]
         if missing:

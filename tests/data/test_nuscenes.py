@@ -13,7 +13,7 @@ import torch
 
 from fuseseg.data.boxes import Boxes3D, label_points
 from fuseseg.data.nuscenes import NUSCENES_CLASS_MAP, nuscenes_boxes, read_nuscenes_info
-from fuseseg_geo import samples
+from fuseseg_geo import SensorSpec, samples
 
 INFO = samples.nuscenes_info_path()
 
@@ -125,3 +125,145 @@ class TestInfoFile:
     def test_frame_index_out_of_range(self, info) -> None:
         with pytest.raises(IndexError, match="out of range for the 1 frames"):
             info.frame(3)
+
+
+# ------------------------------------------------------------------------------------------------ the data set
+@pytest.fixture(scope="module")
+def dataset():
+    from fuseseg.data.nuscenes import NuScenesInfoDataset
+
+    return NuScenesInfoDataset(INFO)
+
+
+@pytest.fixture(scope="module")
+def sample(dataset):
+    return dataset[0]
+
+
+def _independent_counts(xyz: np.ndarray, frame) -> dict[str, int]:
+    """Points in front of each camera and inside its 1600 x 900 image, from the info's matrices in numpy."""
+    counts = {}
+    homogeneous = np.concatenate([xyz, np.ones((xyz.shape[0], 1))], 1)
+    for name, entry in frame["images"].items():
+        camera = homogeneous @ np.asarray(entry["lidar2cam"], dtype=np.float64).T
+        pixels = camera[:, :3] @ np.asarray(entry["cam2img"], dtype=np.float64)[:3, :3].T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u, v = pixels[:, 0] / pixels[:, 2] + 0.5, pixels[:, 1] / pixels[:, 2] + 0.5
+        counts[name] = int(((camera[:, 2] > 0) & (u >= 0) & (u < 1600) & (v >= 0) & (v < 900)).sum())
+    return counts
+
+
+class TestDataset:
+    def test_shapes_and_cameras(self, dataset, sample) -> None:
+        k = len(samples.NUSCENES_CAMERAS)
+        assert dataset.camera_names(0) == list(samples.NUSCENES_CAMERAS)
+        assert tuple(sample["range_image"].shape) == (5, 32, 1024)
+        assert tuple(sample["image"].shape) == (k, 3, 900, 1600)
+        assert sample["image_size"].tolist() == [[900, 1600]] * k
+        m = sample["corr_mask"].shape[1]
+        for key, shape in (("corr_range_xy", (k, m, 2)), ("corr_image_xy", (k, m, 2)), ("corr_depth", (k, m)),
+                           ("corr_range", (k, m)), ("focal_px", (k,)), ("calibration", (k, 3, 4))):  # fmt: skip
+            assert tuple(sample[key].shape) == shape, key
+        assert sample["points"].shape == (34688, 4) and sample["point_labels"].shape == (34688,)
+
+    def test_correspondence_counts_agree_with_an_independent_projection(self, info, sample) -> None:
+        """Per camera, the range pixels it sees: the sample's count equals a numpy projection of the pixels' points
+        with the info's cam2img / lidar2cam."""
+        mask = sample["mask"]
+        xyz = sample["range_image"][:3].permute(1, 2, 0)[mask].double().numpy()
+        expected = _independent_counts(xyz, info.frame(0))
+        got = dict(zip(samples.NUSCENES_CAMERAS, sample["corr_mask"].sum(1).tolist()))
+        assert got == expected
+        assert all(count > 1000 for count in got.values())
+        # Neighbouring cameras overlap: some pixels are seen twice, none more than twice.
+        seen = torch.zeros(mask.shape, dtype=torch.int64)
+        for k in range(len(got)):
+            cols, rows = sample["corr_range_xy"][k][sample["corr_mask"][k]].floor().long().unbind(-1)
+            seen[rows, cols] += 1
+        assert int(seen.max()) == 2 and int((seen == 2).sum()) > 0
+
+    def test_image_positions_are_the_projection(self, info, sample) -> None:
+        frame = info.frame(0)
+        for k, name in enumerate(samples.NUSCENES_CAMERAS):
+            used = sample["corr_mask"][k]
+            cols, rows = sample["corr_range_xy"][k][used].floor().long().unbind(-1)
+            xyz = sample["range_image"][:3, rows, cols].T.double().numpy()
+            entry = frame["images"][name]
+            camera = np.concatenate([xyz, np.ones((xyz.shape[0], 1))], 1) @ np.asarray(entry["lidar2cam"]).T
+            pixels = camera[:, :3] @ np.asarray(entry["cam2img"])[:3, :3].T
+            uv = pixels[:, :2] / pixels[:, 2:] + 0.5
+            np.testing.assert_allclose(sample["corr_image_xy"][k][used].numpy(), uv, atol=2e-3)
+            np.testing.assert_allclose(sample["corr_depth"][k][used].numpy(), camera[:, 2], rtol=1e-5)
+            np.testing.assert_allclose(sample["corr_range"][k][used].numpy(), np.linalg.norm(xyz, axis=1), rtol=1e-5)
+            assert float(sample["focal_px"][k]) == pytest.approx(entry["cam2img"][0][0])
+
+    def test_rows_are_the_rings_top_beam_first(self, sweep, sample) -> None:
+        """Row r holds ring 31 - r (nuScenes' ring 0 is its lowest beam): elevations fall row by row."""
+        index, mask = sample["index"], sample["mask"]
+        rows = torch.arange(32)[:, None].expand(-1, mask.shape[1])
+        np.testing.assert_array_equal(sweep[index[mask].numpy(), 4], 31 - rows[mask].numpy())
+        xyz = sample["range_image"][:3]
+        elevation = torch.atan2(xyz[2], xyz[:2].norm(dim=0)).rad2deg()
+        medians = torch.stack([elevation[r][mask[r]].median() for r in range(32)])
+        assert bool((medians[1:] < medians[:-1]).all())
+        table = torch.tensor(SensorSpec.nuscenes().inclinations_deg)  # +10.67 .. -30.67 deg, top row first
+        assert float((medians - table).abs().max()) < 1.0
+        assert 0.75 < float(mask.float().mean()) < 0.95  # the fill fraction of the 32 x 1024 image
+
+    def test_labels_are_the_boxes(self, info, sweep, sample) -> None:
+        boxes = nuscenes_boxes(info.frame(0), info.categories)
+        expected = label_points(torch.from_numpy(sweep[:, :4].copy()), boxes, NUSCENES_CLASS_MAP)
+        assert torch.equal(sample["point_labels"], expected)
+        mask = sample["mask"]
+        assert torch.equal(sample["labels"][mask], expected[sample["index"][mask]])
+        assert bool((sample["labels"][~mask] == -1).all())
+
+    def test_image_scale_scales_the_correspondences(self, sample) -> None:
+        from fuseseg.data.nuscenes import NuScenesInfoDataset
+
+        small = NuScenesInfoDataset(INFO, image_scale=0.25)[0]
+        assert tuple(small["image"].shape[-2:]) == (225, 400)
+        # The same pixels are seen (up to the image's last quarter pixel), at a quarter of the positions.
+        assert torch.equal(small["corr_range_xy"][0][small["corr_mask"][0]][:100],
+                           sample["corr_range_xy"][0][sample["corr_mask"][0]][:100])  # fmt: skip
+        ratio = small["corr_image_xy"][0][:100] / sample["corr_image_xy"][0][:100]
+        torch.testing.assert_close(ratio, torch.full_like(ratio, 0.25), rtol=1e-4, atol=1e-4)
+        assert float(small["focal_px"][0]) == pytest.approx(0.25 * float(sample["focal_px"][0]), rel=1e-6)
+
+    def test_a_subset_of_cameras_in_the_order_given(self, sample) -> None:
+        from fuseseg.data.nuscenes import NuScenesInfoDataset
+
+        data = NuScenesInfoDataset(INFO, cameras=["CAM_BACK", "CAM_FRONT"], image_scale=0.25)
+        two = data[0]
+        assert data.camera_names(0) == ["CAM_BACK", "CAM_FRONT"] and two["image"].shape[0] == 2
+        full = dict(zip(samples.NUSCENES_CAMERAS, sample["corr_mask"].sum(1).tolist()))
+        assert two["corr_mask"].sum(1).tolist() == [full["CAM_BACK"], full["CAM_FRONT"]]
+
+    def test_collate(self, sample) -> None:
+        from fuseseg.data import collate
+
+        batch = collate([sample, sample])
+        k, m = sample["corr_mask"].shape
+        assert tuple(batch["image"].shape) == (2, k, 3, 900, 1600)
+        assert tuple(batch["corr_range_xy"].shape) == (2, k, m, 2) and tuple(batch["focal_px"].shape) == (2, k)
+        assert tuple(batch["image_size"].shape) == (2, k, 2)
+        assert torch.equal(batch["corr_mask"][1], sample["corr_mask"])
+
+    def test_single_camera_is_a_plain_sample(self, sample) -> None:
+        from fuseseg.data import validate_sample
+        from fuseseg.data.rig_sample import single_camera
+
+        front = single_camera(sample, 0)
+        validate_sample(front)
+        assert front["corr_mask"].all() and front["corr_mask"].shape[0] == int(sample["corr_mask"][0].sum())
+
+    def test_bad_input(self, tmp_path: Path) -> None:
+        from fuseseg.data.nuscenes import NuScenesInfoDataset
+
+        with pytest.raises(ValueError, match=r"cameras \['CAM_TOP'\] are not in frame 0"):
+            NuScenesInfoDataset(INFO, cameras=["CAM_TOP"])
+        with pytest.raises(IndexError, match="out of range"):
+            NuScenesInfoDataset(INFO, frames=[1])
+        (tmp_path / INFO.name).write_bytes(INFO.read_bytes())  # the info without its sweep and images
+        with pytest.raises(FileNotFoundError, match="7 nuScenes file"):
+            NuScenesInfoDataset(tmp_path / INFO.name)
