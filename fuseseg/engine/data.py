@@ -1,10 +1,18 @@
 """Data sets from a :class:`~fuseseg.config.DataConfig`: source, split, image scaling, caching, augmentation.
 
 The pipeline of one sample is ``source -> prepare (image scaling, point lists dropped) -> [cache] -> augment``.
-Everything before the augmentation is deterministic, so it may be cached in memory or on disk (the disk cache is
-keyed by the data settings and by a hash of the code that makes the samples, so an updated loader or generator
-never serves stale frames); the augmentation
+Everything before the augmentation is deterministic, so it may be cached in memory or on disk; the augmentation
 (:class:`fuseseg.data.PairedAugmentation`, seeded by seed, epoch and frame name) runs afresh every epoch.
+
+The disk cache is keyed on everything a prepared sample depends on: its file name holds a hash of the data
+settings that shape a sample and of the code that makes samples (an updated loader or generator never serves
+stale frames), and the file records, per frame, each input file's path, size, modification time and sha256.
+On load every input file is checked: one whose size or modification time changed is hashed again, and a frame
+whose files' content changed (or that gained or lost a file) is prepared afresh from its files, which then also
+meet the loader's checks (a now-corrupt ``.bin`` is an error naming it, never a stale sample). A file edited
+without changing its size and modification time is the one change the cache cannot see. The cache is a
+:mod:`fuseseg.engine.tensorfile` (safe to load, checksummed); a damaged one is rebuilt, and a cache that cannot
+be written (full disk) is skipped with a note.
 
 Training and evaluation count range-image pixels (SqueezeSeg's definition), so the per-point lists (``points``,
 ``point_labels``, ``point_pixel``: the whole 360-degree sweep, up to 130k points) are replaced by empty ones after
@@ -16,6 +24,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -31,6 +41,7 @@ __all__ = [
     "Augmented",
     "PreparedDataset",
     "build_dataset",
+    "frame_files",
     "scale_calibration",
     "scale_sample_image",
 ]
@@ -87,6 +98,7 @@ def scale_sample_image(sample: Sample, scale: float) -> Sample:
     )
     if bool(sample["calibration"].abs().sum() > 0):  # an all-zero calibration (no camera) stays zero
         out["calibration"] = pixel @ sample["calibration"]
+    out["focal_px"] = sample["focal_px"] * sx
     return out  # type: ignore[return-value]
 
 
@@ -140,21 +152,121 @@ class PreparedDataset(Dataset):
         return sample
 
     def _load_or_build(self, path: Path) -> None:
-        from fuseseg.engine.checkpoint import save_checkpoint
+        from fuseseg.engine.atomic import OutputError, clean_stale_temporaries
+        from fuseseg.engine.tensorfile import TensorFileError, load_tensor_file, save_tensor_file
 
+        frames: list[dict[str, Any]] | None = None
         if path.is_file():
             try:
-                stored = torch.load(path, weights_only=False)
-                if isinstance(stored, dict) and len(stored.get("samples", [])) == len(self):
-                    self._cache = dict(enumerate(stored["samples"]))
-                    return
-            except Exception:  # a damaged cache is rebuilt, never trusted
-                pass
+                stored = load_tensor_file(path, CACHE_KIND)
+                if len(stored["frames"]) == len(self):
+                    frames = stored["frames"]
+                else:
+                    _note(f"cache {path} holds {len(stored['frames'])} frames, the data set {len(self)}: rebuilt")
+            except (TensorFileError, KeyError, TypeError) as error:  # a damaged or old cache is rebuilt, never trusted
+                _note(f"cache {path} is not usable ({error}); rebuilt")
         from tqdm import tqdm
 
-        samples = [self[i] for i in tqdm(range(len(self)), desc=f"preparing {self.describe}", leave=False)]
-        save_checkpoint(path, {"samples": samples})  # atomic write, shared with the checkpoints
-        self._cache = dict(enumerate(samples))
+        changed, touched = [], False
+        if frames is None:
+            frames = [{} for _ in range(len(self))]
+            changed = list(range(len(self)))
+        else:
+            for i, frame in enumerate(frames):
+                manifest, fresh = _manifest(frame_files(self.base, i), frame.get("files", []))
+                if fresh:
+                    touched |= manifest != frame.get("files")
+                    frame["files"] = manifest  # same content (perhaps a new modification time): keep the sample
+                else:
+                    changed.append(i)
+            if changed:
+                first = _first_difference(frame_files(self.base, changed[0]), frames[changed[0]].get("files", []))
+                _note(f"cache {path}: {len(changed)} of {len(self)} frames changed on disk ({first}); prepared afresh")
+        for i in tqdm(changed, desc=f"preparing {self.describe}", leave=False, disable=not changed):
+            files = frame_files(self.base, i)
+            manifest, _ = _manifest(files, [])
+            frames[i] = {"files": manifest, "sample": self.prepare(self.base[i])}
+        self._cache = {i: frame["sample"] for i, frame in enumerate(frames)}
+        if not changed and not touched and path.is_file():
+            return
+        clean_stale_temporaries(path.parent)
+        try:
+            save_tensor_file(path, {"frames": frames}, CACHE_KIND)
+        except OutputError as error:  # the cache only saves time: train on without it
+            _note(f"{error}; continuing without the disk cache")
+
+
+#: Kind tag of the disk cache's tensor files.
+CACHE_KIND = "fuseseg-sample-cache-v2"
+
+
+def _note(message: str) -> None:
+    print(f"fuseseg: {message}", file=sys.stderr)
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _manifest(files: list[Path], stored: list[list[Any]]) -> tuple[list[list[Any]], bool]:
+    """``[[path, size, mtime_ns, sha256], ...]`` of ``files`` and whether their content equals ``stored``'s.
+
+    A file whose size and modification time equal the stored ones keeps its stored hash (not read again).
+    """
+    known = {entry[0]: entry for entry in stored}
+    manifest, same = [], len(stored) == len(files)
+    for file in files:
+        try:
+            st = os.stat(file)
+        except OSError:
+            manifest.append([str(file), -1, -1, ""])
+            same = False
+            continue
+        entry = known.get(str(file))
+        if entry is not None and entry[1] == st.st_size and entry[2] == st.st_mtime_ns:
+            manifest.append(entry)
+            continue
+        digest = _sha256(file)
+        manifest.append([str(file), st.st_size, st.st_mtime_ns, digest])
+        same = same and entry is not None and entry[3] == digest
+    return manifest, same
+
+
+def _first_difference(files: list[Path], stored: list[list[Any]]) -> str:
+    known = {entry[0]: entry for entry in stored}
+    for file in files:
+        if str(file) not in known:
+            return f"new file {file}"
+        if not file.is_file():
+            return f"{file} is gone"
+        if _sha256(file) != known[str(file)][3]:
+            return f"{file} changed"
+    gone = set(known) - {str(f) for f in files}
+    return f"{sorted(gone)[0]} is no longer read" if gone else "files changed"
+
+
+def frame_files(dataset: Dataset, index: int) -> list[Path]:
+    """The files a source data set reads for frame ``index`` (empty for generated data).
+
+    A data set may say so itself (a ``frame_files(index)`` method); the bundled file sources are known here.
+    """
+    if hasattr(dataset, "frame_files"):
+        return [Path(p) for p in dataset.frame_files(index)]
+    from fuseseg.data import KittiObjectDataset, KittiRawDataset, SqueezeSegNpyDataset
+
+    if isinstance(dataset, KittiObjectDataset):
+        return list(dataset._paths(dataset.frames[index]).values())
+    if isinstance(dataset, KittiRawDataset):
+        from fuseseg.data.kitti_raw import raw_frame_paths
+
+        return list(raw_frame_paths(dataset.root, dataset.frames[index], dataset.camera).values())
+    if isinstance(dataset, SqueezeSegNpyDataset):
+        return [Path(dataset.files[index])]
+    return []
 
 
 class Augmented(Dataset):
