@@ -61,14 +61,25 @@ class OutputError(OSError):
         return str(self.strerror)
 
 
+_ADVICE = {
+    errno.ENOSPC: "free space",
+    errno.EDQUOT: "free space",
+    errno.EFBIG: "raise the limit (ulimit -f)",
+    errno.EROFS: "write to another folder",
+    errno.EACCES: "fix the folder's permissions",
+    errno.EPERM: "fix the folder's permissions",
+}
+
+
 def _explain(path: Path, error: OSError, existed: bool) -> OutputError:
     reason = _REASONS.get(error.errno or -1, error.strerror or str(error))
     kept = f"{path} is unchanged" if existed else f"{path} was not created"
     code = errno.errorcode.get(error.errno or -1, "")
+    advice = _ADVICE.get(error.errno or -1, "check the folder")
     out = OutputError(
         error.errno,
         f"cannot write {path}: {reason}{f' ({code})' if code else ''}. Nothing was lost: {kept} and no partial "
-        "file is left behind. Free space or fix the folder's permissions, then run again",
+        f"file is left behind. {advice[0].upper()}{advice[1:]}, then run again",
     )
     out.filename = str(path)
     return out

@@ -21,7 +21,7 @@ def test_two_processes_end_with_identical_weights(tiny_config: Path, tmp_path: P
            str(worker), str(tiny_config), str(tmp_path)]  # fmt: skip
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    ranks = [torch.load(tmp_path / f"rank{r}.pt", weights_only=False) for r in (0, 1)]
+    ranks = [torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in (0, 1)]
     assert [r["world_size"] for r in ranks] == [2, 2] and [r["step"] for r in ranks] == [4, 4]
     a, b = ranks[0]["model"], ranks[1]["model"]
     for key in a:
