@@ -18,10 +18,20 @@ background (0). A type missing from the mapping is an error (a typo or another d
 label silently); add it to ``class_map`` to accept it. DontCare entries have no 3D extent (their size is -1)
 and never label points. A point inside several boxes takes the class of the smallest of them (the most
 specific box: a pedestrian standing against a van); every other point is background.
+
+Box sizes: every label line other than DontCare must carry a 3D box, with finite positive dimensions and a finite
+location and rotation_y; a line that does not is an error naming the file and the line (not a dropped box).
+:class:`Boxes3D` refuses non-finite or non-positive sizes and non-finite poses the same way.
+
+Cost: the points-in-box test runs only on the points of the 2 m ground cells that a box's axis-aligned bound
+touches (one binning pass over the sweep), then rotates those into the box frames; the other points are in no box.
+The binning has a 1 mm margin and the exact test is the same float64 test on every candidate, so the labels are
+those of testing every point.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,6 +66,12 @@ KITTI_CLASS_MAP: Mapping[str, int] = {
 """KITTI object types -> class ids of :data:`fuseseg.data.CLASS_NAMES` (SqueezeSeg's mapping)."""
 
 # Box frame (x along l, y along w, z up) -> KITTI camera-object frame (x along l, y down, z along w).
+# The points-in-box prefilter: ground cells of 2 m (a car covers a few), a 1 mm margin around each box's bound
+# (far above float64 rounding), and past a million cells (boxes kilometres apart) every point is a candidate.
+_CELL_M = 2.0
+_MARGIN_M = 1e-3
+_MAX_CELLS = 1_000_000
+
 _BOX_TO_CAMERA_OBJECT = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]], dtype=torch.float64)
 
 
@@ -86,7 +102,9 @@ def parse_kitti_labels(text: str, source: str = "<string>") -> list[ObjectLabel]
         source: the file name used in error messages.
 
     Raises:
-        ValueError: a line with another number of fields or a field that is not a number.
+        ValueError: a line with another number of fields or a field that is not a number, or (except for
+            DontCare) a box size that is not finite and positive or a non-finite location / rotation_y; the
+            message names ``source`` and the line.
     """
     labels = []
     for number, line in enumerate(text.splitlines(), start=1):
@@ -102,6 +120,8 @@ def parse_kitti_labels(text: str, source: str = "<string>") -> list[ObjectLabel]
             values = [float(v) for v in fields[1:15]]
         except ValueError:
             raise ValueError(f"{source}, line {number}: expected numbers after the type, got {line!r}") from None
+        if fields[0] != "DontCare":
+            _check_box_fields(values, source, number, line)
         labels.append(
             ObjectLabel(
                 type=fields[0],
@@ -115,6 +135,18 @@ def parse_kitti_labels(text: str, source: str = "<string>") -> list[ObjectLabel]
             )
         )
     return labels
+
+
+def _check_box_fields(values: list[float], source: str, number: int, line: str) -> None:
+    """The 3D part of a label line (values after the type): positive finite h, w, l; finite x, y, z, rotation_y."""
+    dimensions, pose = values[7:10], values[10:14]
+    if not all(math.isfinite(d) and d > 0 for d in dimensions):
+        raise ValueError(
+            f"{source}, line {number}: box dimensions (h, w, l) must be finite and > 0, got {dimensions} in "
+            f"{line!r} (only DontCare regions may lack a 3D box)"
+        )
+    if not all(math.isfinite(v) for v in pose):
+        raise ValueError(f"{source}, line {number}: box location and rotation_y must be finite, got {pose} in {line!r}")
 
 
 def read_kitti_labels(path: str | Path) -> list[ObjectLabel]:
@@ -179,6 +211,14 @@ class Boxes3D:
             value = getattr(self, name)
             if tuple(value.shape) != shape:
                 raise ValueError(f"Invalid shape for {name}, expected {shape}. Got {tuple(value.shape)}")
+        bad = ~(torch.isfinite(self.size).all(1) & (self.size > 0).all(1))
+        bad |= ~(torch.isfinite(self.center).all(1) & torch.isfinite(self.rotation).flatten(1).all(1))
+        if bool(bad.any()):
+            k = int(torch.nonzero(bad)[0, 0])
+            raise ValueError(
+                f"box {k} ({self.types[k]}) must have a finite size > 0 and a finite centre and rotation, got size "
+                f"{self.size[k].tolist()}, centre {self.center[k].tolist()}"
+            )
 
     def __len__(self) -> int:
         return len(self.types)
@@ -245,10 +285,61 @@ class Boxes3D:
 
     def contains(self, points: Tensor) -> Tensor:
         """(N, K) bool: point n lies in box k (boundaries included); see the module's convention."""
-        local = self.to_local(points)
+        inside = torch.zeros(points.shape[0], len(self), dtype=torch.bool)
+        candidates, near = self._candidate_test(points)
+        inside[candidates] = near
+        return inside
+
+    def corners(self) -> Tensor:
+        """(K, 8, 3) float64 box corners in the LiDAR frame."""
+        half_l, half_w, height = self.size[:, 0] / 2, self.size[:, 1] / 2, self.size[:, 2]
+        signs = torch.tensor(
+            [[sx, sy, sz] for sx in (-1.0, 1.0) for sy in (-1.0, 1.0) for sz in (0.0, 1.0)], dtype=torch.float64
+        )
+        local = signs[None] * torch.stack([half_l, half_w, height], -1)[:, None]  # (K, 8, 3)
+        return torch.einsum("kij,kcj->kci", self.rotation, local) + self.center[:, None]
+
+    def _candidate_test(self, points: Tensor) -> tuple[Tensor, Tensor]:
+        """The exact test on the points near some box: their indices ``(P,)`` and ``(P, K)`` bool inside flags."""
+        candidates = self._candidates(points)
+        local = self.to_local(points.index_select(0, candidates))
         half = self.size[None, :, :2] / 2
-        inside_xy = (local[..., :2].abs() <= half).all(dim=-1)
-        return inside_xy & (local[..., 2] >= 0) & (local[..., 2] <= self.size[None, :, 2])
+        inside_xy = (local[..., 0].abs() <= half[..., 0]) & (local[..., 1].abs() <= half[..., 1])
+        return candidates, inside_xy & (local[..., 2] >= 0) & (local[..., 2] <= self.size[None, :, 2])
+
+    def _candidates(self, points: Tensor) -> Tensor:
+        """Indices of the points in a ground cell (``_CELL_M``) that some box's axis-aligned bound touches.
+
+        One pass over the points bins x, y into a grid spanning the boxes' bounds (plus a rim of unmarked cells
+        that everything outside clamps to; NaN lands there too); the boxes mark their cells in a small table.
+        Deliberately not ``torch.bucketize``: its binary search costs several times these few arithmetic passes.
+        """
+        num = points.shape[0]
+        if num == 0 or len(self) == 0:
+            return torch.zeros(0, dtype=torch.int64)
+        corners = self.corners()
+        low, high = corners.amin(1)[:, :2], corners.amax(1)[:, :2]  # (K, 2)
+        # float32 binning of float32 points rounds by a few ulps of the coordinates: the margin grows with them.
+        margin = _MARGIN_M + 1e-6 * float(torch.maximum(low.abs().amax(), high.abs().amax()))
+        low, high = low - margin, high + margin
+        origin = low.amin(0)
+        cells = ((high.amax(0) - origin) / _CELL_M).floor().long() + 1  # (2,) cells along x, y
+        if int(cells.prod()) > _MAX_CELLS:  # boxes kilometres apart: a dense table would not pay, test all points
+            return torch.arange(num)
+        width = int(cells[0]) + 2  # with the rim
+        table = torch.zeros(int(cells[1]) + 2, width, dtype=torch.bool)
+        first = ((low - origin) / _CELL_M).floor().long() + 1
+        last = ((high - origin) / _CELL_M).floor().long() + 1
+        for (x0, y0), (x1, y1) in zip(first.tolist(), last.tolist()):
+            table[y0 : y1 + 1, x0 : x1 + 1] = True
+        dtype = torch.float64 if points.dtype == torch.float64 else torch.float32
+        axes = []
+        for axis in range(2):
+            coordinate = points[:, axis].to(dtype)
+            axes.append(coordinate.sub(float(origin[axis])).mul_(1.0 / _CELL_M).floor_())
+            axes[-1].clamp_(-1, int(cells[axis])).add_(1)
+        flat = torch.nan_to_num_(axes[1].mul_(width).add_(axes[0]), nan=0.0).long()
+        return torch.nonzero(table.view(-1)[flat]).squeeze(1)
 
     def volume(self) -> Tensor:
         """(K,) float64 box volumes."""
@@ -273,10 +364,12 @@ def label_points(
     labels = torch.zeros(points.shape[0], dtype=torch.int64)
     if len(boxes) == 0 or points.shape[0] == 0:
         return labels
-    inside = boxes.contains(points)  # (N, K); NaN comparisons are false, so NaN points are in no box
+    candidates, inside = boxes._candidate_test(points)  # (P, K); NaN points are no candidates, in no box
+    near = torch.zeros(candidates.shape[0], dtype=torch.int64)
     # Paint from the largest box to the smallest, so the smallest box containing a point decides.
     for k in torch.argsort(boxes.volume(), descending=True, stable=True).tolist():
-        labels[inside[:, k]] = classes[k]
+        near[inside[:, k]] = classes[k]
+    labels[candidates] = near
     return labels
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -134,3 +135,100 @@ class TestLabelPoints:
     def test_unknown_type(self) -> None:
         with pytest.raises(ValueError, match="Bus"):
             label_points(torch.zeros(1, 4), _box([0.0, 0, 0], [1.0, 1, 1], 0.0, ("Bus",)))
+
+
+def _brute_force_contains(points: np.ndarray, boxes: Boxes3D) -> np.ndarray:
+    """Every point against every box in numpy float64: R^T (p - c) within the half sizes and [0, h]."""
+    local = np.einsum("nkj,kji->nki", points[:, None, :3] - boxes.center.numpy()[None], boxes.rotation.numpy())
+    size = boxes.size.numpy()[None]
+    with np.errstate(invalid="ignore"):
+        inside_xy = (np.abs(local[..., 0]) <= size[..., 0] / 2) & (np.abs(local[..., 1]) <= size[..., 1] / 2)
+        return inside_xy & (local[..., 2] >= 0) & (local[..., 2] <= size[..., 2])
+
+
+class TestPrefilteredContains:
+    """The cell prefilter never changes an answer: the same flags as testing every point against every box."""
+
+    @staticmethod
+    def _scene(seed: int, spread: float = 40.0) -> tuple[torch.Tensor, Boxes3D]:
+        gen = torch.Generator().manual_seed(seed)
+        k = 12
+        center = (torch.rand(k, 3, generator=gen, dtype=torch.float64) - 0.5) * torch.tensor([spread, spread, 2.0])
+        size = torch.rand(k, 3, generator=gen, dtype=torch.float64) * 4 + 0.3
+        angles = [(torch.rand(k, generator=gen, dtype=torch.float64) - 0.5) * s for s in (0.4, 0.4, 6.3)]
+        boxes = Boxes3D.from_euler(center, size, *angles, ["Car", "Pedestrian", "Cyclist"] * (k // 3))
+        # Points spread over the scene, plus points exactly on the faces and corners (the boundary is inside).
+        scattered = (torch.rand(20000, 3, generator=gen, dtype=torch.float64) - 0.5) * torch.tensor([1.2, 1.2, 0.3])
+        scattered = scattered * spread
+        on_faces = boxes.corners().reshape(-1, 3)
+        points = torch.cat([scattered, on_faces, boxes.center]).float()
+        return torch.cat([points, torch.zeros(len(points), 1)], 1), boxes
+
+    @pytest.mark.parametrize("seed", [0, 1, 2])
+    def test_same_flags_as_every_point_against_every_box(self, seed: int) -> None:
+        points, boxes = self._scene(seed)
+        got = boxes.contains(points).numpy()
+        expected = _brute_force_contains(points.numpy().astype(np.float64), boxes)
+        assert expected.sum() > 100  # the scene does put points in boxes
+        np.testing.assert_array_equal(got, expected)
+
+    def test_labels_match_the_brute_force_painting(self) -> None:
+        points, boxes = self._scene(3)
+        inside = _brute_force_contains(points.numpy().astype(np.float64), boxes)
+        volume = boxes.volume().numpy()
+        classes = [KITTI_CLASS_MAP[t] for t in boxes.types]
+        expected = np.zeros(len(points), dtype=np.int64)
+        for n in np.flatnonzero(inside.any(1)):
+            held = np.flatnonzero(inside[n])
+            expected[n] = classes[held[np.argmin(volume[held])]]  # the smallest box holding the point
+        assert len(set(expected.tolist())) == 4  # background and all three classes occur
+        assert label_points(points, boxes).tolist() == expected.tolist()
+
+    def test_non_finite_and_absurd_points(self) -> None:
+        points, boxes = self._scene(4)
+        points[:4, 0] = torch.tensor([float("nan"), float("inf"), -float("inf"), 1e30])
+        points[4, 1] = float("nan")
+        got = boxes.contains(points)
+        assert not bool(got[:5].any())
+        np.testing.assert_array_equal(got.numpy()[5:], _brute_force_contains(points[5:].double().numpy(), boxes))
+
+    @pytest.mark.parametrize("spread", [1500.0, 5000.0])  # a large table / every point a candidate
+    def test_boxes_kilometres_apart(self, spread: float) -> None:
+        points, boxes = self._scene(5, spread=spread)
+        np.testing.assert_array_equal(
+            boxes.contains(points).numpy(), _brute_force_contains(points.double().numpy(), boxes)
+        )
+
+
+class TestBoxValidation:
+    @pytest.mark.parametrize(
+        "dims",
+        ["nan 1.6 3.9", "1.5 -1.6 3.9", "1.5 1.6 0", "-1 -1 -1", "1.5 inf 3.9"],
+    )
+    def test_bad_size_names_file_and_line(self, dims: str) -> None:
+        text = f"Car 0 0 0 1 2 3 4 1.5 1.6 3.9 1 2 10 0.1\nPedestrian 0 0 0 1 2 3 4 {dims} 1 2 10 0.1\n"
+        with pytest.raises(ValueError, match=r"lab\.txt, line 2: box dimensions .* finite and > 0"):
+            parse_kitti_labels(text, source="lab.txt")
+
+    def test_bad_location_or_rotation(self) -> None:
+        for line in ("Car 0 0 0 1 2 3 4 1.5 1.6 3.9 nan 2 10 0.1", "Car 0 0 0 1 2 3 4 1.5 1.6 3.9 1 2 10 inf"):
+            with pytest.raises(ValueError, match=r"lab\.txt, line 1: box location and rotation_y must be finite"):
+                parse_kitti_labels(line, source="lab.txt")
+
+    def test_dontcare_keeps_its_placeholder_box(self) -> None:
+        (label,) = parse_kitti_labels("DontCare -1 -1 -10 1 2 3 4 -1 -1 -1 -1000 -1000 -1000 -10\n")
+        assert not label.has_box
+
+    def test_read_names_the_file(self, tmp_path) -> None:
+        path = tmp_path / "000003.txt"
+        path.write_text("Car 0 0 0 1 2 3 4 1.5 nan 3.9 1 2 10 0.1\n")
+        with pytest.raises(ValueError, match=r"000003\.txt, line 1"):
+            read_kitti_labels(path)
+
+    def test_boxes3d_refuses_degenerate_boxes(self) -> None:
+        with pytest.raises(ValueError, match=r"box 0 \(Car\) must have a finite size > 0"):
+            _box([0.0, 0, 0], [float("nan"), 1, 1], 0.0)
+        with pytest.raises(ValueError, match="box 0"):
+            _box([0.0, 0, 0], [1.0, 0.0, 1], 0.0)
+        with pytest.raises(ValueError, match="finite centre"):
+            _box([float("inf"), 0, 0], [1.0, 1, 1], 0.0)

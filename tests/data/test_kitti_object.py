@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import shutil
 from pathlib import Path
 
@@ -109,7 +110,8 @@ class TestRealFrames:
 
     def test_other_types_and_custom_map(self, kitti_copy: Path) -> None:
         path = kitti_copy / "training" / "label_2" / "000001.txt"
-        text = path.read_text().replace("Truck", "Misc").replace("Car", "Van").replace("Cyclist", "Person_sitting")
+        text = re.sub(r"^Car ", "Van ", path.read_text(), flags=re.M)  # not the "Care" of DontCare
+        text = text.replace("Truck", "Misc").replace("Cyclist", "Person_sitting")
         path.write_text(text)
         s = KittiObjectDataset(kitti_copy, ["000001"])[0]
         boxes = KittiObjectDataset(kitti_copy, ["000001"]).boxes(0)
