@@ -139,10 +139,21 @@ def build_parser() -> argparse.ArgumentParser:
         description="Writes OUT/<stem>.label.npy (int64, one class per point of the .bin, in its order; 0 outside "
         "the range image's field of view), OUT/<stem>.range.png and OUT/<stem>.image.png.",
     )
-    p.add_argument("--velodyne", type=Path, default=None, help="KITTI .bin sweep (float32 x, y, z, reflectance)")
+    p.add_argument("--velodyne", type=Path, default=None, help="KITTI .bin sweep (float32 x, y, z, reflectance), "
+                   "or a sweep with a ring column (.pcd, .pcd.bin) with an OpenCalib --calib")  # fmt: skip
     p.add_argument("--image", type=Path, default=None, help="the left colour camera image (PNG)")
     p.add_argument("--calib", type=Path, default=None, help="KITTI object calib .txt, or a raw calib_cam_to_cam.txt")
-    p.add_argument("--input", type=Path, default=None, help="instead: a folder in the KITTI object layout")
+    p.add_argument("--input", type=Path, default=None, help="instead: a folder in the KITTI object layout, or an "
+                   "OpenCalib frame folder (calib.pcd, calib.jpg, calib.txt)")  # fmt: skip
+    p.add_argument("--nuscenes-info", type=Path, default=None,
+                   help="instead: an mmdetection3d nuScenes info .pkl (every camera; labels per point of each sweep)")
+    p.add_argument("--index", type=int, default=None, help="with --nuscenes-info: only this frame of the info")
+    p.add_argument("--data-root", type=Path, default=None,
+                   help="with --nuscenes-info: where its files are (default: the info file's folder)")
+    p.add_argument("--extrinsic", type=Path, default=None,
+                   help="with --calib <camera>-intrinsic.json: OpenCalib's <lidar>-to-<camera>-extrinsic.json")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="data.KEY=VALUE",
+                   help="data settings over the model's configuration, e.g. data.sensor=nuscenes (repeatable)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default: next to each sweep)")
     p.add_argument("--checkpoint", type=Path, default=None, help="trained checkpoint")
     p.add_argument(
@@ -310,27 +321,47 @@ def _cmd_infer(args: argparse.Namespace) -> int:
     from fuseseg.engine.distributed import resolve_device
     from fuseseg.engine.infer import Frame, find_frames, infer_frame, infer_frames, load_model
 
-    if args.input is not None:
-        if any(x is not None for x in (args.velodyne, args.image, args.calib)):
-            raise ValueError("give either --input DIR or --velodyne/--image/--calib, not both")
+    if sum(x is not None for x in (args.input, args.nuscenes_info, args.velodyne)) > 1:
+        raise ValueError("give one of --input DIR, --nuscenes-info PKL or --velodyne/--image/--calib")
+    if args.nuscenes_info is not None:
+        from fuseseg.data.nuscenes import nuscenes_frames
+
+        frames: list[Any] = nuscenes_frames(args.nuscenes_info, args.data_root, args.index)
+    elif args.input is not None and (args.input / "calib.pcd").is_file():
+        from fuseseg.data.opencalib import OpenCalibFrame
+
+        frames = [OpenCalibFrame.from_folder(args.input)]
+    elif args.input is not None:
         frames = find_frames(args.input)
     else:
         missing = [n for n, v in (("--velodyne", args.velodyne), ("--image", args.image), ("--calib", args.calib))
                    if v is None]  # fmt: skip
         if missing:
             raise ValueError(f"missing {', '.join(missing)} (or give --input DIR)")
-        frames = [Frame(args.velodyne, args.image, args.calib)]
+        if args.velodyne.name.endswith((".pcd", ".pcd.bin")):  # a sweep with a ring column and an OpenCalib camera
+            from fuseseg.data.opencalib import OpenCalibFrame
+
+            frames = [OpenCalibFrame(args.velodyne, args.image, args.calib, args.extrinsic)]
+        else:
+            frames = [Frame(args.velodyne, args.image, args.calib)]
     device = resolve_device(args.device)
     with warnings.catch_warnings():
         warnings.simplefilter("always")
         model, cfg = load_model(args.checkpoint, args.variant, device)
+    if args.overrides:
+        from fuseseg.config import config_to_dict, load_config
+
+        other = [o for o in args.overrides if not o.startswith("data.")]
+        if other:
+            raise ValueError(f"infer --set takes data settings only (the model is the checkpoint's): {other}")
+        cfg = load_config(overrides=args.overrides, base=config_to_dict(cfg))
 
     def report(frame: Frame, info: dict[str, Any]) -> None:
         names = ("unknown", "car", "pedestrian", "cyclist")
         counts = ", ".join(f"{n} {c}" for n, c in zip(names, info["class_counts"]))
         print(f"{frame.stem}: {info['points']} points ({counts}) -> {info['labels']}", flush=True)
 
-    if args.input is None:  # one frame: its error is the command's error
+    if args.input is None and len(frames) == 1:  # one frame: its error is the command's error
         report(frames[0], infer_frame(model, cfg, frames[0], args.out, device, pictures=not args.no_pictures))
         return 0
     failures = infer_frames(model, cfg, frames, args.out, device, pictures=not args.no_pictures, report=report)

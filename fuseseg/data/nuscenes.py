@@ -37,7 +37,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -45,17 +45,23 @@ from torch.utils.data import Dataset
 
 from fuseseg.data.boxes import Boxes3D, label_points
 from fuseseg.data.kitti_io import read_image
-from fuseseg.data.rig_sample import build_rig_sample, range_projector, resize_image
+from fuseseg.data.rig_sample import build_rig_sample, range_projector, resize_image, sensor_from_config
 from fuseseg.data.sample import Transform
 from fuseseg_geo import Camera, CameraRig, SensorSpec, read_mmdet3d_info, read_point_cloud
+
+if TYPE_CHECKING:
+    from fuseseg.config import DataConfig
 
 __all__ = [
     "NUSCENES_AZIMUTH_ORIGIN_DEG",
     "NUSCENES_CLASS_MAP",
+    "NuScenesFrame",
     "NuScenesInfo",
     "NuScenesInfoDataset",
+    "find_file",
     "info_file",
     "nuscenes_boxes",
+    "nuscenes_frames",
     "read_nuscenes_info",
 ]
 
@@ -275,24 +281,11 @@ class NuScenesInfoDataset(Dataset[dict[str, Any]]):
                              f"(it has {available})")  # fmt: skip
         return self.cameras
 
-    def _find(self, name: str, folder: str) -> Path:
-        """A file of the info: as given, under the root, under nuScenes' ``samples/<sensor>/``, or by its name."""
-        given = Path(name)
-        for candidate in (
-            given,
-            self.root / given,
-            self.root / "samples" / folder / given.name,
-            self.root / given.name,
-        ):
-            if candidate.is_file():
-                return candidate
-        return self.root / given.name  # reported as missing
-
     def _paths(self, index: int) -> dict[str, Path]:
         frame = self.info.frame(self.indices[index])
-        paths = {"lidar": self._find(frame["lidar_points"]["lidar_path"], "LIDAR_TOP")}
+        paths = {"lidar": find_file(self.root, frame["lidar_points"]["lidar_path"], "LIDAR_TOP")}
         for camera in self.camera_names(index):
-            paths[camera] = self._find(frame["images"][camera]["img_path"], camera)
+            paths[camera] = find_file(self.root, frame["images"][camera]["img_path"], camera)
         return paths
 
     def frame_files(self, index: int) -> list[Path]:
@@ -356,6 +349,16 @@ def _scaled(size: tuple[int, int], scale: float) -> tuple[int, int]:
     return max(1, round(size[0] * scale)), max(1, round(size[1] * scale))
 
 
+def find_file(root: Path, name: str, folder: str) -> Path:
+    """A file an info names: as given, under ``root``, under nuScenes' ``samples/<folder>/``, or by its name in
+    ``root`` (the path returned when none exists, for the error message)."""
+    given = Path(name)
+    for candidate in (given, root / given, root / "samples" / folder / given.name, root / given.name):
+        if candidate.is_file():
+            return candidate
+    return root / given.name
+
+
 def info_file(root: str | Path | None, split: str) -> Path:
     """The info file of ``data.train_split`` / ``val_split``: ``root/nuscenes_infos_<split>.pkl`` for ``"train"`` /
     ``"val"`` (mmdetection3d's names), else the path given (a relative one under ``root`` when it is set).
@@ -372,3 +375,66 @@ def info_file(root: str | Path | None, split: str) -> Path:
         return Path(root).expanduser() / f"nuscenes_infos_{split}.pkl"
     path = Path(split).expanduser()
     return path if path.is_absolute() or root is None else Path(root).expanduser() / path
+
+
+@dataclass(frozen=True)
+class NuScenesFrame:
+    """One frame of an info file, as ``fuseseg infer`` reads it (every camera, labels per point from the boxes).
+
+    Attributes:
+        info: the info ``.pkl``.
+        index: the frame in its ``data_list``.
+        velodyne: the frame's sweep (``.pcd.bin``).
+        data_root: where the info's files are (None: the info file's folder).
+    """
+
+    info: Path
+    index: int
+    velodyne: Path
+    data_root: Path | None = None
+
+    @property
+    def stem(self) -> str:
+        return self.velodyne.name.removesuffix(".pcd.bin")
+
+    def read_sample(self, data: DataConfig) -> dict[str, Any]:
+        """The frame's rig sample with the data settings of a configuration (``data.sensor``, ``range_width``,
+        ``fov_deg``, ``image_scale``, ``cameras``, ``azimuth_origin_deg``)."""
+        if data.sensor == "fit":
+            from fuseseg.data.opencalib import read_ring_sweep
+
+            sensor = SensorSpec.fit(*read_ring_sweep(self.velodyne), name="fitted to the sweep")
+        else:
+            sensor = sensor_from_config(data.sensor)
+        dataset = NuScenesInfoDataset(
+            self.info,
+            self.data_root,
+            frames=[self.index],
+            sensor=sensor,
+            range_width=data.range_width,
+            fov_deg=(data.fov_deg[0], data.fov_deg[1]),
+            cameras=data.cameras or None,
+            image_scale=data.image_scale,
+            azimuth_origin_deg=(
+                NUSCENES_AZIMUTH_ORIGIN_DEG if data.azimuth_origin_deg is None else data.azimuth_origin_deg
+            ),
+        )
+        return dataset[0]
+
+
+def nuscenes_frames(
+    info: str | Path, data_root: str | Path | None = None, index: int | None = None
+) -> list[NuScenesFrame]:
+    """The frames of an info file (only frame ``index`` when given), for ``fuseseg infer``.
+
+    Raises:
+        FileNotFoundError: the info file is missing. IndexError: ``index`` is out of range.
+    """
+    parsed = read_nuscenes_info(info)
+    root = Path(data_root) if data_root is not None else parsed.path.parent
+    indices = range(len(parsed)) if index is None else [index]
+    frames = []
+    for i in indices:
+        path = find_file(root, parsed.frame(i)["lidar_points"]["lidar_path"], "LIDAR_TOP")
+        frames.append(NuScenesFrame(parsed.path, i % len(parsed), path, None if data_root is None else root))
+    return frames

@@ -17,7 +17,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -32,6 +32,9 @@ from fuseseg.data.rig_sample import (
 )
 from fuseseg.data.sample import IGNORE_INDEX
 from fuseseg_geo import Camera, CameraRig, SensorSpec, read_point_cloud
+
+if TYPE_CHECKING:
+    from fuseseg.config import DataConfig
 
 __all__ = ["OpenCalibFrame", "read_ring_sweep", "read_single_camera_sample"]
 
@@ -51,6 +54,11 @@ class OpenCalibFrame:
     image: Path
     calib: Path
     extrinsic: Path | None = None
+
+    @property
+    def velodyne(self) -> Path:
+        """The sweep (the name ``fuseseg infer`` gives every frame's point cloud)."""
+        return self.cloud
 
     @property
     def stem(self) -> str:
@@ -73,6 +81,18 @@ class OpenCalibFrame:
             raise FileNotFoundError(f"OpenCalib frame {folder} lacks {', '.join(missing)}")
         assert image is not None
         return cls(folder / "calib.pcd", image, folder / "calib.txt")
+
+    def read_sample(self, data: DataConfig) -> dict[str, Any]:
+        """The frame's sample with the data settings of a configuration (``data.sensor``, ``range_width``,
+        ``fov_deg``, ``image_scale``, ``azimuth_origin_deg``), as ``fuseseg infer`` reads it."""
+        return read_single_camera_sample(
+            self,
+            sensor=data.sensor,
+            range_width=data.range_width,
+            fov_deg=data.fov_deg,
+            image_scale=data.image_scale,
+            azimuth_origin_deg=data.azimuth_origin_deg or 0.0,
+        )
 
     def camera(self, image_size: tuple[int, int] | None = None) -> Camera:
         """The frame's camera (for the image's size unless ``image_size`` is given)."""

@@ -32,6 +32,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -43,6 +44,7 @@ if TYPE_CHECKING:
 __all__ = [
     "build_rig_sample",
     "camera_projection",
+    "check_ring_rows",
     "collate_rig",
     "is_rig_sample",
     "range_projector",
@@ -133,6 +135,43 @@ def resize_image(image: Tensor, size: tuple[int, int]) -> Tensor:
     return torch.from_numpy(resized).permute(2, 0, 1).contiguous().clamp(0.0, 1.0)
 
 
+def check_ring_rows(points: Tensor, ring: Tensor, sensor: SensorSpec, source: str = "the sweep") -> None:
+    """Refuse a ring column that ``sensor``'s table would turn into a wrong range image.
+
+    The table maps ring numbers to rows (top beam first). With the wrong sensor the rows come out unsorted (a
+    ring column numbered from the bottom read as top-first, an upside-down image) or most rows stay empty (a
+    32-ring sweep through a 64-beam table). Checked: the median elevation of the rows that hold points falls from
+    row to row, and at least half of the table's rows hold points.
+
+    Raises:
+        ValueError: naming ``source``, the sensor and what disagrees.
+    """
+    from fuseseg_geo import median_beam_elevations
+
+    rings = ring.to(torch.int64)
+    if rings.numel() == 0:
+        return
+    if int(rings.min()) < 0 or int(rings.max()) >= sensor.num_beams:
+        raise ValueError(
+            f"{source}: ring numbers {int(rings.min())}..{int(rings.max())} lie outside {sensor.name!r}'s "
+            f"{sensor.num_beams} beams (is data.sensor this LiDAR? 'fit' fits a table to the ring column)"
+        )
+    rows = sensor.ring_to_row()[rings]
+    medians = median_beam_elevations(points[:, :3], rows)
+    used = ~np.isnan(medians)
+    hint = "is data.sensor this LiDAR? ('fit' fits a table to the ring column)"
+    if int(used.sum()) < sensor.num_beams / 2:
+        raise ValueError(
+            f"{source}: only {int(used.sum())} of {sensor.name!r}'s {sensor.num_beams} rows hold points; {hint}"
+        )
+    falling = np.diff(medians[used])
+    if not bool((falling < 0).all()):
+        raise ValueError(
+            f"{source}: through {sensor.name!r}'s table the rows' median elevations do not fall from the top row "
+            f"down ({int((falling >= 0).sum())} of {falling.size} steps rise); {hint}"
+        )
+
+
 def is_rig_sample(sample: Any) -> bool:
     """Whether ``sample`` (or a batch) carries a camera axis: its ``image`` is ``(K, 3, H, W)``."""
     return isinstance(sample.get("image"), Tensor) and sample["image"].ndim == 4
@@ -206,6 +245,8 @@ def build_rig_sample(
         corr_depth, corr_mask = torch.zeros(k, 0), torch.zeros(k, 0, dtype=torch.bool)
         corr_range = torch.zeros(k, 0)
     else:
+        if beam_ids is not None and projector.sensor is not None:
+            check_ring_rows(points[kept], beam_ids[kept], projector.sensor, source=f"frame {name!r}")
         ri = projector(points[kept], beam_ids=None if beam_ids is None else beam_ids[kept])
         data, mask = ri.data.to(torch.float32), ri.mask
         index = torch.where(mask, kept[ri.index.clamp(min=0)], torch.full_like(ri.index, -1))

@@ -92,12 +92,18 @@ def read_calibration(path: Path) -> Any:
 
 
 def read_frame(frame: Frame, cfg: Config) -> dict[str, Any]:
-    """The sample of a frame (unlabelled), projected as the model's configuration says."""
+    """The sample of a frame (unlabelled), projected as the model's configuration says.
+
+    A frame of another rig (:class:`fuseseg.data.nuscenes.NuScenesFrame`, every camera and labels from the boxes;
+    :class:`fuseseg.data.opencalib.OpenCalibFrame`, one distorted camera) reads itself with ``cfg.data``.
+    """
     from fuseseg.data import IGNORE_INDEX, build_sample
     from fuseseg.data.kitti_io import read_image, read_velodyne
+    from fuseseg.data.rig_sample import range_projector, sensor_from_config
     from fuseseg.data.validation import check_frame
-    from fuseseg_geo import RangeProjector
 
+    if hasattr(frame, "read_sample"):
+        return frame.read_sample(cfg.data)
     for p in (frame.velodyne, frame.image):
         if not p.is_file():
             raise FileNotFoundError(f"input not found: {p}")
@@ -105,7 +111,8 @@ def read_frame(frame: Frame, cfg: Config) -> dict[str, Any]:
     image = read_image(frame.image)
     calib = read_calibration(frame.calib)
     check_frame(image, calib, frame.image, frame.calib)
-    projector = RangeProjector(64, cfg.data.range_width, tuple(cfg.data.fov_deg), mode="beam")
+    projector = range_projector(sensor_from_config(cfg.data.sensor), cfg.data.range_width, cfg.data.fov_deg,
+                                cfg.data.azimuth_origin_deg or 0.0)  # fmt: skip
     labels = torch.full((points.shape[0],), IGNORE_INDEX, dtype=torch.int64)
     sample = build_sample(points, labels, image, calib, projector=projector, name=frame.stem)
     return scale_sample_image(sample, cfg.data.image_scale)  # type: ignore[arg-type]
@@ -184,13 +191,24 @@ def infer_frame(
             viz.stack([viz.caption(rng, "range"), viz.caption(pred, f"prediction ({cfg.model.variant})"),
                        viz.legend(rng.shape[1])]),
         )  # fmt: skip
-        xy = sample["corr_image_xy"]
-        col = sample["corr_range_xy"].floor().long()
-        classes = torch.from_numpy(pixels)[col[:, 1], col[:, 0]]
-        img = viz.points_on_image(sample["image"], xy, classes)
+        img = _points_on_images(sample, pixels)
         written["image_png"] = viz.save_png(out / f"{frame.stem}.image.png", viz.stack([img, viz.legend(img.shape[1])]))
     counts = np.bincount(per_point, minlength=4).tolist()
     return {"frame": frame.stem, "points": int(per_point.shape[0]), "class_counts": counts, **written}
+
+
+def _points_on_images(sample: dict[str, Any], pixels: np.ndarray) -> np.ndarray:
+    """The predicted classes of the correspondences drawn on the camera image (every camera of a rig, stacked)."""
+    from fuseseg.data.rig_sample import is_rig_sample, single_camera
+    from fuseseg.engine import viz
+
+    cameras = [single_camera(sample, k) for k in range(sample["image"].shape[0])] if is_rig_sample(sample) else [sample]
+    pictures = []
+    for one in cameras:
+        col = one["corr_range_xy"].floor().long()
+        classes = torch.from_numpy(pixels)[col[:, 1], col[:, 0]]
+        pictures.append(viz.points_on_image(one["image"], one["corr_image_xy"], classes))
+    return viz.stack(pictures)
 
 
 #: The errors that make one frame fail (bad or missing input, a refused write) without stopping a folder.
