@@ -93,10 +93,13 @@ def _submodules(package: ModuleType) -> list[ModuleType]:
 
 
 def _has_doc_comment(package: ModuleType, name: str) -> bool:
-    """Whether some module of ``package`` assigns ``name`` at top level right under a ``#:`` comment."""
+    """Whether a module of ``package``'s distribution assigns ``name`` at top level right under a ``#:`` comment.
+
+    The whole top-level package is searched: a package may re-export a constant defined elsewhere in it.
+    """
     pattern = re.compile(rf"^#:[^\n]*\n(?:#:[^\n]*\n)*{re.escape(name)}\s*[:=]", flags=re.MULTILINE)
-    files = [Path(package.__file__)] + [Path(m.__file__) for m in _submodules(package)]
-    return any(pattern.search(path.read_text()) for path in files)
+    top = Path(importlib.import_module(package.__name__.partition(".")[0]).__file__).parent
+    return any(pattern.search(path.read_text()) for path in sorted(top.rglob("*.py")))
 
 
 def _is_documented(package: ModuleType, name: str) -> bool:
@@ -104,7 +107,10 @@ def _is_documented(package: ModuleType, name: str) -> bool:
         return isinstance(package.__version__, str)
     obj = getattr(package, name)
     if inspect.isclass(obj):
-        return bool(vars(obj).get("__doc__"))  # its own docstring, not one inherited from a base class
+        # Its own docstring: not one inherited from a base class, nor the signature that dataclasses and
+        # NamedTuples write when there is none.
+        doc = vars(obj).get("__doc__") or ""
+        return bool(doc.strip()) and not doc.startswith(f"{obj.__name__}(")
     if callable(obj):
         return bool(inspect.getdoc(obj))
     return _has_doc_comment(package, name)
