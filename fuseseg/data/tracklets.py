@@ -25,6 +25,7 @@ Convention:
 
 from __future__ import annotations
 
+import math
 import xml.etree.ElementTree as ET
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -88,8 +89,8 @@ def parse_tracklets(text: str, source: str = "<string>") -> list[Tracklet]:
     """Parse the text of a ``tracklet_labels.xml``.
 
     Raises:
-        ValueError: the text is not XML, lacks an element, or a ``<count>`` disagrees with its items; the
-            message names ``source`` and the tracklet.
+        ValueError: the text is not XML, lacks an element, a ``<count>`` disagrees with its items, a size is not
+            finite and positive or a pose not finite; the message names ``source`` and the tracklet.
     """
     try:
         root = ET.fromstring(text)
@@ -107,6 +108,8 @@ def parse_tracklets(text: str, source: str = "<string>") -> list[Tracklet]:
         where = f"{source}, tracklet {k}"
         object_type = (_child(item, "objectType", where).text or "").strip()
         size = (_number(item, "h", where), _number(item, "w", where), _number(item, "l", where))
+        if not all(math.isfinite(v) and v > 0 for v in size):
+            raise ValueError(f"{where}: box size (h, w, l) must be finite and > 0, got {size}")
         first_frame = int(_number(item, "first_frame", where))
         poses_element = _child(item, "poses", where)
         pose_items = poses_element.findall("item")
@@ -117,6 +120,9 @@ def parse_tracklets(text: str, source: str = "<string>") -> list[Tracklet]:
             [[_number(p, f, f"{where}, pose {i}") for f in POSE_FIELDS] for i, p in enumerate(pose_items)],
             dtype=torch.float64,
         ).reshape(-1, 6)
+        if not bool(torch.isfinite(poses).all()):
+            bad = int(torch.nonzero(~torch.isfinite(poses).all(1))[0, 0])
+            raise ValueError(f"{where}, pose {bad}: {POSE_FIELDS} must be finite, got {poses[bad].tolist()}")
         tracklets.append(Tracklet(object_type, size, first_frame, poses))
     return tracklets
 

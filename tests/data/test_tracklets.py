@@ -149,3 +149,12 @@ class TestErrors:
     def test_missing_file(self, tmp_path) -> None:
         with pytest.raises(FileNotFoundError, match=r"tracklet_labels\.xml"):
             read_tracklets(tmp_path / "tracklet_labels.xml")
+
+    @pytest.mark.parametrize("size", ["nan", "-1.8", "0", "inf"])
+    def test_bad_size_names_the_tracklet(self, size: str) -> None:
+        with pytest.raises(ValueError, match=r"t\.xml, tracklet 1: box size \(h, w, l\) must be finite and > 0"):
+            parse_tracklets(KITTI_XML.replace("<h>1.8</h>", f"<h>{size}</h>"), source="t.xml")
+
+    def test_non_finite_pose_names_the_pose(self) -> None:
+        with pytest.raises(ValueError, match=r"t\.xml, tracklet \d, pose 0: .* must be finite"):
+            parse_tracklets(KITTI_XML.replace("<tx>5.0</tx>", "<tx>nan</tx>"), source="t.xml")
