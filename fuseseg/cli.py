@@ -145,15 +145,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--calib", type=Path, default=None, help="KITTI object calib .txt, or a raw calib_cam_to_cam.txt")
     p.add_argument("--input", type=Path, default=None, help="instead: a folder in the KITTI object layout, or an "
                    "OpenCalib frame folder (calib.pcd, calib.jpg, calib.txt)")  # fmt: skip
-    p.add_argument("--nuscenes-info", type=Path, default=None,
-                   help="instead: an mmdetection3d nuScenes info .pkl (every camera; labels per point of each sweep)")  # fmt: skip
+    p.add_argument(
+        "--nuscenes-info",
+        type=Path,
+        default=None,
+        help="instead: an mmdetection3d nuScenes info .pkl (every camera; labels per point of each sweep)",
+    )
     p.add_argument("--index", type=int, default=None, help="with --nuscenes-info: only this frame of the info")
-    p.add_argument("--data-root", type=Path, default=None,
-                   help="with --nuscenes-info: where its files are (default: the info file's folder)")  # fmt: skip
-    p.add_argument("--extrinsic", type=Path, default=None,
-                   help="with --calib <camera>-intrinsic.json: OpenCalib's <lidar>-to-<camera>-extrinsic.json")  # fmt: skip
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="data.KEY=VALUE",
-                   help="data settings over the model's configuration, e.g. data.sensor=nuscenes (repeatable)")  # fmt: skip
+    p.add_argument(
+        "--data-root",
+        type=Path,
+        default=None,
+        help="with --nuscenes-info: where its files are (default: the info file's folder)",
+    )
+    p.add_argument(
+        "--extrinsic",
+        type=Path,
+        default=None,
+        help="with --calib <camera>-intrinsic.json: OpenCalib's <lidar>-to-<camera>-extrinsic.json",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="data.KEY=VALUE",
+        help="data settings over the model's configuration, e.g. data.sensor=nuscenes (repeatable)",
+    )
     p.add_argument("--out", type=Path, default=None, help="output folder (default: next to each sweep)")
     p.add_argument("--checkpoint", type=Path, default=None, help="trained checkpoint")
     p.add_argument(
