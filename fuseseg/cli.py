@@ -1,4 +1,4 @@
-"""The ``fuseseg`` command line: ``train``, ``evaluate``, ``infer``, ``bench``, ``rgb-lookup``, ``demo``.
+"""The ``fuseseg`` command line: ``train``, ``evaluate``, ``infer``, ``export``, ``bench``, ``rgb-lookup``, ``demo``.
 
 Every subcommand prints its options with their defaults under ``--help``. User errors (a bad configuration, a
 missing file, an unusable checkpoint, a refused write) end with one ``fuseseg <command>: error: ...`` line and
@@ -15,6 +15,8 @@ import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+from fuseseg.contract import CLASS_NAMES, PAPER_VARIANTS
 
 if TYPE_CHECKING:  # the CLI imports torch and the engine lazily, so that --help answers at once
     import torch
@@ -184,13 +186,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-pictures", action="store_true", help="write only the .label.npy files")
 
     p = sub.add_parser(
+        "export",
+        help="the inference graph of a checkpoint as ONNX or a torch.export program",
+        formatter_class=_Formatter,
+        description="Exports the model of --checkpoint (or an untrained --variant) for the frame size of its "
+        "configuration (data.range_width, data.image_scale), checks the written file on the bundled KITTI frame "
+        "000000 and prints the largest difference to PyTorch. A fusion model's warp fit stays outside the graph: "
+        "its spline tensors are graph inputs (docs/models.md).",
+    )
+    p.add_argument("--checkpoint", type=Path, default=None, help="trained checkpoint")
+    p.add_argument("--variant", default=None, help="without --checkpoint: an untrained model of this variant")
+    p.add_argument("--out", type=Path, required=True, help="the file to write (.onnx or .pt2)")
+    p.add_argument("--format", default="onnx", choices=("onnx", "program"), help="ONNX or torch.export's .pt2")
+    p.add_argument("--opset", type=int, default=18, help="ONNX opset (>= 17)")
+
+    p = sub.add_parser(
         "bench",
         help="latency per variant and per control-point count",
         formatter_class=_Formatter,
         description="Inference latency on the bundled KITTI frame 000000: median and p90 over --repeats timed "
         "forward passes after --warmup (CUDA-synchronised), per variant and for fuseseg per control-point count.",
     )
-    p.add_argument("--variants", default="sqseg,sqseg_rgb,fuseseg_rrgb,fuseseg", help="comma-separated variants")
+    p.add_argument(
+        "--variants",
+        default=",".join(PAPER_VARIANTS),
+        help="comma-separated registered models or import paths (package.module:Class)",
+    )
     p.add_argument("--control-points", default="4,24,48,96,192,384", help="comma-separated counts ('' for none)")
     p.add_argument("--repeats", type=int, default=20, help="timed forward passes per configuration")
     p.add_argument("--warmup", type=int, default=3, help="untimed forward passes first")
@@ -375,8 +396,7 @@ def _cmd_infer(args: argparse.Namespace) -> int:
         cfg = load_config(overrides=args.overrides, base=config_to_dict(cfg))
 
     def report(frame: Frame, info: dict[str, Any]) -> None:
-        names = ("unknown", "car", "pedestrian", "cyclist")
-        counts = ", ".join(f"{n} {c}" for n, c in zip(names, info["class_counts"]))
+        counts = ", ".join(f"{n} {c}" for n, c in zip(CLASS_NAMES, info["class_counts"]))
         print(f"{frame.stem}: {info['points']} points ({counts}) -> {info['labels']}", flush=True)
 
     if args.input is None and len(frames) == 1:  # one frame: its error is the command's error
@@ -465,8 +485,22 @@ def _cmd_convert_checkpoint(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export(args: argparse.Namespace) -> int:
+    import torch
+
+    from fuseseg.engine.deploy import export_model
+    from fuseseg.engine.infer import load_model
+
+    model, cfg = load_model(args.checkpoint, args.variant, torch.device("cpu"))
+    info = export_model(model, cfg, args.out, fmt=args.format, opset=args.opset)
+    diff = "not checked (no runtime)" if info["max_abs_diff"] is None else f"{info['max_abs_diff']:.2e}"
+    print(f"written: {info['path']} ({info['format']}; inputs {', '.join(info['inputs'])}; "
+          f"largest difference to PyTorch on KITTI 000000: {diff})")  # fmt: skip
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from fuseseg.demo import run_demo
+    from fuseseg.engine.demo import run_demo
 
     run_demo(args.out, budget_min=args.budget_min, quick=args.quick)
     return 0
@@ -477,6 +511,7 @@ _COMMANDS = {
     "evaluate": _cmd_evaluate,
     "infer": _cmd_infer,
     "bench": _cmd_bench,
+    "export": _cmd_export,
     "rgb-lookup": _cmd_rgb_lookup,
     "convert-checkpoint": _cmd_convert_checkpoint,
     "demo": _cmd_demo,

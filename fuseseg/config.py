@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import math
 import textwrap
 import types
 import typing
@@ -30,6 +31,16 @@ from pathlib import Path
 from typing import Any, Union
 
 import yaml
+
+from fuseseg.contract import (
+    CLASS_NAMES,
+    PAPER_FUSED_LAYERS,
+    PAPER_VARIANTS,
+    WARP_KEYS,
+    WARP_MODES,
+    WARP_OCCLUSIONS,
+    WARP_SAMPLERS,
+)
 
 __all__ = [
     "PRESETS",
@@ -41,6 +52,7 @@ __all__ = [
     "ModelConfig",
     "OptimConfig",
     "TrainConfig",
+    "changed_keys",
     "config_from_dict",
     "config_to_dict",
     "dump_yaml",
@@ -53,14 +65,7 @@ DATA_SOURCES = ("synthetic", "kitti-raw", "kitti-object", "squeezeseg-npy", "nus
 # ring column); a test keeps them equal to SensorSpec's (this module does not import torch).
 SENSOR_PRESETS = ("hdl64e", "nuscenes", "vlp16", "vlp32c", "os1_64")
 SENSOR_TABLE_KEYS = ("name", "inclinations_deg", "heights_m", "rings")
-VARIANTS = ("sqseg", "sqseg_rgb", "fuseseg_rrgb", "fuseseg")
-# The warp options of fuseseg.models.FuseSeg (fuseseg_geo.SplineWarp), the paper's first; kept equal to
-# fuseseg.models.fuseseg.WARP_* by a test (this module does not import torch).
-WARP_SAMPLERS = ("fps", "edge_aware")
-WARP_OCCLUSIONS = ("keep", "drop")
-WARP_MODES = ("spline", "hybrid")
-#: The ``model`` keys of the warp options.
-WARP_KEYS = ("warp_sampler", "warp_occlusion", "warp_mode")
+__all__ += ["WARP_KEYS"]  # fuseseg.contract's, where the engine reads it beside the configuration
 
 
 class ConfigError(ValueError):
@@ -164,9 +169,9 @@ class ModelConfig:
 
     variant: str = _field(
         "fuseseg",
-        "Model variant: sqseg (SqueezeSeg, range only), sqseg_rgb (point colours as 3 extra inputs), "
-        "fuseseg_rrgb (RGB image warped into the range view first), fuseseg (MobileNetV2 features warped in).",
-        VARIANTS,
+        "Model: a registered name (fuseseg.models.list_models(); the paper's: sqseg (SqueezeSeg, range only), "
+        "sqseg_rgb (point colours as 3 extra inputs), fuseseg_rrgb (RGB image warped into the range view first), "
+        "fuseseg (MobileNetV2 features warped in)) or the import path of your own, 'my_package.models:MyFusion'.",
     )
     num_control_points: int = _field(48, "FuseSeg: control points of the spline warp (the paper's choice: 48).")
     spline_order: int = _field(1, "FuseSeg: order of the polyharmonic spline (the paper: first order).")
@@ -188,6 +193,14 @@ class ModelConfig:
         "spline elsewhere; beyond the paper; does not export to ONNX).",
         WARP_MODES,
     )
+    fused_layers: list[str] | dict[str, int] = field(
+        default_factory=lambda: list(PAPER_FUSED_LAYERS),
+        metadata=_meta(
+            "FuseSeg: the range-branch layers after which warped RGB features are concatenated: names of the "
+            "paper's (fire2, fire4, fire7) or a mapping from a layer among fire2, fire4, fire6, fire7, fire8 to a "
+            "MobileNetV2 features index, e.g. {fire2: 6, fire6: 13}."
+        ),
+    )
     crf: bool = _field(True, "Apply SqueezeSeg's recurrent CRF after conv14.")
     crf_iterations: int = _field(3, "Mean-field iterations of the CRF (paper: 3).")
     dropout: float = _field(0.5, "Drop probability before conv14 (paper: keep 0.5).")
@@ -195,6 +208,13 @@ class ModelConfig:
         None,
         "FuseSeg: path of a torchvision mobilenet_v2 ImageNet state dict for the RGB branch (the paper starts from "
         "ImageNet); null: random initialisation (nothing is ever downloaded).",
+    )
+    options: dict[str, Any] = field(
+        default_factory=dict,
+        metadata=_meta(
+            "Further keyword arguments of the model's constructor (your own model's settings), e.g. {width: 32}. "
+            "The keys above go to the models that take them; setting one a model does not take is an error."
+        ),
     )
 
 
@@ -218,7 +238,7 @@ class LossConfig:
 
     class_weights: list[float] = field(
         default_factory=lambda: [1.0 / 15.0, 1.0, 10.0, 10.0],
-        metadata=_meta("Loss weight of unknown, car, pedestrian, cyclist (paper: 1/15, 1, 10, 10)."),
+        metadata=_meta(f"Loss weight of {', '.join(CLASS_NAMES)} (paper: 1/15, 1, 10, 10)."),
     )
     coefficient: float = _field(15.0, "Loss coefficient (paper: 15).")
 
@@ -383,29 +403,55 @@ def _merge(obj: Any, values: Mapping[str, Any], prefix: str, where: str) -> Any:
 
 
 def _validate(cfg: Config) -> None:
-    """Cross-field checks that types alone do not express."""
+    """Checks of sense that types alone do not express: ranges, signs, lengths; each error names its key."""
+    d, m, o, t = cfg.data, cfg.model, cfg.optim, cfg.train
+    fov_ok = len(d.fov_deg) == 2 and -180.0 <= d.fov_deg[0] < d.fov_deg[1] <= 180.0
     checks = [
-        (len(cfg.data.fov_deg) == 2 and cfg.data.fov_deg[0] < cfg.data.fov_deg[1], "data.fov_deg must be [min, max]"),
-        (cfg.data.range_width > 0 and cfg.data.range_width % 16 == 0, "data.range_width must be a positive multiple "
-         "of 16 (SqueezeSeg pools the width four times)"),
-        (0.0 < cfg.data.image_scale <= 4.0, "data.image_scale must lie in (0, 4]"),
-        (cfg.data.synthetic_train_samples >= 0 and cfg.data.synthetic_val_samples >= 0,
-         "data.synthetic_*_samples must be >= 0"),
-        (cfg.train.steps >= 0, "train.steps must be >= 0"),
-        (cfg.train.batch_size >= 1, "train.batch_size must be >= 1"),
-        (cfg.eval.batch_size >= 1, "eval.batch_size must be >= 1"),
-        (cfg.train.log_every >= 1, "train.log_every must be >= 1"),
-        (cfg.train.checkpoint_every >= 1, "train.checkpoint_every must be >= 1"),
-        (cfg.optim.lr_step >= 1, "optim.lr_step must be >= 1"),
-        (cfg.optim.lr > 0, "optim.lr must be > 0"),
-        (len(cfg.optim.betas) == 2, "optim.betas needs two values"),
-        (len(cfg.loss.class_weights) == 4, "loss.class_weights needs 4 values (unknown, car, pedestrian, cyclist)"),
-        (cfg.model.num_control_points >= 1, "model.num_control_points must be >= 1"),
-        (cfg.data.num_workers >= 0, "data.num_workers must be >= 0"),
+        (fov_ok, "data.fov_deg", "must be [min, max] with -180 <= min < max <= 180", d.fov_deg),
+        (d.range_width > 0 and d.range_width % 16 == 0, "data.range_width",
+         "must be a positive multiple of 16 (SqueezeSeg pools the width four times)", d.range_width),
+        (0.0 < d.image_scale <= 4.0, "data.image_scale", "must lie in (0, 4]", d.image_scale),
+        (d.synthetic_train_samples >= 0, "data.synthetic_train_samples", "must be >= 0", d.synthetic_train_samples),
+        (d.synthetic_val_samples >= 0, "data.synthetic_val_samples", "must be >= 0", d.synthetic_val_samples),
+        (0.0 <= d.flip_p <= 1.0, "data.flip_p", "is a probability: it must lie in [0, 1]", d.flip_p),
+        (0.0 <= d.color_jitter < 1.0, "data.color_jitter", "must lie in [0, 1)", d.color_jitter),
+        (d.num_workers >= 0, "data.num_workers", "must be >= 0", d.num_workers),
+        (m.num_control_points >= 3, "model.num_control_points",
+         "must be >= 3 (the spline's affine part needs three points)", m.num_control_points),
+        (m.spline_order >= 1, "model.spline_order", "must be >= 1", m.spline_order),
+        (m.crf_iterations >= 1, "model.crf_iterations", "must be >= 1 (switch the CRF off with model.crf=false)",
+         m.crf_iterations),
+        (0.0 <= m.dropout < 1.0, "model.dropout", "is a drop probability: it must lie in [0, 1)", m.dropout),
+        (bool(m.fused_layers), "model.fused_layers", "must name at least one layer", m.fused_layers),
+        (o.lr > 0 and math.isfinite(o.lr), "optim.lr", "must be a finite number > 0", o.lr),
+        (0.0 <= o.momentum < 1.0, "optim.momentum", "must lie in [0, 1)", o.momentum),
+        (len(o.betas) == 2 and all(0.0 <= b < 1.0 for b in o.betas), "optim.betas",
+         "needs two values in [0, 1)", o.betas),
+        (o.weight_decay >= 0, "optim.weight_decay", "must be >= 0", o.weight_decay),
+        (o.lr_step >= 1, "optim.lr_step", "must be >= 1", o.lr_step),
+        (0.0 < o.lr_gamma <= 1.0, "optim.lr_gamma", "must lie in (0, 1] (the factor every lr_step steps)",
+         o.lr_gamma),
+        (o.grad_clip >= 0, "optim.grad_clip", "must be >= 0 (0 disables clipping)", o.grad_clip),
+        (len(cfg.loss.class_weights) == len(CLASS_NAMES), "loss.class_weights",
+         f"needs {len(CLASS_NAMES)} values ({', '.join(CLASS_NAMES)})", cfg.loss.class_weights),
+        (all(w > 0 and math.isfinite(w) for w in cfg.loss.class_weights), "loss.class_weights",
+         "must all be finite and > 0", cfg.loss.class_weights),
+        (cfg.loss.coefficient > 0 and math.isfinite(cfg.loss.coefficient), "loss.coefficient",
+         "must be finite and > 0", cfg.loss.coefficient),
+        (t.steps >= 0, "train.steps", "must be >= 0", t.steps),
+        (t.batch_size >= 1, "train.batch_size", "must be >= 1", t.batch_size),
+        (t.threads is None or t.threads >= 1, "train.threads", "must be >= 1 or null", t.threads),
+        (t.log_every >= 1, "train.log_every", "must be >= 1", t.log_every),
+        (t.eval_every_epochs >= 0, "train.eval_every_epochs", "must be >= 1, or 0 (only at the end)",
+         t.eval_every_epochs),
+        (t.checkpoint_every >= 1, "train.checkpoint_every", "must be >= 1", t.checkpoint_every),
+        (t.max_time_s is None or t.max_time_s > 0, "train.max_time_s", "must be > 0 or null", t.max_time_s),
+        (cfg.eval.batch_size >= 1, "eval.batch_size", "must be >= 1", cfg.eval.batch_size),
     ]  # fmt: skip
-    for ok, message in checks:
+    for ok, key, rule, value in checks:
         if not ok:
-            raise ConfigError(message)
+            raise ConfigError(f"{key} {rule}, got {value!r}")
+    _validate_variant(m.variant)
     _validate_sensor(cfg.data.sensor)
 
 
@@ -415,12 +461,48 @@ def _validate_sensor(sensor: str | dict[str, Any]) -> None:
             raise ConfigError(f"data.sensor: {sensor!r} is not one of {', '.join(SENSOR_PRESETS)}, fit (or a table)")
         return
     unknown = sorted(set(sensor) - set(SENSOR_TABLE_KEYS))
-    missing = [k for k in SENSOR_TABLE_KEYS[1:] if k not in sensor]
+    missing = [k for k in ("inclinations_deg", "heights_m") if k not in sensor]
     if unknown or missing:
         raise ConfigError(
             f"data.sensor: a table needs the keys inclinations_deg and heights_m (and optionally name, rings); "
             f"got {sorted(sensor)}"
         )
+
+
+def _validate_variant(variant: str) -> None:
+    """A registered model name or an import path; the registry (and torch) is only imported for other names."""
+    if variant in PAPER_VARIANTS:
+        return
+    from fuseseg.models.registry import is_import_path, list_models
+
+    if not is_import_path(variant) and variant not in list_models():
+        raise ConfigError(
+            f"model.variant: {variant!r} is neither a registered model ({', '.join(list_models())}) nor an import "
+            "path 'package.module:Class'"
+        )
+
+
+def changed_keys(before: Mapping[str, Any], after: Config | Mapping[str, Any]) -> dict[str, tuple[Any, Any]]:
+    """The keys whose values differ between two configurations, ``{"optim.lr": (0.01, 0.02), ...}``.
+
+    Args:
+        before: a configuration mapping (e.g. the one stored in a checkpoint; missing keys count as defaults).
+        after: a configuration or its mapping.
+    """
+    old = _merge(Config(), before, "", " (in the earlier configuration)")
+    new = after if isinstance(after, Config) else _merge(Config(), after, "", "")
+    out: dict[str, tuple[Any, Any]] = {}
+
+    def walk(a: Any, b: Any, prefix: str) -> None:
+        for f in dataclasses.fields(a):
+            x, y = getattr(a, f.name), getattr(b, f.name)
+            if dataclasses.is_dataclass(x):
+                walk(x, y, f"{prefix}{f.name}.")
+            elif x != y:
+                out[f"{prefix}{f.name}"] = (x, y)
+
+    walk(old, new, "")
+    return out
 
 
 def config_from_dict(values: Mapping[str, Any], where: str = "") -> Config:

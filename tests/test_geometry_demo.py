@@ -1,7 +1,7 @@
 import cv2
 import pytest
 
-from fuseseg import geometry_demo
+from fuseseg.engine import geometry_demo
 
 
 def test_geometry_demo_writes_pictures_and_real_figures(tmp_path):

@@ -67,9 +67,9 @@ data:
 
 # Network.
 model:
-  # Model variant: sqseg (SqueezeSeg, range only), sqseg_rgb (point colours as 3 extra inputs), fuseseg_rrgb
-  # (RGB image warped into the range view first), fuseseg (MobileNetV2 features warped in). One of: sqseg,
-  # sqseg_rgb, fuseseg_rrgb, fuseseg.
+  # Model: a registered name (fuseseg.models.list_models(); the paper's: sqseg (SqueezeSeg, range only),
+  # sqseg_rgb (point colours as 3 extra inputs), fuseseg_rrgb (RGB image warped into the range view first),
+  # fuseseg (MobileNetV2 features warped in)) or the import path of your own, 'my_package.models:MyFusion'.
   variant: fuseseg
   # FuseSeg: control points of the spline warp (the paper's choice: 48).
   num_control_points: 48
@@ -84,6 +84,10 @@ model:
   # FuseSeg: spline (the paper) or hybrid (the correspondences' exact image positions where they are dense, the
   # spline elsewhere; beyond the paper; does not export to ONNX). One of: spline, hybrid.
   warp_mode: spline
+  # FuseSeg: the range-branch layers after which warped RGB features are concatenated: names of the paper's
+  # (fire2, fire4, fire7) or a mapping from a layer among fire2, fire4, fire6, fire7, fire8 to a MobileNetV2
+  # features index, e.g. {fire2: 6, fire6: 13}.
+  fused_layers: [fire2, fire4, fire7]
   # Apply SqueezeSeg's recurrent CRF after conv14.
   crf: true
   # Mean-field iterations of the CRF (paper: 3).
@@ -93,6 +97,9 @@ model:
   # FuseSeg: path of a torchvision mobilenet_v2 ImageNet state dict for the RGB branch (the paper starts from
   # ImageNet); null: random initialisation (nothing is ever downloaded).
   rgb_weights: null
+  # Further keyword arguments of the model's constructor (your own model's settings), e.g. {width: 32}. The keys
+  # above go to the models that take them; setting one a model does not take is an error.
+  options: {}
 
 # Optimiser and schedule.
 optim:

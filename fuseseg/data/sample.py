@@ -18,6 +18,9 @@ key                dtype      shape            meaning
 ``corr_image_xy``  float32    (M, 2)           their RGB-image positions (u + 0.5, v + 0.5), same convention
 ``corr_mask``      bool       (M,)             true for a real correspondence (all true in one sample;
                                                false only for ``collate``'s padding)
+``corr_depth``     float32    (M,)             camera depth of each correspondence's point (m)
+``corr_range``     float32    (M,)             its LiDAR range (m), the range channel at its range pixel
+``focal_px``       float32    ()               horizontal focal length of ``image`` in pixels; 0 without camera
 ``points``         float32    (N, 4)           the sweep as loaded: x, y, z, intensity (LiDAR frame)
 ``point_labels``   int64      (N,)             class id per point; :data:`IGNORE_INDEX` for non-finite points
 ``point_pixel``    int64      (N, 2)           (row, col) of the pixel each point falls in, -1 if none
@@ -49,6 +52,9 @@ batch key          dtype      shape            padding
 ``corr_range_xy``  float32    (B, M, 2)        zeros
 ``corr_image_xy``  float32    (B, M, 2)        zeros
 ``corr_mask``      bool       (B, M)           false
+``corr_depth``     float32    (B, M)           zeros
+``corr_range``     float32    (B, M)           zeros
+``focal_px``       float32    (B,)             -
 ``points``         float32    (B, N, 4)        zeros
 ``point_labels``   int64      (B, N)           :data:`IGNORE_INDEX`
 ``point_pixel``    int64      (B, N, 2)        -1
@@ -62,7 +68,11 @@ correspondence) so that a batch of camera-less frames still has a non-empty corr
 at the bottom and right keeps every ``corr_image_xy`` valid in the padded frame. A collated
 batch feeds the models directly::
 
-    logits = model(**{k: batch[k] for k in MODEL_INPUT_KEYS})
+    logits = model(**{k: batch[k] for k in MODEL_INPUT_KEYS})  # or model(batch)
+
+``corr_depth``, ``corr_range`` and ``focal_px`` (:data:`fuseseg.contract.FUSION_KEYS`) are what a fusion model's
+warp options read beyond the positions (:class:`fuseseg.models.FusionInputs`); they are computed here, where the
+projection has them, so that nothing downstream recomputes them.
 """
 
 from __future__ import annotations
@@ -72,6 +82,8 @@ from typing import TYPE_CHECKING, TypedDict
 
 import torch
 from torch import Tensor
+
+from fuseseg.contract import CLASS_NAMES, IGNORE_INDEX, MODEL_INPUT_KEYS, NUM_CLASSES
 
 if TYPE_CHECKING:  # the geometry types are only needed for annotations; importing them is deferred
     from fuseseg_geo import LidarCameraCalibration, RangeProjector
@@ -87,34 +99,18 @@ __all__ = [
     "build_sample",
     "collate",
     "empty_correspondences",
+    "no_camera",
     "validate_sample",
 ]
 
-CLASS_NAMES: tuple[str, ...] = ("background", "car", "pedestrian", "cyclist")
-"""Class ids 0..3 as in SqueezeSeg (0 is "unknown / background")."""
-
-NUM_CLASSES: int = len(CLASS_NAMES)
-
-IGNORE_INDEX: int = -1
-"""Label of empty pixels, non-finite points and padding. Use it as ``CrossEntropyLoss(ignore_index=...)``;
--1 (not 255) so that a label used as an index by mistake fails loudly instead of reading a wrong class."""
-
-MODEL_INPUT_KEYS: tuple[str, ...] = (
-    "range_image",
-    "mask",
-    "image",
-    "corr_range_xy",
-    "corr_image_xy",
-    "corr_mask",
-)
-"""The batch entries that are the keyword arguments of every fuseseg model's ``forward``."""
-
-_FIXED_KEYS = ("range_image", "mask", "labels", "index", "calibration")
+_FIXED_KEYS = ("range_image", "mask", "labels", "index", "calibration", "focal_px")
 _PADDED: dict[str, tuple[str, int | float | bool]] = {
     # key: (length group, padding value)
     "corr_range_xy": ("corr", 0.0),
     "corr_image_xy": ("corr", 0.0),
     "corr_mask": ("corr", False),
+    "corr_depth": ("corr", 0.0),
+    "corr_range": ("corr", 0.0),
     "points": ("points", 0.0),
     "point_labels": ("points", IGNORE_INDEX),
     "point_pixel": ("points", -1),
@@ -133,6 +129,9 @@ class Sample(TypedDict):
     corr_range_xy: Tensor
     corr_image_xy: Tensor
     corr_mask: Tensor
+    corr_depth: Tensor
+    corr_range: Tensor
+    focal_px: Tensor
     points: Tensor
     point_labels: Tensor
     point_pixel: Tensor
@@ -152,6 +151,9 @@ class Batch(TypedDict):
     corr_range_xy: Tensor
     corr_image_xy: Tensor
     corr_mask: Tensor
+    corr_depth: Tensor
+    corr_range: Tensor
+    focal_px: Tensor
     points: Tensor
     point_labels: Tensor
     point_pixel: Tensor
@@ -173,6 +175,9 @@ _DTYPES: dict[str, torch.dtype] = {
     "corr_range_xy": torch.float32,
     "corr_image_xy": torch.float32,
     "corr_mask": torch.bool,
+    "corr_depth": torch.float32,
+    "corr_range": torch.float32,
+    "focal_px": torch.float32,
     "points": torch.float32,
     "point_labels": torch.int64,
     "point_pixel": torch.int64,
@@ -217,6 +222,9 @@ def validate_sample(sample: Sample) -> None:
         "corr_mask": (m,),
         "corr_range_xy": (m, 2),
         "corr_image_xy": (m, 2),
+        "corr_depth": (m,),
+        "corr_range": (m,),
+        "focal_px": (),
         "points": (n, 4),
         "point_labels": (n,),
         "point_pixel": (n, 2),
@@ -281,6 +289,11 @@ def collate(samples: Sequence[Sample]) -> Batch:
         "corr": max(1, *(int(s["corr_mask"].shape[0]) for s in samples)),
         "points": max(int(s["points"].shape[0]) for s in samples),
     }
+    for i, s in enumerate(samples):
+        for group in lengths:
+            sizes = {key: int(s[key].shape[0]) for key, (g, _) in _PADDED.items() if g == group}  # type: ignore[literal-required]
+            if len(set(sizes.values())) > 1:
+                raise ValueError(f"sample {i} ({s['name']}): its {group} entries differ in length: {sizes}")
     for key, (group, fill) in _PADDED.items():
         batch[key] = _pad([s[key] for s in samples], lengths[group], fill)  # type: ignore[literal-required]
     batch["points_mask"] = _pad(
@@ -302,6 +315,19 @@ def _pad(tensors: list[Tensor], length: int, fill: int | float | bool) -> Tensor
 def empty_correspondences() -> tuple[Tensor, Tensor, Tensor]:
     """``(corr_range_xy (0, 2), corr_image_xy (0, 2), corr_mask (0,))`` for a source without a camera."""
     return torch.zeros(0, 2), torch.zeros(0, 2), torch.zeros(0, dtype=torch.bool)
+
+
+def no_camera() -> dict[str, Tensor]:
+    """The camera entries of a sample from a source without a camera: no correspondence, no focal length."""
+    range_xy, image_xy, mask = empty_correspondences()
+    return {
+        "corr_range_xy": range_xy,
+        "corr_image_xy": image_xy,
+        "corr_mask": mask,
+        "corr_depth": torch.zeros(0),
+        "corr_range": torch.zeros(0),
+        "focal_px": torch.tensor(0.0),
+    }
 
 
 def build_sample(
@@ -354,7 +380,7 @@ def build_sample(
         data = torch.zeros(5, height, width)
         mask = torch.zeros(height, width, dtype=torch.bool)
         index = torch.full((height, width), -1, dtype=torch.int64)
-        corr = empty_correspondences()
+        corr = no_camera()
     else:
         sub_beams = None if beam_ids is None else beam_ids[kept]
         ri = projector(points[kept], beam_ids=sub_beams)
@@ -364,11 +390,15 @@ def build_sample(
         point_pixel[kept] = ri.pixel
         found = calibration.correspondences(ri, image_size=(int(image.shape[1]), int(image.shape[2])))
         valid = found.valid
-        corr = (
-            found.range_xy[valid].to(torch.float32),
-            found.image_xy[valid].to(torch.float32),
-            torch.ones(int(valid.sum()), dtype=torch.bool),
-        )
+        corr = {
+            "corr_range_xy": found.range_xy[valid].to(torch.float32),
+            "corr_image_xy": found.image_xy[valid].to(torch.float32),
+            "corr_mask": torch.ones(int(valid.sum()), dtype=torch.bool),
+            "corr_depth": found.depth[valid].to(torch.float32),
+            # The correspondences are the valid range pixels in row-major order, as data[3][mask] is.
+            "corr_range": data[3][mask][valid],
+            "focal_px": calibration.p_rect[0, 0].to(torch.float32),
+        }
 
     labels = torch.full((height, width), IGNORE_INDEX, dtype=torch.int64)
     labels[mask] = labels_out[index[mask]]
@@ -378,9 +408,7 @@ def build_sample(
         labels=labels,
         index=index,
         image=image.to(torch.float32),
-        corr_range_xy=corr[0],
-        corr_image_xy=corr[1],
-        corr_mask=corr[2],
+        **corr,  # type: ignore[typeddict-item]
         points=points,
         point_labels=labels_out,
         point_pixel=point_pixel,

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from fuseseg.data.sample import IGNORE_INDEX, NUM_CLASSES, Sample, Transform, empty_correspondences
+from fuseseg.data.sample import IGNORE_INDEX, NUM_CLASSES, Sample, Transform, no_camera
 
 __all__ = ["SqueezeSegNpyDataset", "read_squeezeseg_npy"]
 
@@ -71,16 +71,13 @@ def read_squeezeseg_npy(path: str | Path, image_size: tuple[int, int] = (375, 12
     rows, cols = torch.nonzero(mask, as_tuple=True)  # row-major order of the valid pixels
     index = torch.full(mask.shape, -1, dtype=torch.int64)
     index[rows, cols] = torch.arange(rows.numel())
-    corr_range_xy, corr_image_xy, corr_mask = empty_correspondences()
     return Sample(
         range_image=data[_TO_RANGE_IMAGE].contiguous(),
         mask=mask,
         labels=labels,
         index=index,
         image=torch.zeros(3, *image_size),
-        corr_range_xy=corr_range_xy,
-        corr_image_xy=corr_image_xy,
-        corr_mask=corr_mask,
+        **no_camera(),  # type: ignore[typeddict-item]
         points=data[:4, rows, cols].T.contiguous(),  # x, y, z, intensity in the file order
         point_labels=labels[rows, cols],
         point_pixel=torch.stack([rows, cols], dim=1),

@@ -21,6 +21,7 @@ from typing import Any
 import torch
 
 from fuseseg.config import ModelConfig
+from fuseseg.contract import PAPER_VARIANTS
 from fuseseg.engine.modeling import amp_context, build_from_config, model_inputs, seed_everything
 
 __all__ = ["PAPER_CONTROL_POINTS", "bench_input", "benchmark", "cpu_name", "time_model"]
@@ -86,7 +87,7 @@ def time_model(
 
 
 def benchmark(
-    variants: Sequence[str] = ("sqseg", "sqseg_rgb", "fuseseg_rrgb", "fuseseg"),
+    variants: Sequence[str] = PAPER_VARIANTS,
     control_points: Sequence[int] = PAPER_CONTROL_POINTS,
     *,
     device: torch.device,
@@ -98,32 +99,45 @@ def benchmark(
     crf: bool = True,
     amp: torch.dtype | None = None,
     progress: bool = True,
+    sweep_variant: str = "fuseseg",
 ) -> list[dict[str, Any]]:
-    """Time every variant (FuseSeg variants with 48 control points), then ``fuseseg`` per control-point count.
+    """Time every variant (those with a warp at 48 control points), then ``sweep_variant`` per control-point count.
 
     The timed repeats are interleaved: each round times every configuration once, so that a slow spell of a
     shared machine (another job starting) slows every configuration alike instead of one of them.
 
+    Args:
+        variants: registered names or import paths (``fuseseg.models.list_models()``; your own model too).
+        control_points: the counts of the sweep (empty: none).
+        crf: the CRF of the models that have one (ignored by the others).
+
     Returns:
         One row per configuration: ``method``, ``variant``, ``num_control_points`` and the latency figures.
     """
+    from fuseseg.models import get_model
+
+    def has_warp(variant: str) -> bool:
+        return "num_control_points" in get_model(variant).arguments
+
     batch = bench_input(range_width, image_scale, batch_size)
-    inputs = model_inputs(batch, device)
-    runs: list[tuple[str, str, int | None]] = [(v, v, 48 if v.startswith("fuseseg") else None) for v in variants]
-    runs += [(f"fuseseg, {k} control points", "fuseseg", k) for k in control_points]
-    models = []
+    runs: list[tuple[str, str, int | None]] = [(v, v, 48 if has_warp(v) else None) for v in variants]
+    runs += [(f"{sweep_variant}, {k} control points", sweep_variant, k) for k in control_points]
+    models, inputs = [], []
     for _, variant, k in runs:
         seed_everything(0)
+        takes_crf = "crf" in get_model(variant).arguments
+        settings = ModelConfig(variant=variant, crf=crf or not takes_crf, num_control_points=k or 48)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            model = build_from_config(ModelConfig(variant=variant, crf=crf, num_control_points=k or 48))
+            model = build_from_config(settings)
         models.append(model.to(device).eval())
+        inputs.append(model_inputs(batch, device, model))
         for _ in range(warmup):
-            _time_once(models[-1], inputs, device, amp)
+            _time_once(models[-1], inputs[-1], device, amp)
     times: list[list[float]] = [[] for _ in runs]
     for _ in range(repeats):
         for i, model in enumerate(models):
-            times[i].append(_time_once(model, inputs, device, amp))
+            times[i].append(_time_once(model, inputs[i], device, amp))
     rows = []
     for (method, variant, k), t in zip(runs, times):
         timing = _stats(t)

@@ -17,6 +17,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from fuseseg.contract import CLASS_NAMES as _CLASS_NAMES
+
 __all__ = [
     "CLASS_NAMES",
     "EVAL_CLASSES",
@@ -26,8 +28,8 @@ __all__ = [
     "write_results",
 ]
 
-#: Class names by label (docs/paper.md): 0 unknown/background, 1 car, 2 pedestrian, 3 cyclist.
-CLASS_NAMES = ("unknown", "car", "pedestrian", "cyclist")
+#: Class names by label (``fuseseg.contract``): 0 unknown, 1 car, 2 pedestrian, 3 cyclist.
+CLASS_NAMES = _CLASS_NAMES
 #: Classes of the paper's table and its average.
 EVAL_CLASSES = (1, 2, 3)
 _SHORT = {"car": "car", "pedestrian": "ped", "cyclist": "cyc"}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import random
 import warnings
@@ -14,6 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from fuseseg.config import ModelConfig
+from fuseseg.contract import MODEL_INPUT_KEYS
 
 __all__ = [
     "INPUT_KEYS",
@@ -21,40 +23,59 @@ __all__ = [
     "amp_dtype",
     "build_from_config",
     "model_inputs",
+    "model_kwargs",
     "seed_everything",
     "set_deterministic",
 ]
 
-#: Batch keys the models read (``fuseseg.data.MODEL_INPUT_KEYS``) plus what the loss and metrics need.
-INPUT_KEYS = ("range_image", "mask", "image", "corr_range_xy", "corr_image_xy", "corr_mask")
+#: The batch entries every model reads (``fuseseg.contract.MODEL_INPUT_KEYS``); a model names more in its
+#: ``input_keys``.
+INPUT_KEYS = MODEL_INPUT_KEYS
+
+# ModelConfig key -> the constructor argument it sets, where the names differ.
+_ARGUMENT = {"spline_order": "order"}
+# Keys that are not constructor arguments.
+_NOT_ARGUMENTS = ("variant", "options")
+
+
+def model_kwargs(cfg: ModelConfig, accepted: tuple[str, ...]) -> dict[str, Any]:
+    """The constructor arguments of ``cfg`` for a model taking ``accepted``: each key goes where it is taken.
+
+    A key the model does not take may keep its default (``sqseg`` has no warp); a changed one is an error, so
+    that a setting never goes silently unused.
+
+    Raises:
+        ValueError: a changed key the model does not take, naming it.
+    """
+    defaults = ModelConfig()
+    kwargs: dict[str, Any] = {}
+    for f in dataclasses.fields(cfg):
+        if f.name in _NOT_ARGUMENTS:
+            continue
+        argument, value = _ARGUMENT.get(f.name, f.name), getattr(cfg, f.name)
+        if argument in accepted:
+            kwargs[argument] = value
+        elif value != getattr(defaults, f.name):
+            raise ValueError(f"model.{f.name} is set to {value!r} but {cfg.variant} takes no {argument!r} argument")
+    return {**kwargs, **cfg.options}
 
 
 def build_from_config(cfg: ModelConfig) -> nn.Module:
-    """Build ``cfg.variant`` with its settings (FuseSeg-only settings are passed to the FuseSeg variants only).
+    """Build ``cfg.variant`` (a registered name or an import path) with the settings it takes.
 
     Without ``rgb_weights`` the MobileNetV2 branch starts from a random initialisation; the models warn about it,
     which a run configured that way asked for, so the warning is silenced here (the run's log records the
     setting).
     """
-    from fuseseg.models import RandomInitWarning, build_model
+    from fuseseg.models import RandomInitWarning, get_model
 
-    kwargs: dict[str, Any] = {"crf": cfg.crf, "crf_iterations": cfg.crf_iterations, "dropout": cfg.dropout}
-    if cfg.variant in ("fuseseg", "fuseseg_rrgb"):
-        kwargs.update(
-            num_control_points=cfg.num_control_points,
-            order=cfg.spline_order,
-            rgb_weights=cfg.rgb_weights,
-            warp_sampler=cfg.warp_sampler,
-            warp_occlusion=cfg.warp_occlusion,
-            warp_mode=cfg.warp_mode,
-        )
-    elif cfg.rgb_weights is not None:
-        raise ValueError(f"model.rgb_weights is set but {cfg.variant} has no RGB branch")
+    entry = get_model(cfg.variant)
+    kwargs = model_kwargs(cfg, entry.arguments)
     if cfg.rgb_weights is not None and not os.path.isfile(cfg.rgb_weights):
         raise FileNotFoundError(f"model.rgb_weights not found: {cfg.rgb_weights}")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RandomInitWarning)
-        return build_model(cfg.variant, **kwargs)
+        return entry.build(**kwargs)
 
 
 def model_inputs(batch: Mapping[str, Any], device: torch.device, model: nn.Module | None = None) -> dict[str, Tensor]:
@@ -63,15 +84,16 @@ def model_inputs(batch: Mapping[str, Any], device: torch.device, model: nn.Modul
     Args:
         batch: a collated batch (:func:`fuseseg.data.collate`).
         device: where the model runs.
-        model: the model (or its DistributedDataParallel wrapper) that takes them: a FuseSeg whose warp needs the
-            frames' calibration (``model.warp_occlusion=drop``) gets the batch's ``calibration`` too. ``None``:
-            the six tensors of the model contract only.
+        model: the model (or its DistributedDataParallel wrapper) that takes them: the entries of its
+            ``input_keys`` (e.g. the fusion keys its warp options need). ``None``: the six tensors of the model
+            contract only.
     """
-    inputs = {k: batch[k].to(device, non_blocking=True) for k in INPUT_KEYS}
     inner = getattr(model, "module", model)  # DistributedDataParallel keeps the model as .module
-    if getattr(inner, "needs_calibration", False):
-        inputs["calibration"] = batch["calibration"].to(device, non_blocking=True)
-    return inputs
+    keys = getattr(inner, "input_keys", INPUT_KEYS)
+    missing = [k for k in keys if k not in batch]
+    if missing:
+        raise KeyError(f"the batch lacks {missing}, which {type(inner).__name__} reads")
+    return {k: batch[k].to(device, non_blocking=True) for k in keys}
 
 
 def seed_everything(seed: int) -> None:

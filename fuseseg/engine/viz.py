@@ -13,6 +13,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from fuseseg.contract import CLASS_NAMES
+
 __all__ = [
     "CLASS_COLORS_BGR",
     "caption",
@@ -30,7 +32,7 @@ __all__ = [
 
 #: Colour per class (BGR): unknown dark grey, car blue, pedestrian red, cyclist yellow; empty pixels black.
 CLASS_COLORS_BGR = np.array([[90, 90, 90], [235, 120, 30], [40, 40, 230], [0, 210, 240]], dtype=np.uint8)
-_NAMES = ("unknown", "car", "pedestrian", "cyclist")
+_NAMES = CLASS_NAMES
 
 
 def _np(x: Tensor | np.ndarray) -> np.ndarray:
@@ -211,7 +213,8 @@ def warped_image_picture(sample: dict, num_control_points: int = 48, row_scale: 
     warp = SplineWarp(num_control_points=num_control_points)
     field = warp.fit(range_xy, image_xy)
     with torch.no_grad():
-        warped = warp(image, field, (h, w), (h, w), tuple(int(s) for s in image.shape[-2:]))[0]
+        source_size = tuple(int(s) for s in image.shape[-2:])
+        warped = warp(image, field, target_size=(h, w), target_frame_size=(h, w), source_frame_size=source_size)[0]
     control, _ = warp.select_control_points(range_xy)  # the points the fit used
     warped = warped * sample["mask"][None].to(warped.dtype)
     return _tall(rgb_to_bgr_uint8(warped), row_scale), range_xy[0, control[0]]

@@ -7,23 +7,29 @@ Example:
     >>> model = build_model("sqseg").eval()
 """
 
+from fuseseg.contract import CLASS_NAMES, PAPER_VARIANTS
+from fuseseg.models.base import ModelInputs, RangeSegmenter
 from fuseseg.models.crf import RecurrentCRF
 from fuseseg.models.export import (
-    FuseSegGraph,
-    SqueezeSegGraph,
+    FusionGraph,
+    PositionalGraph,
     export_onnx,
     export_program,
     graph_inputs,
     inference_graph,
     spline_tensors,
 )
-from fuseseg.models.factory import MODEL_NAMES, build_model
 from fuseseg.models.fire import Fire, FireDeconv
 from fuseseg.models.fuseseg import PAPER_FUSED_LAYERS, FuseSeg
+from fuseseg.models.fusion import FusionInputs, FusionSegmenter, fit_warp
 from fuseseg.models.loss import DEFAULT_CLASS_WEIGHTS, SegmentationLoss, segmentation_loss
 from fuseseg.models.mobilenetv2 import MobileNetV2, RandomInitWarning, WeightsMismatchError
 from fuseseg.models.point_colors import point_colors
-from fuseseg.models.squeezeseg import CLASS_NAMES, KITTI_MEAN, KITTI_STD, SqueezeSeg
+from fuseseg.models.registry import build_model, get_model, list_models, register_model
+from fuseseg.models.squeezeseg import KITTI_MEAN, KITTI_STD, SqueezeSeg
+
+#: The paper's variants (every registered name: :func:`list_models`).
+MODEL_NAMES = PAPER_VARIANTS
 
 __all__ = [
     "CLASS_NAMES",
@@ -35,20 +41,28 @@ __all__ = [
     "Fire",
     "FireDeconv",
     "FuseSeg",
-    "FuseSegGraph",
+    "FusionGraph",
+    "FusionInputs",
+    "FusionSegmenter",
     "MobileNetV2",
+    "ModelInputs",
+    "PositionalGraph",
     "RandomInitWarning",
+    "RangeSegmenter",
     "RecurrentCRF",
     "SegmentationLoss",
     "SqueezeSeg",
-    "SqueezeSegGraph",
     "WeightsMismatchError",
     "build_model",
     "export_onnx",
     "export_program",
+    "fit_warp",
+    "get_model",
     "graph_inputs",
     "inference_graph",
+    "list_models",
     "point_colors",
+    "register_model",
     "segmentation_loss",
     "spline_tensors",
 ]

@@ -1,22 +1,24 @@
 """Inference graphs for ``torch.export`` and ONNX, split at the spline fit.
 
 ONNX has no linear-solve operator (both of torch 2.13's ONNX exporters fail on ``aten::linalg_solve``), so a
-FuseSeg graph cannot contain the warp's fit. The deployment recipe splits the model there:
+fusion model's graph cannot contain the warp's fit. The deployment recipe splits the model there:
 
-1. outside the graph (data pipeline or caller, PyTorch + :mod:`fuseseg_geo`): ``field = model.fit(corr_range_xy,
-   corr_image_xy, corr_mask)``; its state is plain tensors, padded to N control points
-   (:func:`spline_tensors`: ``centers (B, N, 2), weights (B, N, 2), affine (B, 3, 2), offset (B, 1, 2),
-   scale (B, 1, 1), valid (B,)``);
-2. inside the graph (:class:`FuseSegGraph`): rebuild the spline from those tensors, evaluate it at the range
-   feature pixels, ``grid_sample`` the RGB features, and run both branches and the CRF.
+1. outside the graph (data pipeline or caller, PyTorch + :mod:`fuseseg_geo`): ``field = model.fit(batch)``; its
+   state is plain tensors, padded to N control points (:func:`spline_tensors`: ``centers (B, N, 2),
+   weights (B, N, 2), affine (B, 3, 2), offset (B, 1, 2), scale (B, 1, 1), valid (B,)``);
+2. inside the graph (:class:`FusionGraph`): rebuild the spline from those tensors and run the model's
+   ``forward_fitted`` (for FuseSeg: evaluate it at the range feature pixels, ``grid_sample`` the RGB features, run
+   both branches and the CRF).
 
-The warp options ``warp_sampler="edge_aware"`` and ``warp_occlusion="drop"`` change only the fit (pass the batch's
-``calibration`` to :func:`graph_inputs` for the latter), so they export like the paper's warp. ``warp_mode="hybrid"``
-does not: its field carries a per-pixel grid of exact positions that the graph's rebuilt spline would drop, so
-:func:`inference_graph` and :func:`graph_inputs` refuse it.
+Each model says what its graph is (:meth:`fuseseg.models.base.RangeSegmenter.inference_graph` and its
+``graph_input_names`` / ``graph_inputs``); this module holds the graph wrappers and the exporters, and knows no
+model class. The warp options ``warp_sampler="edge_aware"`` and ``warp_occlusion="drop"`` change only the fit (pass
+the batch's ``corr_depth`` and ``focal_px`` to :func:`graph_inputs` for the latter), so they export like the
+paper's warp. ``warp_mode="hybrid"`` does not: its field carries a per-pixel grid of exact positions that the
+graph's rebuilt spline would drop, so a fusion model refuses it.
 
-SqueezeSeg needs no split: :class:`SqueezeSegGraph` takes ``(range_image, mask)`` (plus image and correspondences
-for ``sqseg_rgb``). Shapes are static: export once per frame size.
+A model without a fit needs no split: :class:`PositionalGraph` takes the tensors it reads, ``(range_image, mask)``
+for ``sqseg`` (plus image and correspondences for ``sqseg_rgb``). Shapes are static: export once per frame size.
 
 Example:
     >>> import torch
@@ -28,20 +30,24 @@ Example:
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from os import PathLike
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor, nn
 
-from fuseseg.models.fuseseg import FuseSeg
-from fuseseg.models.squeezeseg import SqueezeSeg
 from fuseseg_geo import PolyharmonicSpline
+
+if TYPE_CHECKING:  # the models import this module for their graphs; it imports none of them
+    from fuseseg.models.base import RangeSegmenter
+    from fuseseg.models.fusion import FusionSegmenter
 
 __all__ = [
     "SPLINE_TENSOR_NAMES",
-    "FuseSegGraph",
-    "SqueezeSegGraph",
+    "FusionGraph",
+    "PositionalGraph",
     "export_onnx",
     "export_program",
     "graph_inputs",
@@ -50,8 +56,8 @@ __all__ = [
     "spline_tensors",
 ]
 
-#: The fitted spline's tensors in the order :class:`FuseSegGraph` takes them.
-SPLINE_TENSOR_NAMES = ("centers", "weights", "affine", "offset", "scale", "valid")
+#: The fitted spline's tensors in the order :class:`FusionGraph` takes them.
+SPLINE_TENSOR_NAMES = PolyharmonicSpline.TENSOR_NAMES
 
 
 def spline_tensors(field: PolyharmonicSpline) -> tuple[Tensor, ...]:
@@ -59,35 +65,34 @@ def spline_tensors(field: PolyharmonicSpline) -> tuple[Tensor, ...]:
 
     ``valid`` is ``(B,)`` bool (all true when the spline carries none).
     """
-    valid = field.valid
-    if valid is None:
-        valid = torch.ones(field.centers.shape[0], dtype=torch.bool, device=field.centers.device)
-    return (field.centers, field.weights, field.affine, field.offset, field.scale, valid)
+    return field.to_tensors()
 
 
-class SqueezeSegGraph(nn.Module):
-    """Positional-argument inference wrapper of a :class:`~fuseseg.models.squeezeseg.SqueezeSeg` for export.
+class PositionalGraph(nn.Module):
+    """A model's forward with positional tensor inputs, named by ``names`` (the batch keys they stand for).
 
-    ``forward(range_image (B, 5, 64, W), mask (B, 64, W) bool) -> logits (B, 4, 64, W)``; with point colours
-    (``sqseg_rgb``) also ``image, corr_range_xy, corr_image_xy, corr_mask``.
+    ``forward(*tensors) -> logits``; e.g. ``sqseg``: ``(range_image (B, 5, 64, W), mask (B, 64, W))``, ``sqseg_rgb``
+    also ``image, corr_range_xy, corr_image_xy, corr_mask``.
     """
 
-    def __init__(self, model: SqueezeSeg) -> None:
+    def __init__(self, model: RangeSegmenter, names: list[str]) -> None:
         super().__init__()
         self.model = model
+        self.names = tuple(names)
 
-    def forward(self, range_image: Tensor, mask: Tensor, *rgb: Tensor) -> Tensor:
-        return self.model(range_image, mask, *rgb)
+    def forward(self, *tensors: Tensor) -> Tensor:
+        return self.model(dict(zip(self.names, tensors)))
 
 
-class FuseSegGraph(nn.Module):
-    """:class:`~fuseseg.models.fuseseg.FuseSeg` inference with the spline fit done outside the graph.
+class FusionGraph(nn.Module):
+    """A fusion model's inference with its warp fit done outside the graph.
 
     ``forward(range_image (B, 5, 64, W), mask (B, 64, W), image (B, 3, Hi, Wi), centers (B, N, 2),
-    weights (B, N, 2), affine (B, 3, 2), offset (B, 1, 2), scale (B, 1, 1), valid (B,)) -> logits (B, 4, 64, W)``.
+    weights (B, N, 2), affine (B, 3, 2), offset (B, 1, 2), scale (B, 1, 1), valid (B,)) -> logits``: the spline is
+    rebuilt from its tensors and passed to the model's ``forward_fitted``.
     """
 
-    def __init__(self, model: FuseSeg) -> None:
+    def __init__(self, model: FusionSegmenter) -> None:
         super().__init__()
         self.model = model
 
@@ -103,76 +108,54 @@ class FuseSegGraph(nn.Module):
         scale: Tensor,
         valid: Tensor,
     ) -> Tensor:
-        field = PolyharmonicSpline(centers, weights, affine, offset, scale, order=self.model.order, valid=valid)
+        field = PolyharmonicSpline.from_tensors(
+            centers, weights, affine, offset, scale, valid, order=self.model.warp.order
+        )
         return self.model.forward_fitted(range_image, mask, image, field)
 
 
-def _check_exportable(model: FuseSeg) -> None:
-    if model.warp.mode != "spline":
-        raise ValueError(
-            f"FuseSeg with warp_mode={model.warp.mode!r} does not export: the graph rebuilds the spline from its "
-            "tensors, without the hybrid's per-pixel exact positions (export a warp_mode='spline' model)"
-        )
+def _segmenter(model: nn.Module) -> RangeSegmenter:
+    if not callable(getattr(model, "inference_graph", None)):
+        raise TypeError(f"Expected a fuseseg model (a RangeSegmenter), got {type(model).__name__}")
+    return model  # type: ignore[return-value]
 
 
 def inference_graph(model: nn.Module) -> nn.Module:
-    """Wrap a model of :func:`~fuseseg.models.factory.build_model` for export (the wrapper shares its weights)."""
+    """The model's graph for export (:meth:`~fuseseg.models.base.RangeSegmenter.inference_graph`), in its mode."""
     # The wrapper takes the model's mode: a fresh nn.Module starts in training mode, which exporters warn about.
-    if isinstance(model, FuseSeg):
-        _check_exportable(model)
-        return FuseSegGraph(model).train(model.training)
-    if isinstance(model, SqueezeSeg):
-        return SqueezeSegGraph(model).train(model.training)
-    raise TypeError(f"Expected a SqueezeSeg or FuseSeg model, got {type(model).__name__}")
+    return _segmenter(model).inference_graph().train(model.training)
 
 
 def input_names(model: nn.Module) -> list[str]:
     """Names of the graph inputs of :func:`inference_graph` (used for the ONNX inputs)."""
-    if isinstance(model, FuseSeg):
-        return ["range_image", "mask", "image", *SPLINE_TENSOR_NAMES]
-    if isinstance(model, SqueezeSeg) and model.point_colors:
-        return ["range_image", "mask", "image", "corr_range_xy", "corr_image_xy", "corr_mask"]
-    return ["range_image", "mask"]
+    return _segmenter(model).graph_input_names()
 
 
 @torch.no_grad()
 def graph_inputs(
     model: nn.Module,
-    range_image: Tensor,
-    mask: Tensor,
+    range_image: Tensor | Mapping[str, Any],
+    mask: Tensor | None = None,
     image: Tensor | None = None,
     corr_range_xy: Tensor | None = None,
     corr_image_xy: Tensor | None = None,
     corr_mask: Tensor | None = None,
-    *,
-    calibration: Tensor | None = None,
+    **extra: Tensor,
 ) -> tuple[Tensor, ...]:
-    """The positional inputs of ``inference_graph(model)`` for one batch; does the fit for FuseSeg.
+    """The positional inputs of ``inference_graph(model)`` for one batch; a fusion model's fit happens here.
 
     Args:
-        model: a SqueezeSeg or FuseSeg.
-        range_image, mask, image, corr_range_xy, corr_image_xy, corr_mask: the model contract's tensors.
-        calibration: ``(B, 3, 4)`` LiDAR -> image projection, needed by a FuseSeg with ``warp_occlusion="drop"``
-            (see :meth:`~fuseseg.models.fuseseg.FuseSeg.fit`); ignored otherwise.
+        model: a fuseseg model.
+        range_image, mask, image, corr_range_xy, corr_image_xy, corr_mask: the model contract's tensors, or a
+            batch mapping as ``range_image``.
+        **extra: the model's ``extra_input_keys`` (e.g. ``corr_depth`` and ``focal_px`` for
+            ``warp_occlusion="drop"``).
 
     Returns:
-        ``(range_image, mask)`` for SqueezeSeg; for FuseSeg ``(range_image, mask, image, *spline_tensors(fit))``.
+        The tensors named by :func:`input_names`; for a fusion model ``(range_image, mask, image,
+        *spline_tensors(fit))``.
     """
-    if isinstance(model, FuseSeg):
-        _check_exportable(model)
-        if image is None or corr_range_xy is None or corr_image_xy is None:
-            raise ValueError("FuseSeg's graph inputs need image, corr_range_xy and corr_image_xy")
-        if corr_mask is None:
-            corr_mask = torch.ones(corr_range_xy.shape[:2], dtype=torch.bool, device=corr_range_xy.device)
-        field = model.fit(corr_range_xy, corr_image_xy, corr_mask, range_image=range_image, calibration=calibration)
-        return (range_image, mask, image, *spline_tensors(field))
-    if isinstance(model, SqueezeSeg):
-        if model.point_colors:
-            if image is None or corr_range_xy is None or corr_image_xy is None or corr_mask is None:
-                raise ValueError("sqseg_rgb's graph inputs need image and the three correspondence tensors")
-            return (range_image, mask, image, corr_range_xy, corr_image_xy, corr_mask)
-        return (range_image, mask)
-    raise TypeError(f"Expected a SqueezeSeg or FuseSeg model, got {type(model).__name__}")
+    return _segmenter(model).graph_inputs(range_image, mask, image, corr_range_xy, corr_image_xy, corr_mask, **extra)
 
 
 def export_program(model: nn.Module, inputs: tuple[Tensor, ...]) -> torch.export.ExportedProgram:

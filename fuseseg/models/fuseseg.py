@@ -35,14 +35,10 @@ Keeping all 64 rows in every stage would cost 6.1 GMAC in the RGB branch; this m
 FuseSeg's MobileNetV2 on the 375 x 1242 image (2.8 GMAC), as the paper's equal runtimes (20 ms each) suggest.
 
 Warp options beyond the paper (``warp_sampler``, ``warp_occlusion``, ``warp_mode``; defaults the paper's, see
-:class:`fuseseg_geo.SplineWarp`): what they need, :meth:`FuseSeg.fit` derives from the model's inputs. Each
-correspondence's range-frame position ``corr_range_xy`` lies in range pixel ``(floor(y), floor(x))``, whose channels
-hold its point (:func:`correspondence_channels`): ``warp_sampler="edge_aware"`` takes the LiDAR range there
-(channel 3, :func:`correspondence_range`), ``warp_occlusion="drop"`` the camera depth, the third row of the sample's
-``calibration`` ``P`` applied to ``[x, y, z, 1]`` (:func:`correspondence_depth`, the depth
-:meth:`fuseseg_geo.LidarCameraCalibration.correspondences` computes). The calibration is not one of the six
-forward tensors of the model contract: pass it as ``calibration=`` (or in the batch mapping); the application
-does so for the models whose :attr:`FuseSeg.needs_calibration` is true.
+:class:`fuseseg_geo.SplineWarp`): what they need beyond the correspondences (``corr_range`` for ``edge_aware``,
+``corr_depth`` and ``focal_px`` for ``drop``) comes with the batch, computed by the data source when it paired the
+sweep with the image; :func:`fuseseg.models.fusion.fit_warp` passes it to the warp
+(:attr:`FuseSeg.extra_input_keys` names what a model reads).
 """
 
 from __future__ import annotations
@@ -53,118 +49,25 @@ from typing import Literal
 
 import torch
 import torch.nn.functional as F
-from torch import Tensor, nn
+from torch import Tensor
 
-from fuseseg.models._checks import check_inputs, unpack_batch
+from fuseseg.contract import NUM_CLASSES, PAPER_FUSED_LAYERS, WARP_OPTIONS
 from fuseseg.models.fire import Fire
+from fuseseg.models.fusion import FusionSegmenter
 from fuseseg.models.mobilenetv2 import LAYER_CHANNELS, MobileNetV2
+from fuseseg.models.registry import register_model
 from fuseseg.models.squeezeseg import FUSABLE_LAYERS, SqueezeSeg
-from fuseseg_geo import OCCLUSION_REFERENCE_FOCAL_PX, PolyharmonicSpline, SplineWarp
+from fuseseg_geo import PolyharmonicSpline, SplineWarp
 
-__all__ = [
-    "PAPER_FUSED_LAYERS",
-    "RANGE_VIEW_STRIDES",
-    "WARP_MODES",
-    "WARP_OCCLUSIONS",
-    "WARP_SAMPLERS",
-    "FuseSeg",
-    "correspondence_channels",
-    "correspondence_depth",
-    "correspondence_range",
-    "projection_focal_px",
-]
+__all__ = ["PAPER_FUSED_LAYERS", "RANGE_VIEW_STRIDES", "FuseSeg"]  # the first: fuseseg.contract's
 
-#: The paper's fusion: range-branch layer -> MobileNetV2 ``features`` index whose output is concatenated after it.
-PAPER_FUSED_LAYERS: dict[str, int] = {"fire2": 6, "fire4": 13, "fire7": 18}
 #: MobileNetV2 strides of FuseSeg R-RGB (see the module docstring).
 RANGE_VIEW_STRIDES: tuple[tuple[int, int], ...] = ((1, 1), (1, 2), (1, 2), (2, 2), (2, 2))
-#: Values of the warp options, the paper's first (:class:`fuseseg_geo.SplineWarp`'s ``sampler``, ``occlusion``,
-#: ``mode``).
-WARP_SAMPLERS: tuple[str, ...] = ("fps", "edge_aware")
-WARP_OCCLUSIONS: tuple[str, ...] = ("keep", "drop")
-WARP_MODES: tuple[str, ...] = ("spline", "hybrid")
-#: Channel of the LiDAR range in the range image (x, y, z, range, intensity).
-RANGE_CHANNEL = 3
 
 
-def correspondence_channels(range_image: Tensor, corr_range_xy: Tensor) -> Tensor:
-    """The range image's channels at each correspondence's range pixel ``(floor(y), floor(x))``.
-
-    Args:
-        range_image: ``(B, C, H, W)``.
-        corr_range_xy: ``(B, M, 2)`` range-frame positions (corner convention); positions outside the frame
-            (e.g. padding) are clamped to its border pixels, non-finite ones read pixel ``(0, 0)``.
-
-    Returns:
-        ``(B, C, M)``.
-    """
-    if range_image.ndim != 4:
-        raise ValueError(f"Invalid shape for range_image, expected BxCxHxW. Got {tuple(range_image.shape)}")
-    if corr_range_xy.ndim != 3 or corr_range_xy.shape[-1] != 2:
-        raise ValueError(f"Invalid shape for corr_range_xy, expected BxMx2. Got {tuple(corr_range_xy.shape)}")
-    if corr_range_xy.shape[0] != range_image.shape[0]:
-        raise ValueError(f"corr_range_xy holds {corr_range_xy.shape[0]} samples but range_image {range_image.shape[0]}")
-    batch, channels, height, width = range_image.shape
-    xy = torch.nan_to_num(corr_range_xy.detach(), nan=0.0, posinf=0.0, neginf=0.0)
-    cols = xy[..., 0].clamp(0, width - 1).floor().long()
-    rows = xy[..., 1].clamp(0, height - 1).floor().long()
-    flat = (rows * width + cols)[:, None, :].expand(-1, channels, -1)
-    return torch.gather(range_image.reshape(batch, channels, height * width), 2, flat)
-
-
-def correspondence_range(range_image: Tensor, corr_range_xy: Tensor) -> Tensor:
-    """``(B, M)`` LiDAR range of each correspondence: the range channel at its range pixel (contiguous)."""
-    if range_image.ndim == 4 and range_image.shape[1] <= RANGE_CHANNEL:
-        raise ValueError(
-            f"range_image must hold the raw channels (x, y, z, range, intensity), got {range_image.shape[1]}"
-        )
-    return correspondence_channels(range_image, corr_range_xy)[:, RANGE_CHANNEL].contiguous()
-
-
-def correspondence_depth(range_image: Tensor, corr_range_xy: Tensor, calibration: Tensor) -> Tensor:
-    """``(B, M)`` camera depth of each correspondence's point: ``P[2] @ [x, y, z, 1]``.
-
-    Args:
-        range_image: ``(B, 5, H, W)`` raw x, y, z, range, intensity.
-        corr_range_xy: ``(B, M, 2)`` range-frame positions.
-        calibration: ``(B, 3, 4)`` LiDAR -> image projection of each sample (the batch's ``calibration``); its
-            image scaling and flips leave the third row, the depth, as it is.
-
-    Returns:
-        the depth in ``range_image``'s dtype, computed in float64 as
-        :meth:`fuseseg_geo.LidarCameraCalibration.project` does.
-    """
-    batch = range_image.shape[0]
-    if not isinstance(calibration, Tensor):
-        raise TypeError(f"calibration must be a torch.Tensor, got {type(calibration).__name__}")
-    if tuple(calibration.shape) != (batch, 3, 4):
-        raise ValueError(
-            f"Invalid shape for calibration, expected {batch}x3x4 (the LiDAR -> image projection of each sample). "
-            f"Got {tuple(calibration.shape)}"
-        )
-    if not calibration.is_floating_point():
-        raise TypeError(f"calibration must be a floating point tensor, got dtype {calibration.dtype}")
-    if calibration.device != range_image.device:
-        raise ValueError(f"calibration is on {calibration.device}, expected {range_image.device} (that of range_image)")
-    xyz = correspondence_channels(range_image[:, :3], corr_range_xy).to(torch.float64)  # (B, 3, M)
-    row = calibration[:, 2].to(torch.float64)  # (B, 4)
-    depth = (xyz * row[:, :3, None]).sum(1) + row[:, 3:]
-    return depth.to(range_image.dtype)
-
-
-def projection_focal_px(calibration: Tensor) -> Tensor:
-    """``(B,)`` horizontal focal length in pixels of each ``(B, 3, 4)`` LiDAR -> image projection ``K [R | t]``.
-
-    ``P``'s first row is ``fx r1 + cx r3`` and its third ``r3`` (``K``'s last row is ``0 0 1``), so ``fx`` is the
-    length of the first row's part orthogonal to the third.
-    """
-    rows = calibration[:, :, :3].to(torch.float64)
-    r3 = rows[:, 2] / rows[:, 2].norm(dim=-1, keepdim=True)
-    first = rows[:, 0] - (rows[:, 0] * r3).sum(-1, keepdim=True) * r3
-    return first.norm(dim=-1).to(calibration.dtype)
-
-
-class FuseSeg(nn.Module):
+@register_model("fuseseg")
+@register_model("fuseseg_rrgb", rgb_input="range_view")
+class FuseSeg(FusionSegmenter):
     """FuseSeg (Krispel et al., WACV 2020) and its R-RGB baseline.
 
     Args:
@@ -183,9 +86,9 @@ class FuseSeg(nn.Module):
         crf_iterations: mean-field iterations (paper: 3).
         dropout: drop probability before conv14 (paper: keep 0.5).
         warp_sampler: control points of the warp: ``"fps"`` (the paper) or ``"edge_aware"`` (on both sides of
-            range discontinuities; :meth:`fit` takes the range from ``range_image``).
+            range discontinuities; the batch's ``corr_range`` gives the range).
         warp_occlusion: ``"keep"`` (the paper) or ``"drop"`` (correspondences hidden from the camera take no part
-            in the fit; :meth:`fit` needs ``range_image`` and ``calibration`` for their camera depth).
+            in the fit; the batch's ``corr_depth`` and ``focal_px`` say which).
         warp_mode: ``"spline"`` (the paper) or ``"hybrid"`` (the correspondences' exact positions where they are
             dense, the spline elsewhere; not exportable, see :mod:`fuseseg.models.export`).
 
@@ -194,7 +97,8 @@ class FuseSeg(nn.Module):
         - mask: ``(B, 64, W)`` bool
         - image: ``(B, 3, Hi, Wi)`` RGB in [0, 1], ``Hi, Wi >= 32`` for ``rgb_input="image"``
         - corr_range_xy, corr_image_xy: ``(B, M, 2)``; corr_mask: ``(B, M)`` bool (padding false)
-        - calibration (keyword, only for ``warp_occlusion="drop"``): ``(B, 3, 4)``
+        - corr_range ``(B, M)`` (keyword, only for ``warp_sampler="edge_aware"``); corr_depth ``(B, M)`` and
+          focal_px ``(B,)`` (keywords, only for ``warp_occlusion="drop"``)
         - Output: ``(B, num_classes, 64, W)`` logits
 
     Example:
@@ -209,7 +113,7 @@ class FuseSeg(nn.Module):
 
     def __init__(
         self,
-        num_classes: int = 4,
+        num_classes: int = NUM_CLASSES,
         *,
         num_control_points: int = 48,
         order: int = 1,
@@ -226,11 +130,9 @@ class FuseSeg(nn.Module):
         warp_mode: Literal["spline", "hybrid"] = "spline",
     ) -> None:
         super().__init__()
-        for name, value, allowed in (
-            ("warp_sampler", warp_sampler, WARP_SAMPLERS),
-            ("warp_occlusion", warp_occlusion, WARP_OCCLUSIONS),
-            ("warp_mode", warp_mode, WARP_MODES),
-        ):
+        given = {"warp_sampler": warp_sampler, "warp_occlusion": warp_occlusion, "warp_mode": warp_mode}
+        for name, allowed in WARP_OPTIONS.items():
+            value = given[name]
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}. Got {value!r}")
         if isinstance(fused_layers, Mapping):
@@ -278,100 +180,22 @@ class FuseSeg(nn.Module):
             occlusion=warp_occlusion,
             mode=warp_mode,
         )
-        self.num_control_points = num_control_points
-        self.order = order
 
     @property
-    def needs_calibration(self) -> bool:
-        """Whether :meth:`fit` needs the batch's ``calibration`` (``warp_occlusion="drop"``: the camera depth)."""
-        return self.warp.occlusion == "drop"
-
-    @property
-    def needs_range_image(self) -> bool:
-        """Whether :meth:`fit` needs ``range_image`` (the range or the points of the correspondences)."""
-        return self.warp.sampler == "edge_aware" or self.warp.occlusion == "drop"
-
-    def fit(
-        self,
-        corr_range_xy: Tensor,
-        corr_image_xy: Tensor,
-        corr_mask: Tensor | None = None,
-        *,
-        range_image: Tensor | None = None,
-        calibration: Tensor | None = None,
-    ) -> PolyharmonicSpline:
-        """Fit the warp range frame -> image frame once for the batch (docs/paper.md "The feature warp").
-
-        Args:
-            corr_range_xy: ``(B, M, 2)`` range-frame positions (target).
-            corr_image_xy: ``(B, M, 2)`` image-frame positions (source).
-            corr_mask: ``(B, M)`` bool.
-            range_image: ``(B, 5, 64, W)`` raw; needed by ``warp_sampler="edge_aware"`` (the range of each
-                correspondence) and ``warp_occlusion="drop"`` (its point), ignored otherwise.
-            calibration: ``(B, 3, 4)`` LiDAR -> image projection of each sample (the batch's ``calibration``);
-                needed by ``warp_occlusion="drop"`` (the camera depth of each correspondence), ignored otherwise.
-
-        Returns:
-            The fitted spline (a :class:`fuseseg_geo.hybrid.HybridField` with ``warp_mode="hybrid"``); pass it as
-            ``field=`` to :meth:`forward` or to :meth:`forward_fitted`.
-
-        Raises:
-            ValueError: an option's input is missing, naming it and the option.
-        """
-        if corr_range_xy.shape[1] == 0:
-            # A batch without any correspondence (e.g. SqueezeSeg .npy frames, which carry no camera): one masked
-            # dummy entry gives SplineWarp's documented "no usable control point" field, i.e. zero RGB features
-            # (its farthest point sampling cannot gather from an empty set).
-            batch = corr_range_xy.shape[0]
-            corr_range_xy = corr_range_xy.new_zeros(batch, 1, 2)
-            corr_image_xy = corr_image_xy.new_zeros(batch, 1, 2)
-            corr_mask = torch.zeros(batch, 1, dtype=torch.bool, device=corr_range_xy.device)
-        if not self.needs_range_image:  # the paper's configuration: the correspondences alone
-            return self.warp.fit(corr_range_xy, corr_image_xy, corr_mask)
-        options = f"warp_sampler={self.warp.sampler!r}, warp_occlusion={self.warp.occlusion!r}"
-        if range_image is None:
-            raise ValueError(
-                f"FuseSeg.fit with {options} needs range_image (B, 5, H, W): the range and the point of each "
-                "correspondence are read at its range pixel"
-            )
-        height, width = range_image.shape[-2:]
-        in_use = corr_range_xy if corr_mask is None else corr_range_xy[corr_mask]
-        cells = in_use.detach().floor()
-        if bool(((cells < 0) | (cells >= cells.new_tensor([width, height]))).any()):
-            raise ValueError(
-                f"corr_range_xy holds valid positions outside range_image's {height} x {width} pixels (a range "
-                "image of another size than the correspondences were made for?)"
-            )
-        target_range = depth = None
-        pixel_scale: Tensor | float = 1.0
-        if self.warp.sampler == "edge_aware":
-            target_range = correspondence_range(range_image, corr_range_xy).to(corr_range_xy.dtype)
-        if self.warp.occlusion == "drop":
-            if calibration is None:
-                raise ValueError(
-                    "warp_occlusion='drop' needs the camera depth of each correspondence: pass calibration, the "
-                    "(B, 3, 4) LiDAR -> image projection of each sample (the batch's 'calibration' entry), to "
-                    "FuseSeg.fit / forward"
-                )
-            depth = correspondence_depth(range_image, corr_range_xy, calibration).to(corr_range_xy.dtype)
-            # The occlusion windows are angles (pixels of KITTI's full-size camera): a scaled image scales them.
-            focal = projection_focal_px(calibration)
-            # A sample without correspondences needs no camera (SqueezeSeg .npy frames carry an all-zero one).
-            has_points = corr_mask.any(1) if corr_mask is not None else torch.ones_like(focal, dtype=torch.bool)
-            usable = torch.isfinite(focal) & (focal > 0)
-            if not bool((usable | ~has_points).all()):
-                raise ValueError(
-                    f"calibration must be projections K [R | t] with a focal length > 0, got fx = {focal.tolist()}"
-                )
-            pixel_scale = torch.where(usable, focal / OCCLUSION_REFERENCE_FOCAL_PX, 1.0)
-        return self.warp.fit(
-            corr_range_xy, corr_image_xy, corr_mask, depth=depth, target_range=target_range, pixel_scale=pixel_scale
-        )
+    def min_image_size(self) -> int:  # type: ignore[override]
+        """The smallest image side the RGB branch takes (it halves the image five times; R-RGB: the range view)."""
+        return max(self.rgb_branch.total_stride) if self.rgb_input == "image" else 1
 
     def _rgb_features(self, image: Tensor, field: PolyharmonicSpline, range_size: tuple[int, int]) -> list[Tensor]:
         if self.rgb_input == "range_view":
             # R-RGB: the image itself is warped into the full-resolution range view, then the branch runs there.
-            image = self.warp(image, field, range_size, range_size, tuple(image.shape[-2:]))
+            image = self.warp_features(
+                image,
+                field,
+                target_size=range_size,
+                target_frame_size=range_size,
+                source_frame_size=tuple(image.shape[-2:]),
+            )
         return self.rgb_branch(image)
 
     def forward_fitted(self, range_image: Tensor, mask: Tensor, image: Tensor, field: PolyharmonicSpline) -> Tensor:
@@ -388,12 +212,15 @@ class FuseSeg(nn.Module):
         """
         range_size = (int(range_image.shape[-2]), int(range_image.shape[-1]))
         image_size = (int(image.shape[-2]), int(image.shape[-1]))
+        if image.ndim == 5:  # a camera rig (B, K, 3, H, W): the RGB branch sees every camera, warp_features merges
+            image = image.flatten(0, 1)
         feats = dict(zip(self._rgb_layers, self._rgb_features(image, field, range_size)))
 
         def fuse(layer: str, x: Tensor, fire: Fire) -> Tensor:
             rgb = feats[self.fused_layers[layer]]  # (B, C_rgb, h, w)
             size = (int(x.shape[-2]), int(x.shape[-1]))
             c_range = x.shape[1]
+            sizes = {"target_size": size, "target_frame_size": range_size, "source_frame_size": image_size}
             if self.rgb_input == "range_view":
                 if tuple(rgb.shape[-2:]) != size:  # features[13] and [18] have half and a quarter of the rows
                     rgb = F.interpolate(rgb, size=size, mode="bilinear", align_corners=False)
@@ -401,63 +228,9 @@ class FuseSeg(nn.Module):
             if self.squeeze_before_warp:
                 weight = fire.squeeze.weight  # (S, c_range + C_rgb, 1, 1)
                 small = F.conv2d(rgb, weight[:, c_range:])  # no bias: it is added once, after the warp
-                warped = self.warp(small, field, size, range_size, image_size)  # (B, S, 64, W')
+                warped = self.warp_features(small, field, **sizes)  # (B, S, 64, W')
                 return F.conv2d(x, weight[:, :c_range], fire.squeeze.bias) + warped
-            warped = self.warp(rgb, field, size, range_size, image_size)  # (B, C_rgb, 64, W')
+            warped = self.warp_features(rgb, field, **sizes)  # (B, C_rgb, 64, W')
             return fire.squeeze(torch.cat([x, warped], dim=1))
 
         return self.range_branch.segment(self.range_branch.normalize(range_image), mask, fuse)
-
-    def forward(
-        self,
-        range_image: Tensor | Mapping[str, Tensor],
-        mask: Tensor | None = None,
-        image: Tensor | None = None,
-        corr_range_xy: Tensor | None = None,
-        corr_image_xy: Tensor | None = None,
-        corr_mask: Tensor | None = None,
-        *,
-        field: PolyharmonicSpline | None = None,
-        calibration: Tensor | None = None,
-    ) -> Tensor:
-        """Segment a range image with the RGB image fused in.
-
-        Args:
-            range_image: ``(B, 5, 64, W)`` raw x, y, z, range, intensity, or a batch mapping holding the arguments.
-            mask: ``(B, 64, W)`` bool validity mask (``None``: all valid).
-            image: ``(B, 3, Hi, Wi)`` RGB in [0, 1].
-            corr_range_xy: ``(B, M, 2)`` range-frame positions of the correspondences.
-            corr_image_xy: ``(B, M, 2)`` image-frame positions.
-            corr_mask: ``(B, M)`` bool (``None``: all valid).
-            field: a spline fitted beforehand by :meth:`fit` (then the correspondences are not needed).
-            calibration: ``(B, 3, 4)`` LiDAR -> image projection, for ``warp_occlusion="drop"`` (see :meth:`fit`);
-                a batch mapping's ``calibration`` entry is used when this is not given.
-
-        Returns:
-            ``(B, num_classes, 64, W)`` logits.
-        """
-        if isinstance(range_image, Mapping) and calibration is None:
-            calibration = range_image.get("calibration")
-        args = unpack_batch(range_image, mask, image, corr_range_xy, corr_image_xy, corr_mask)
-        sh, sw = self.rgb_branch.total_stride if self.rgb_input == "image" else (1, 1)
-        inp = check_inputs(
-            *args,
-            needs_image=True,
-            needs_correspondences=field is None,
-            min_image_size=max(sh, sw),
-        )
-        assert inp.image is not None  # for the type checker: needs_image guarantees it
-        if field is None:
-            assert inp.corr_range_xy is not None and inp.corr_image_xy is not None
-            field = self.fit(
-                inp.corr_range_xy,
-                inp.corr_image_xy,
-                inp.corr_mask,
-                range_image=inp.range_image,
-                calibration=calibration,
-            )
-        elif not isinstance(field, PolyharmonicSpline):
-            raise TypeError(
-                f"field must be a fuseseg_geo.PolyharmonicSpline (from FuseSeg.fit), got {type(field).__name__}"
-            )
-        return self.forward_fitted(inp.range_image, inp.mask, inp.image, field)

@@ -29,13 +29,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from fuseseg.models._checks import check_inputs, unpack_batch
+from fuseseg.contract import CLASS_NAMES, NUM_CLASSES
+from fuseseg.models.base import ModelInputs, RangeSegmenter
 from fuseseg.models.crf import RecurrentCRF
 from fuseseg.models.fire import Fire, FireDeconv, _init_conv
 from fuseseg.models.point_colors import point_colors
+from fuseseg.models.registry import register_model
 
 __all__ = [
-    "CLASS_NAMES",
+    "CLASS_NAMES",  # fuseseg.contract's, re-exported beside the normalisation
     "FUSABLE_LAYERS",
     "KITTI_MEAN",
     "KITTI_STD",
@@ -43,8 +45,6 @@ __all__ = [
     "SqueezeSeg",
 ]
 
-#: Classes of the KITTI task (docs/paper.md "SqueezeSeg (range branch)"): index = label.
-CLASS_NAMES = ("unknown", "car", "pedestrian", "cyclist")
 #: Input mean per channel x, y, z, range, intensity (docs/paper.md lists x, y, z, intensity, range: 10.88, 0.23, -1.04,
 #: 0.21, 12.12).
 KITTI_MEAN = (10.88, 0.23, -1.04, 12.12, 0.21)
@@ -66,7 +66,9 @@ FUSABLE_LAYERS: dict[str, tuple[str, int]] = {
 FuseCallback = Callable[[str, Tensor, Fire], Tensor]
 
 
-class SqueezeSeg(nn.Module):
+@register_model("sqseg")
+@register_model("sqseg_rgb", point_colors=True)
+class SqueezeSeg(RangeSegmenter):
     """SqueezeSeg with the recurrent CRF; also the ``sqseg_rgb`` baseline and FuseSeg's range branch.
 
     Args:
@@ -98,7 +100,7 @@ class SqueezeSeg(nn.Module):
 
     def __init__(
         self,
-        num_classes: int = 4,
+        num_classes: int = NUM_CLASSES,
         *,
         point_colors: bool = False,
         crf: bool = True,
@@ -117,6 +119,7 @@ class SqueezeSeg(nn.Module):
             raise ValueError("input_mean and input_std need 5 values (x, y, z, range, intensity)")
         self.num_classes = num_classes
         self.point_colors = point_colors
+        self.needs_image = self.needs_correspondences = point_colors
         self.fusion_channels = fusion
         self.in_channels = 5 + (3 if point_colors else 0)
         self.register_buffer("input_mean", torch.tensor(input_mean, dtype=torch.float32).view(1, 5, 1, 1))
@@ -199,38 +202,14 @@ class SqueezeSeg(nn.Module):
             logits = self.crf(logits, x[:, :3], mask)
         return logits
 
-    def forward(
-        self,
-        range_image: Tensor | Mapping[str, Tensor],
-        mask: Tensor | None = None,
-        image: Tensor | None = None,
-        corr_range_xy: Tensor | None = None,
-        corr_image_xy: Tensor | None = None,
-        corr_mask: Tensor | None = None,
-    ) -> Tensor:
-        """Segment a range image.
-
-        Args:
-            range_image: ``(B, 5, 64, W)`` raw x, y, z, range, intensity, or a batch mapping holding the arguments.
-            mask: ``(B, 64, W)`` bool validity mask.
-            image: ``(B, 3, Hi, Wi)`` RGB in [0, 1] (``point_colors`` only).
-            corr_range_xy: ``(B, M, 2)`` range-frame positions (``point_colors`` only).
-            corr_image_xy: ``(B, M, 2)`` image-frame positions (``point_colors`` only).
-            corr_mask: ``(B, M)`` bool (``point_colors`` only).
-
-        Returns:
-            ``(B, num_classes, 64, W)`` logits.
-        """
-        args = unpack_batch(range_image, mask, image, corr_range_xy, corr_image_xy, corr_mask)
-        inp = check_inputs(
-            *args,
-            needs_image=self.point_colors,
-            needs_correspondences=self.point_colors,
-        )
-        x = self.normalize(inp.range_image)
+    def segment_inputs(self, inputs: ModelInputs) -> Tensor:
+        """Normalise, append the point colours (``sqseg_rgb``) and run :meth:`segment`."""
+        x = self.normalize(inputs.range_image)
         if self.point_colors:
-            assert inp.image is not None and inp.corr_range_xy is not None  # for the type checker
-            assert inp.corr_image_xy is not None and inp.corr_mask is not None
-            colours = point_colors(inp.image, inp.corr_range_xy, inp.corr_image_xy, inp.corr_mask, tuple(x.shape[-2:]))
+            assert inputs.image is not None and inputs.corr_range_xy is not None  # for the type checker
+            assert inputs.corr_image_xy is not None and inputs.corr_mask is not None
+            colours = point_colors(
+                inputs.image, inputs.corr_range_xy, inputs.corr_image_xy, inputs.corr_mask, tuple(x.shape[-2:])
+            )
             x = torch.cat([x, colours], dim=1)
-        return self.segment(x, inp.mask)
+        return self.segment(x, inputs.mask)

@@ -100,7 +100,26 @@ def test_unknown_key_names_it_and_suggests(tmp_path: Path) -> None:
         ("train.steps=1.5", r"train.steps: expected int, got 1.5"),
         ("model.crf=3", r"model.crf: expected bool"),
         ("data.fov_deg=45", r"data.fov_deg: expected a list"),
-        ("model.variant=resnet", r"'resnet' is not one of sqseg, sqseg_rgb, fuseseg_rrgb, fuseseg"),
+        (
+            "model.variant=resnet",
+            r"model.variant: 'resnet' is neither a registered model \(fuseseg, fuseseg_rrgb, "
+            r"sqseg, sqseg_rgb.*\) nor an import path 'package.module:Class'",
+        ),
+        ("model.num_control_points=2", r"model.num_control_points must be >= 3 .*, got 2"),
+        ("optim.lr_gamma=-0.5", r"optim.lr_gamma must lie in \(0, 1\] .*, got -0.5"),
+        ("optim.momentum=1.5", r"optim.momentum must lie in \[0, 1\), got 1.5"),
+        ("loss.class_weights=[1, 1, -10, 10]", r"loss.class_weights must all be finite and > 0"),
+        ("loss.class_weights=[1, 1, 10]", r"loss.class_weights needs 4 values \(unknown, car, pedestrian, cyclist\)"),
+        ("loss.coefficient=0", r"loss.coefficient must be finite and > 0, got 0.0"),
+        ("train.eval_every_epochs=-1", r"train.eval_every_epochs must be >= 1, or 0 \(only at the end\), got -1"),
+        ("train.max_time_s=0", r"train.max_time_s must be > 0 or null"),
+        ("train.threads=0", r"train.threads must be >= 1 or null, got 0"),
+        ("data.flip_p=2", r"data.flip_p is a probability: it must lie in \[0, 1\], got 2.0"),
+        ("data.fov_deg=[-200, 45]", r"data.fov_deg must be \[min, max\] with -180 <= min < max <= 180"),
+        ("model.dropout=1", r"model.dropout is a drop probability: it must lie in \[0, 1\), got 1.0"),
+        ("model.crf_iterations=0", r"model.crf_iterations must be >= 1"),
+        ("model.fused_layers=[]", r"model.fused_layers must name at least one layer"),
+        ("optim.weight_decay=-1", r"optim.weight_decay must be >= 0"),
         ("data.range_width=100", r"multiple of 16"),
         ("train", r"not of the form key=value"),
         ("model=3", r"model.*expected a mapping"),
@@ -142,16 +161,49 @@ def test_warp_options_in_files_and_overrides(tmp_path: Path) -> None:
         load_config(path)
 
 
-def test_warp_choices_are_the_models() -> None:
-    from fuseseg import config
-    from fuseseg.models import fuseseg
+def test_warp_choices_are_the_contracts() -> None:
+    from fuseseg import config, contract
 
-    assert config.WARP_SAMPLERS == fuseseg.WARP_SAMPLERS
-    assert config.WARP_OCCLUSIONS == fuseseg.WARP_OCCLUSIONS
-    assert config.WARP_MODES == fuseseg.WARP_MODES
     fields = {f.name: f for f in dataclasses.fields(config.ModelConfig)}
-    for key, choices in zip(config.WARP_KEYS, (config.WARP_SAMPLERS, config.WARP_OCCLUSIONS, config.WARP_MODES)):
-        assert fields[key].metadata["choices"] == choices and fields[key].default == choices[0]  # the paper's first
+    for key, choices in contract.WARP_OPTIONS.items():
+        assert fields[key].metadata["choices"] is choices and fields[key].default == choices[0]  # the paper's first
+    with pytest.raises(ValueError, match=r"warp_mode must be one of 'spline', 'hybrid'"):
+        from fuseseg.models import FuseSeg
+
+        FuseSeg(warp_mode="exact")
+
+
+def test_variant_is_a_registered_name_or_an_import_path() -> None:
+    from fuseseg.engine.modeling import build_from_config
+
+    for name in ("fuseseg", "sqseg_rgb"):
+        assert load_config(overrides=[f"model.variant={name}"]).model.variant == name
+    cfg = load_config(overrides=["model.variant=fuseseg.models.squeezeseg:SqueezeSeg", "model.crf=false"])
+    model = build_from_config(cfg.model)
+    assert type(model).__name__ == "SqueezeSeg" and model.crf is None and not model.point_colors
+
+
+def test_fused_layers_and_options_reach_the_model() -> None:
+    from fuseseg.engine.modeling import build_from_config
+
+    cfg = load_config(overrides=["model.fused_layers={fire2: 6, fire6: 13}", "model.crf=false"])
+    model = build_from_config(cfg.model)
+    assert model.fused_layers == {"fire2": 6, "fire6": 13}
+    assert model.range_branch.fire7.in_channels == 384 + 96  # fire6's output widened by features[13]
+    names = build_from_config(load_config(overrides=["model.fused_layers=[fire4]"]).model)
+    assert names.fused_layers == {"fire4": 13}
+    squeeze = build_from_config(load_config(overrides=["model.options={squeeze_before_warp: false}"]).model)
+    assert squeeze.squeeze_before_warp is False
+    with pytest.raises(TypeError, match=r"model 'sqseg' got unexpected arguments \['width'\]"):
+        build_from_config(load_config(overrides=["model.variant=sqseg", "model.options={width: 3}"]).model)
+
+
+def test_changed_keys() -> None:
+    from fuseseg.config import changed_keys
+
+    cfg = load_config(overrides=["optim.lr=0.02", "train.batch_size=4"])
+    assert changed_keys({"optim": {"lr": 0.01}}, cfg) == {"optim.lr": (0.01, 0.02), "train.batch_size": (32, 4)}
+    assert changed_keys(config_to_dict(cfg), cfg) == {}
 
 
 @pytest.mark.parametrize("variant", ["fuseseg", "fuseseg_rrgb", "sqseg"])
@@ -159,10 +211,11 @@ def test_builder_passes_the_warp_options(variant: str) -> None:
     from fuseseg.engine.modeling import build_from_config
 
     sets = ["model.warp_sampler=edge_aware", "model.warp_occlusion=drop", "model.warp_mode=hybrid", "model.crf=false"]
-    model = build_from_config(load_config(overrides=[f"model.variant={variant}", *sets]).model)
-    if variant == "sqseg":  # no warp: the options do not apply (as num_control_points)
-        assert not hasattr(model, "warp")
+    if variant == "sqseg":  # no warp: setting its options is an error, not a silently unused value
+        with pytest.raises(ValueError, match=r"model.warp_sampler is set to 'edge_aware' but sqseg takes no"):
+            build_from_config(load_config(overrides=[f"model.variant={variant}", *sets]).model)
         return
+    model = build_from_config(load_config(overrides=[f"model.variant={variant}", *sets]).model)
     assert (model.warp.sampler, model.warp.occlusion, model.warp.mode) == ("edge_aware", "drop", "hybrid")
     default = build_from_config(load_config(overrides=[f"model.variant={variant}"]).model)
     assert (default.warp.sampler, default.warp.occlusion, default.warp.mode) == ("fps", "keep", "spline")

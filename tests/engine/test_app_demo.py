@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from fuseseg.demo import run_demo
+from fuseseg.engine.demo import run_demo
 
 
 def test_quick_demo_writes_the_table_and_pictures(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -82,9 +82,9 @@ def test_export_errors(models: dict, graph_args: dict, tmp_path: Path) -> None:
         export_program(model, graph_args["sqseg"])
     with pytest.raises(ValueError, match="opset must be >= 17"):
         export_onnx(models["sqseg"], tmp_path / "x.onnx", graph_args["sqseg"], opset=16)
-    with pytest.raises(TypeError, match="SqueezeSeg or FuseSeg"):
+    with pytest.raises(TypeError, match=r"Expected a fuseseg model \(a RangeSegmenter\), got Linear"):
         inference_graph(torch.nn.Linear(2, 2))
-    with pytest.raises(ValueError, match="need image"):
+    with pytest.raises(ValueError, match="image is required by this model"):
         graph_inputs(models["fuseseg"], *graph_args["sqseg"])
 
 
@@ -92,18 +92,18 @@ def test_warp_options_export(kitti_batch: dict, calibrate) -> None:
     """The edge-aware sampler and occlusion dropping change only the fit: their graph equals the eager model (and
     its fit is not the paper's); the hybrid's field does not fit in the graph, so it is refused."""
     inputs = {k: kitti_batch[k] for k in INPUTS}
-    calibration = kitti_batch["calibration"]
-    model = calibrate(build_model("fuseseg", warp_sampler="edge_aware", warp_occlusion="drop"), **inputs,
-                      calibration=calibration)  # fmt: skip
-    args = graph_inputs(model, *inputs.values(), calibration=calibration)
+    extra = {k: kitti_batch[k] for k in ("corr_range", "corr_depth", "focal_px")}
+    model = calibrate(build_model("fuseseg", warp_sampler="edge_aware", warp_occlusion="drop"), **inputs, **extra)
+    args = graph_inputs(model, *inputs.values(), **extra)
     with torch.no_grad():
-        eager = model(**inputs, calibration=calibration)
+        eager = model(**inputs, **extra)
         graph = inference_graph(model)(*args)
     torch.testing.assert_close(graph, eager, rtol=0, atol=0)
+    assert torch.equal(torch.stack(graph_inputs(model, kitti_batch)[3:5]), torch.stack(args[3:5]))  # a batch works
     paper = graph_inputs(build_model("fuseseg").eval(), *inputs.values())
     assert not torch.equal(args[3], paper[3])  # the control points (centers) differ from the paper's
     with pytest.raises(ValueError, match="warp_occlusion='drop' needs the camera depth"):
-        graph_inputs(model, *inputs.values())
+        graph_inputs(model, *inputs.values(), corr_range=extra["corr_range"])
     hybrid = build_model("fuseseg", warp_mode="hybrid").eval()
     with pytest.raises(ValueError, match="warp_mode='hybrid' does not export"):
         graph_inputs(hybrid, *inputs.values())

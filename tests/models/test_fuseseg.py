@@ -9,10 +9,17 @@ from pathlib import Path
 import pytest
 import torch
 
-from fuseseg.models import FuseSeg, MobileNetV2, SqueezeSeg, build_model
+from fuseseg.models import FuseSeg, FusionInputs, MobileNetV2, SqueezeSeg, build_model
 from fuseseg.models.export import spline_tensors
-from fuseseg.models.fuseseg import correspondence_depth, correspondence_range
-from fuseseg_geo import HybridField, LidarCameraCalibration, PolyharmonicSpline, RangeProjector, SplineWarp, samples
+from fuseseg_geo import (
+    HybridField,
+    LidarCameraCalibration,
+    PolyharmonicSpline,
+    RangeProjector,
+    SplineWarp,
+    read_calibration_file,
+    samples,
+)
 
 INPUTS = ("range_image", "mask", "image", "corr_range_xy", "corr_image_xy", "corr_mask")
 SQUEEZESEG = 906_340
@@ -81,11 +88,17 @@ class TestFuseSeg:
             calls["fit"] += 1
             return fit(*args, **kwargs)
 
-        def counting_forward(source, field, target_size, target_frame, source_frame):
+        def counting_forward(source, field, *, target_size, target_frame_size, source_frame_size):
             calls["warp"].append(
-                (tuple(source.shape[1:]), tuple(target_size), tuple(target_frame), tuple(source_frame))
+                (tuple(source.shape[1:]), tuple(target_size), tuple(target_frame_size), tuple(source_frame_size))
             )
-            return warp_forward(source, field, target_size, target_frame, source_frame)
+            return warp_forward(
+                source,
+                field,
+                target_size=target_size,
+                target_frame_size=target_frame_size,
+                source_frame_size=source_frame_size,
+            )
 
         monkeypatch.setattr(fuseseg.warp, "fit", counting_fit)
         monkeypatch.setattr(fuseseg.warp, "forward", counting_forward)
@@ -118,7 +131,8 @@ class TestFuseSeg:
         # The same frame twice, once with every other correspondence only: collate pads the second to a common M.
         # (The two bundled frames differ in image size, and a padded image is not the same input.)
         full = kitti_samples[1]
-        half = {**full, **{k: full[k][::2] for k in ("corr_range_xy", "corr_image_xy", "corr_mask")}}
+        corr = ("corr_range_xy", "corr_image_xy", "corr_mask", "corr_depth", "corr_range")
+        half = {**full, **{k: full[k][::2] for k in corr}}
         batch = collate([half, full])
         assert not batch["corr_mask"][0].all()
         with torch.no_grad():
@@ -277,9 +291,7 @@ class TestFactory:
     def test_bad_arguments(self) -> None:
         with pytest.raises(ValueError, match="Unknown model 'squeezeseg'"):
             build_model("squeezeseg")
-        with pytest.raises(
-            TypeError, match=r"build_model\('sqseg'\) got unexpected arguments \['num_control_points'\]"
-        ):
+        with pytest.raises(TypeError, match=r"model 'sqseg' got unexpected arguments \['num_control_points'\]"):
             build_model("sqseg", num_control_points=48)
         with pytest.raises(TypeError, match="rgb_input"):
             build_model("fuseseg_rrgb", rgb_input="image")
@@ -308,7 +320,8 @@ def kitti_reference(sample: dict) -> tuple[torch.Tensor, torch.Tensor]:
 
 class TestWarpOptions:
     """warp_sampler / warp_occlusion / warp_mode (beyond the paper): they reach SplineWarp, the fit gets the
-    range and the camera depth of every correspondence, and the defaults are the paper's warp, bit for bit."""
+    range and the camera depth the sample carries for every correspondence, and the defaults are the paper's
+    warp, bit for bit."""
 
     OPTIONS = {"warp_sampler": "edge_aware", "warp_occlusion": "drop", "warp_mode": "hybrid"}
 
@@ -316,10 +329,10 @@ class TestWarpOptions:
     def test_options_reach_the_warp(self, name: str) -> None:
         model = build_model(name, num_control_points=24, **self.OPTIONS)
         assert (model.warp.sampler, model.warp.occlusion, model.warp.mode) == ("edge_aware", "drop", "hybrid")
-        assert model.needs_calibration and model.needs_range_image
+        assert model.extra_input_keys == ("corr_range", "corr_depth", "focal_px") and not model.needs_calibration
         default = build_model(name)
         assert (default.warp.sampler, default.warp.occlusion, default.warp.mode) == ("fps", "keep", "spline")
-        assert not default.needs_calibration and not default.needs_range_image
+        assert default.extra_input_keys == () and default.input_keys == INPUTS
 
     def test_default_is_the_papers_warp(self, fuseseg: FuseSeg, kitti_batch: dict) -> None:
         inp = inputs_of(kitti_batch)
@@ -327,47 +340,41 @@ class TestWarpOptions:
         with torch.no_grad():
             field = paper.fit(inp["corr_range_xy"], inp["corr_image_xy"], inp["corr_mask"])
             expected = fuseseg(inp["range_image"], inp["mask"], inp["image"], field=field)
-            got = fuseseg(**inp, calibration=kitti_batch["calibration"])  # an unneeded calibration changes nothing
+            got = fuseseg(kitti_batch)  # the batch's fusion entries are there, and unused by the paper's warp
         torch.testing.assert_close(got, expected, rtol=0, atol=0)
-        assert type(fuseseg.fit(inp["corr_range_xy"], inp["corr_image_xy"], inp["corr_mask"])) is type(field)
+        assert type(fuseseg.fit(kitti_batch)) is type(field)
 
-    def test_derived_range_and_depth_on_kitti(self, kitti_samples: list[dict]) -> None:
-        from fuseseg.data import collate
-
+    def test_sample_carries_range_depth_and_focal(self, kitti_samples: list[dict]) -> None:
         for sample in kitti_samples:
             ref_range, ref_depth = kitti_reference(sample)
-            batch = collate([sample])
-            got_range = correspondence_range(batch["range_image"], batch["corr_range_xy"])[0]
-            got_depth = correspondence_depth(batch["range_image"], batch["corr_range_xy"], batch["calibration"])[0]
-            assert got_range.dtype == got_depth.dtype == torch.float32 and got_depth.shape == ref_depth.shape
-            torch.testing.assert_close(got_range.double(), ref_range, rtol=1e-6, atol=1e-5)
-            torch.testing.assert_close(got_depth.double(), ref_depth, rtol=1e-6, atol=1e-5)
+            assert sample["corr_range"].dtype == sample["corr_depth"].dtype == torch.float32
+            torch.testing.assert_close(sample["corr_range"].double(), ref_range, rtol=1e-6, atol=1e-5)
+            torch.testing.assert_close(sample["corr_depth"].double(), ref_depth, rtol=1e-6, atol=1e-5)
             assert float(ref_depth.min()) > 0 and float(ref_depth.max()) > 30  # real depths, not a degenerate frame
+            p2 = read_calibration_file(samples.kitti_object_root() / "training" / "calib" / f"{sample['name']}.txt")
+            assert float(sample["focal_px"]) == pytest.approx(float(p2["P2"][0]))  # P2 = K [I | t]: fx first
 
-    def test_depth_follows_image_scaling_and_flips(self, kitti_samples: list[dict]) -> None:
-        from fuseseg.data import collate
+    def test_depth_and_focal_follow_image_scaling_and_flips(self, kitti_samples: list[dict]) -> None:
         from fuseseg.data.transforms import hflip_sample
         from fuseseg.engine.data import scale_sample_image
-
-        def depth(sample: dict) -> torch.Tensor:
-            batch = collate([sample])
-            return correspondence_depth(batch["range_image"], batch["corr_range_xy"], batch["calibration"])[0]
 
         def depth_image(sample: dict) -> torch.Tensor:  # (64, W) depth at each correspondence's range pixel
             width = sample["mask"].shape[1]
             cols, rows = sample["corr_range_xy"].floor().long().unbind(-1)
             out = torch.full((64, width), float("nan"), dtype=torch.float64)
-            out[rows, cols] = depth(sample).double()
+            out[rows, cols] = sample["corr_depth"].double()
             return out
 
         sample = kitti_samples[1]
-        _, ref_depth = kitti_reference(sample)
-        torch.testing.assert_close(depth(sample).double(), ref_depth, rtol=1e-6, atol=1e-5)
-        changed = hflip_sample(scale_sample_image(sample, 0.5))  # the calibration tensor follows both
-        assert not torch.equal(changed["calibration"], sample["calibration"])
+        changed = hflip_sample(scale_sample_image(sample, 0.5))
         # The flip mirrors the range columns: pixel by pixel, the same point keeps its depth.
-        torch.testing.assert_close(depth_image(changed).flip(-1), depth_image(sample), rtol=1e-6, atol=1e-5,
-                                   equal_nan=True)  # fmt: skip
+        torch.testing.assert_close(depth_image(changed).flip(-1), depth_image(sample), rtol=0, atol=0, equal_nan=True)
+        # fx of the scaled projection, K' = S K: the focal length scales with the image width.
+        ratio = changed["image"].shape[-1] / sample["image"].shape[-1]
+        assert float(changed["focal_px"]) == pytest.approx(float(sample["focal_px"]) * ratio, rel=1e-6)
+        scaled_fx = changed["calibration"][0, 0] - changed["calibration"][0, 2] * changed["calibration"][2, 0]
+        assert float(changed["focal_px"]) == pytest.approx(float(sample["focal_px"]) * ratio)
+        assert float(scaled_fx) != float(sample["calibration"][0, 0])  # the calibration tensor followed too
 
     def test_occlusion_follows_image_scaling(self, kitti_samples: list[dict]) -> None:
         from fuseseg.data import collate
@@ -379,8 +386,7 @@ class TestWarpOptions:
             seen: dict = {}
             fit = model.warp.fit
             model.warp.fit = lambda *a, **k: seen.update(k) or fit(*a, **k)  # type: ignore[method-assign]
-            model.fit(batch["corr_range_xy"], batch["corr_image_xy"], batch["corr_mask"],
-                      range_image=batch["range_image"], calibration=batch["calibration"])  # fmt: skip
+            model.fit(batch)
             hidden = model.warp.occluded(batch["corr_image_xy"], seen["depth"], None, seen["pixel_scale"])[0]
             return {tuple(p) for p in batch["corr_range_xy"][0, hidden].floor().long().tolist()}
 
@@ -409,7 +415,7 @@ class TestWarpOptions:
 
             monkeypatch.setattr(model.warp, "fit", recording_fit)
             with torch.no_grad():
-                model(kitti_batch)  # the batch mapping carries the calibration
+                model(kitti_batch)  # the batch mapping carries corr_range, corr_depth and focal_px
             for key, value in expected.items():
                 if value is None:
                     assert seen.get(key) is None, (options, key)
@@ -418,15 +424,12 @@ class TestWarpOptions:
 
     def test_options_change_the_fit(self, kitti_batch: dict) -> None:
         inp = inputs_of(kitti_batch)
-        corr = (inp["corr_range_xy"], inp["corr_image_xy"], inp["corr_mask"])
-        extra = {"range_image": inp["range_image"], "calibration": kitti_batch["calibration"]}
-        paper = build_model("fuseseg", crf=False).fit(*corr)
-        edge = build_model("fuseseg", crf=False, warp_sampler="edge_aware").fit(*corr, **extra)
+        paper = build_model("fuseseg", crf=False).fit(kitti_batch)
+        edge = build_model("fuseseg", crf=False, warp_sampler="edge_aware").fit(kitti_batch)
         drop = build_model("fuseseg", crf=False, warp_occlusion="drop")  # its occlusion test
-        hybrid = build_model("fuseseg", crf=False, warp_mode="hybrid").fit(*corr)
+        hybrid = build_model("fuseseg", crf=False, warp_mode="hybrid").fit(kitti_batch)
         assert not torch.equal(edge.centers, paper.centers)
-        occluded = drop.warp.occluded(inp["corr_image_xy"], correspondence_depth(inp["range_image"],
-                                      inp["corr_range_xy"], kitti_batch["calibration"]), inp["corr_mask"])  # fmt: skip
+        occluded = drop.warp.occluded(inp["corr_image_xy"], kitti_batch["corr_depth"], inp["corr_mask"])
         assert 0 < int(occluded.sum()) < 0.2 * inp["corr_mask"].sum()  # the frame has points hidden from the camera
 
         def on_occluded(field: PolyharmonicSpline) -> int:  # control points at an occluded correspondence
@@ -434,54 +437,59 @@ class TestWarpOptions:
             return int((field.centers[0][:, None] == hidden[None]).all(-1).any(1).sum())
 
         many = {"num_control_points": 384, "crf": False}
-        assert on_occluded(build_model("fuseseg", **many).fit(*corr)) > 0
-        assert on_occluded(build_model("fuseseg", warp_occlusion="drop", **many).fit(*corr, **extra)) == 0
+        assert on_occluded(build_model("fuseseg", **many).fit(kitti_batch)) > 0
+        assert on_occluded(build_model("fuseseg", warp_occlusion="drop", **many).fit(kitti_batch)) == 0
         assert isinstance(hybrid, HybridField) and torch.equal(hybrid.centers, paper.centers)
+
+    def test_fusion_inputs_of_one_camera_in_a_rig_batch(self, kitti_batch: dict) -> None:
+        """A (B, K, M, ...) batch: camera=k reads camera k's entries, the same fit as a one-camera batch."""
+        keys = ("corr_range_xy", "corr_image_xy", "corr_mask", "corr_depth", "corr_range", "focal_px")
+        rig = {k: torch.stack([torch.zeros_like(kitti_batch[k]), kitti_batch[k]], 1) for k in keys}
+        model = build_model("fuseseg", crf=False, warp_occlusion="drop", warp_sampler="edge_aware")
+        one, second = FusionInputs.from_batch(kitti_batch), FusionInputs.from_batch(rig, camera=1)
+        for name in ("range_xy", "image_xy", "mask", "depth", "range", "focal_px"):
+            assert torch.equal(getattr(one, name), getattr(second, name)), name
+        torch.testing.assert_close(spline_tensors(model.fit(second)), spline_tensors(model.fit(kitti_batch)))
+        assert len(FusionInputs.per_camera(rig)) == 2 and len(FusionInputs.per_camera(kitti_batch)) == 1
+        with pytest.raises(ValueError, match="pass camera=k"):
+            FusionInputs.from_batch(rig)
 
     @pytest.mark.parametrize("options", [{"warp_sampler": "edge_aware"}, {"warp_occlusion": "drop"},
                                          {"warp_mode": "hybrid"}])  # fmt: skip
     def test_gradients_reach_the_rgb_branch(self, options: dict) -> None:
         model = build_model("fuseseg", num_control_points=24, dropout=0.0, crf=False, **options)
         inp = small_inputs(width=64, image_hw=(96, 320))
-        # A calibration whose third row gives every point the depth z + 10 (the synthetic range image's z channel).
-        calibration = torch.zeros(1, 3, 4, dtype=torch.float64)
-        calibration[:, 2, 2], calibration[:, 2, 3] = 1.0, 10.0
-        calibration[:, 0, 0] = calibration[:, 1, 1] = 707.0  # a focal length: the occlusion windows scale with it
-        model(**inp, calibration=calibration).square().mean().backward()
+        m = inp["corr_mask"].shape[1]
+        extra = {"corr_depth": torch.rand(1, m) * 20 + 5, "corr_range": torch.rand(1, m) * 20 + 5,
+                 "focal_px": torch.tensor([707.0])}  # fmt: skip
+        model(**inp, **{k: extra[k] for k in model.extra_input_keys}).square().mean().backward()
         assert all(p.grad is not None for p in model.rgb_branch.parameters())
         assert any(bool(p.grad.any()) for p in model.rgb_branch.parameters())
 
     def test_no_correspondence_with_the_options(self) -> None:
         model = build_model("fuseseg", num_control_points=24, **self.OPTIONS).eval()
         empty = small_inputs(m=0)
+        extra = {"corr_depth": torch.zeros(1, 0), "corr_range": torch.zeros(1, 0), "focal_px": torch.zeros(1)}
         with torch.no_grad():
-            assert torch.isfinite(model(**empty, calibration=torch.zeros(1, 3, 4, dtype=torch.float64))).all()
+            assert torch.isfinite(model(**empty, **extra)).all()
 
     def test_errors(self) -> None:
         inp = small_inputs()
         corr = (inp["corr_range_xy"], inp["corr_image_xy"], inp["corr_mask"])
+        m = inp["corr_mask"].shape[1]
         for name, value in (("warp_sampler", "random"), ("warp_occlusion", "hide"), ("warp_mode", "exact")):
             with pytest.raises(ValueError, match=rf"{name} must be one of .*Got '{value}'"):
                 build_model("fuseseg", **{name: value})
         drop = build_model("fuseseg", warp_occlusion="drop")
-        with pytest.raises(ValueError, match=r"warp_occlusion='drop' needs the camera depth .* pass calibration"):
+        with pytest.raises(ValueError, match=r"warp_occlusion='drop' needs the camera depth .* pass corr_depth"):
             drop(**inp)
-        with pytest.raises(ValueError, match=r"warp_occlusion='drop' needs the camera depth"):
-            drop.fit(*corr, range_image=inp["range_image"])
-        with pytest.raises(ValueError, match=r"warp_occlusion='drop'.* needs range_image"):
-            drop.fit(*corr, calibration=torch.zeros(1, 3, 4, dtype=torch.float64))
-        with pytest.raises(ValueError, match=r"warp_sampler='edge_aware'.* needs range_image"):
+        with pytest.raises(ValueError, match=r"warp_occlusion='drop' needs the focal length .* pass focal_px"):
+            drop.fit(*corr, corr_depth=torch.ones(1, m))
+        with pytest.raises(ValueError, match=r"warp_sampler='edge_aware' needs the LiDAR range .* pass corr_range"):
             build_model("fuseseg", warp_sampler="edge_aware").fit(*corr)
-        with pytest.raises(ValueError, match=r"Invalid shape for calibration, expected 1x3x4"):
-            drop(**inp, calibration=torch.zeros(3, 4, dtype=torch.float64))
-        with pytest.raises(TypeError, match="calibration must be a floating point tensor"):
-            drop(**inp, calibration=torch.zeros(1, 3, 4, dtype=torch.int64))
-        with pytest.raises(ValueError, match=r"calibration must be projections K \[R \| t\] with a focal length > 0"):
-            drop(**inp, calibration=torch.zeros(1, 3, 4, dtype=torch.float64))  # no camera, but correspondences
-        edge = build_model("fuseseg", warp_sampler="edge_aware")
-        with pytest.raises(ValueError, match=r"range_image must hold the raw channels .* got 3"):
-            edge.fit(*corr, range_image=inp["range_image"][:, :3])
-        with pytest.raises(ValueError, match=r"corr_range_xy holds valid positions outside range_image's 64 x 16"):
-            edge.fit(*corr, range_image=inp["range_image"][..., :16])
-        with pytest.raises(ValueError, match=r"corr_range_xy holds 1 samples but range_image 2"):
-            edge.fit(*corr, range_image=inp["range_image"].expand(2, -1, -1, -1))
+        with pytest.raises(ValueError, match=r"focal_px must be > 0 for samples with correspondences, got \[0.0\]"):
+            drop(**inp, corr_depth=torch.ones(1, m), focal_px=torch.zeros(1))  # no camera, but correspondences
+        with pytest.raises(TypeError, match=r"unexpected keyword arguments \['calibration'\]"):
+            drop(**inp, calibration=torch.zeros(1, 3, 4, dtype=torch.float64))
+        with pytest.raises(ValueError, match=r"focal_px has batch size 2, expected 1"):
+            drop(**inp, corr_depth=torch.ones(1, m), focal_px=torch.ones(2))

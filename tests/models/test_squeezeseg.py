@@ -150,7 +150,7 @@ class TestSqueezeSeg:
             model(x[..., :40], mask[..., :40])
         with pytest.raises(ValueError, match="mask"):
             model(x, mask[..., :32])
-        with pytest.raises(ValueError, match="batch size 2, expected 1"):
+        with pytest.raises(ValueError, match=r"Invalid shape for mask, expected \(1, 64, 64\)"):
             model(x, mask.expand(2, -1, -1))
         with pytest.raises(TypeError, match=r"mask must have dtype torch\.bool"):
             model(x, mask.float())

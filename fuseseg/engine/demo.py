@@ -2,7 +2,7 @@
 
 Steps: generate a small synthetic train/val set (cached in ``OUT/cache``), train ``sqseg`` and ``fuseseg`` with
 the ``demo`` preset (``fuseseg/configs/demo.yaml``), evaluate both on the validation scenes, print the comparison
-table, write pictures, then run the geometry on the bundled real KITTI frames (:mod:`fuseseg.geometry_demo`).
+table, write pictures, then run the geometry on the bundled real KITTI frames (:mod:`fuseseg.engine.geometry_demo`).
 
 The budget is enforced, not hoped for: each training run gets a share of what is left of ``budget_min`` and stops
 early (with a checkpoint, noted in the output) if the machine is slower than expected.
@@ -178,14 +178,10 @@ def run_demo(out: str | Path = "demo_out", budget_min: float = 9.0, quick: bool 
     _say("      pictures: " + ", ".join(p.name for p in pictures))
 
     _say("[5/5] geometry on the bundled real KITTI frames")
-    geometry: dict[str, Any] | None = None
-    try:
-        from fuseseg import geometry_demo
-    except ImportError:  # the geometry demo is another package's module; the demo still reports the rest
-        _say("      fuseseg.geometry_demo is not available in this installation; skipped")
-    else:
-        geometry = geometry_demo.run(out / "geometry")
-        _say(f"      written to {out / 'geometry'}")
+    from fuseseg.engine import geometry_demo
+
+    geometry = geometry_demo.run(out / "geometry")
+    _say(f"      written to {out / 'geometry'}")
     wall = time.perf_counter() - started
     _say(f"fuseseg demo: done in {wall / 60:.1f} min")
     summary = {"rows": rows, "wall_s": wall, "geometry": geometry}
