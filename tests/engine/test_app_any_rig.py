@@ -1,0 +1,130 @@
+"""The application on rigs that are not KITTI: train on nuScenes infos, infer on the nuScenes frame (six cameras) and
+on an OpenCalib frame (one distorted camera) through the command line; the sensor comes from the configuration."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from fuseseg.cli import main
+from fuseseg.config import SENSOR_PRESETS, ConfigError, load_config
+from fuseseg.engine.checkpoint import load_checkpoint
+from fuseseg_geo import SensorSpec, read_point_cloud, samples
+
+INFO = samples.nuscenes_info_path()
+NUSCENES = ["--set", "data.sensor=nuscenes", "--set", "data.range_width=512", "--set", "data.fov_deg=[-180, 180]",
+            "--set", "data.image_scale=0.2"]  # fmt: skip
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _labels(folder: Path) -> tuple[Path, np.ndarray]:
+    (path,) = folder.glob("*.label.npy")
+    return path, np.load(path)
+
+
+def test_sensor_presets_are_sensorspecs() -> None:
+    """data.sensor's presets are SensorSpec constructors (config.py does not import torch to check it)."""
+    for name in SENSOR_PRESETS:
+        spec = getattr(SensorSpec, name)()
+        assert isinstance(spec, SensorSpec) and spec.num_beams in (16, 32, 64)
+    assert SensorSpec.nuscenes().num_beams == 32
+
+
+def test_sensor_configuration_errors() -> None:
+    with pytest.raises(ConfigError, match="'hdl32' is not one of"):
+        load_config(overrides=["data.sensor=hdl32"])
+    with pytest.raises(ConfigError, match="inclinations_deg and heights_m"):
+        load_config(overrides=["data.sensor={inclinations_deg: [1, 0]}"])
+    table = load_config(overrides=["data.sensor={name: two, inclinations_deg: [1, 0], heights_m: [0, 0]}"])
+    assert table.data.sensor["name"] == "two"
+
+
+def test_kitti_projector_follows_the_sensor() -> None:
+    """The default sensor gives the KITTI range image as before; another table changes its height."""
+    from fuseseg.engine.data import source_dataset
+
+    base = {"data": {"source": "kitti-object", "root": str(samples.kitti_object_root()), "train_split": "all"}}
+    sample = source_dataset(load_config(base=base).data, "train")[0]
+    assert tuple(sample["range_image"].shape) == (5, 64, 512)
+    with pytest.raises(ValueError, match="needs a ring column"):
+        source_dataset(load_config(base=base, overrides=["data.sensor=fit"]).data, "train")
+
+
+@pytest.mark.slow
+def test_infer_on_the_nuscenes_frame(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "pred"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert main(["infer", "--nuscenes-info", str(INFO), "--variant", "fuseseg", *NUSCENES, "--out", str(out)]) == 0
+    path, labels = _labels(out)
+    sweep = read_point_cloud(samples.nuscenes_lidar_path())
+    assert labels.dtype == np.int64 and labels.shape == sweep["x"].shape  # one label per point of the sweep
+    assert set(np.unique(labels)) <= {0, 1, 2, 3}
+    assert path.name == samples.nuscenes_lidar_path().name.removesuffix(".pcd.bin") + ".label.npy"
+    assert "34688 points" in capsys.readouterr().out
+    assert (out / path.name.replace(".label.npy", ".image.png")).stat().st_size > 0
+
+
+def test_infer_names_the_sensor_that_does_not_fit(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """nuScenes' 32 rings through the default KITTI table: refused, with the remedy."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert main(["infer", "--nuscenes-info", str(INFO), "--variant", "sqseg", "--out", str(tmp_path)]) != 0
+    err = capsys.readouterr().err
+    assert "HDL-64E" in err and "is data.sensor this LiDAR?" in err and not list(tmp_path.glob("*.npy"))
+    assert main(["infer", "--nuscenes-info", str(INFO), "--variant", "sqseg", "--set", "model.crf=false"]) != 0
+    assert "data settings only" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_infer_on_an_opencalib_frame(tmp_path: Path) -> None:
+    folder = samples.opencalib_frame_dir("2")
+    out = tmp_path / "pred"
+    args = ["--variant", "fuseseg", "--set", "data.sensor=fit", "--set", "data.image_scale=0.25", "--out", str(out)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert main(["infer", "--input", str(folder), *args]) == 0
+        path, labels = _labels(out)
+        assert path.name == "2.label.npy"
+        assert labels.shape == read_point_cloud(folder / "calib.pcd")["x"].shape
+        # the same frame given file by file
+        files = ["--velodyne", str(folder / "calib.pcd"), "--image", str(folder / "calib.jpg"),
+                 "--calib", str(folder / "calib.txt")]  # fmt: skip
+        assert main(["infer", *files, *args[:-1], str(tmp_path / "files")]) == 0
+    assert np.array_equal(np.load(tmp_path / "files" / "2.label.npy"), labels)
+
+
+@pytest.mark.slow
+def test_train_on_nuscenes_infos_then_infer(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    sets = [*NUSCENES, "--set", "data.source=nuscenes_info", "--set", f"data.train_split={INFO}",
+            "--set", f"data.val_split={INFO}", "--set", "data.augment=false", "--set", "model.crf=false",
+            "--set", "train.steps=2", "--set", "train.batch_size=1", "--set", "eval.batch_size=1",
+            "--set", "train.progress=false", "--set", "train.threads=1"]  # fmt: skip
+    assert main(["train", *sets, "--out-dir", str(run)]) == 0
+    ckpt = load_checkpoint(run / "last.pt")
+    assert ckpt["step"] == 2 and ckpt["config"]["data"]["sensor"] == "nuscenes"
+    # the checkpoint remembers the rig's data settings: infer needs no --set
+    assert main(["infer", "--nuscenes-info", str(INFO), "--checkpoint", str(run / "last.pt"),
+                 "--out", str(tmp_path / "pred"), "--no-pictures"]) == 0  # fmt: skip
+    _, labels = _labels(tmp_path / "pred")
+    assert labels.shape == (34688,)
+
+
+def test_augmentation_is_refused_for_a_rig() -> None:
+    from fuseseg.engine.data import build_dataset
+
+    cfg = load_config(overrides=["data.source=nuscenes_info", f"data.train_split={INFO}", "data.sensor=nuscenes"])
+    with pytest.raises(ValueError, match="data.augment=false"):
+        build_dataset(cfg.data, "train", train=True)
