@@ -2,12 +2,20 @@
 
 Every public function checks its tensors here so that a wrong input fails at the boundary with a message that
 names the argument, what was expected and what was given, instead of deep inside torch.
+
+Checks of shapes, dtypes and devices read metadata only and always run. Checks of *values* (:func:`check_finite`)
+need the data on the host, which costs a device synchronisation and breaks a ``torch.compile`` graph; they run
+while :func:`checks_enabled` is true, as kornia's ``KORNIA_CHECKS``: by default, unless the environment sets
+``FUSESEG_GEO_CHECKS=0`` or :func:`set_checks_enabled` turns them off, and never inside a graph that
+``torch.compile`` traces (a compiled graph cannot raise on data: validate the input eagerly once).
 """
 
 from __future__ import annotations
 
 import operator
-from collections.abc import Sequence
+import os
+from collections.abc import Iterator, Sequence
+from contextlib import AbstractContextManager, contextmanager
 
 import numpy as np
 import torch
@@ -21,8 +29,45 @@ __all__ = [
     "check_same_device",
     "check_shape",
     "check_size",
+    "checks_enabled",
     "numpy_xyz",
+    "set_checks_enabled",
 ]
+
+
+_CHECKS = os.environ.get("FUSESEG_GEO_CHECKS", "1").strip().lower() not in ("0", "false", "no", "off")
+
+
+def checks_enabled() -> bool:
+    """Whether value checks run (module docstring): ``FUSESEG_GEO_CHECKS`` / :func:`set_checks_enabled`, and not
+    while ``torch.compile`` traces."""
+    return _CHECKS and not torch.compiler.is_compiling()
+
+
+@contextmanager
+def _restoring(previous: bool) -> Iterator[None]:
+    global _CHECKS
+    try:
+        yield
+    finally:
+        _CHECKS = previous
+
+
+def set_checks_enabled(enabled: bool) -> AbstractContextManager[None]:
+    """Turn value checks on or off; usable as a context manager that restores the previous setting.
+
+    Example:
+        >>> with set_checks_enabled(False):
+        ...     checks_enabled()
+        False
+        >>> checks_enabled()
+        True
+    """
+    global _CHECKS
+    if not isinstance(enabled, bool):
+        raise TypeError(f"enabled must be a bool, got {enabled!r}")
+    previous, _CHECKS = _CHECKS, enabled
+    return _restoring(previous)
 
 
 def as_tensor(value: Tensor | np.ndarray, name: str, dtype: torch.dtype | None = None) -> Tensor:
@@ -86,7 +131,10 @@ def check_floating(tensor: Tensor, name: str) -> None:
 
 
 def check_finite(tensor: Tensor, name: str, mask: Tensor | None = None) -> None:
-    """Raise if ``tensor`` holds NaN or inf (only where ``mask`` is true, if given)."""
+    """Raise if ``tensor`` holds NaN or inf (only where ``mask`` is true, if given); a no-op while
+    :func:`checks_enabled` is false."""
+    if not checks_enabled():
+        return
     bad = ~torch.isfinite(tensor)
     if mask is not None:
         bad = bad & mask.reshape(mask.shape + (1,) * (bad.ndim - mask.ndim))

@@ -34,11 +34,12 @@ The kernel is wider along the rows because a range image's columns are about twi
 as its beams (KITTI: 2.2 px vs 4 to 6 px), and a beam's neighbours along its row lie on the same scan line; the
 rows above and below carry a little weight, so that a gap along a row still gets support.
 
-Compatibility: a :class:`HybridField` *is* a :class:`~fuseseg_geo.PolyharmonicSpline` (its spline part), so code
-that takes a spline keeps working; :meth:`~fuseseg_geo.SplineWarp.forward` and
-:meth:`~fuseseg_geo.SplineWarp.positions` use the hybrid part. Calling the field directly evaluates the spline,
-and an exported graph that rebuilds a spline from the field's tensors (``fuseseg.models.export``) runs the spline
-part only.
+Compatibility: a :class:`HybridField` is a :class:`~fuseseg_geo.PolyharmonicSpline` whose positions are the
+hybrid's: calling it, :meth:`~HybridField.positions` and :meth:`~HybridField.level_positions` (what
+:class:`~fuseseg_geo.SplineWarp` uses) all give the exact-where-known positions, so code that takes a spline gets
+the hybrid. :attr:`HybridField.spline` is the spline part alone. The exported tensor layout
+(:meth:`~fuseseg_geo.PolyharmonicSpline.to_tensors`) and kornia's (``to_kornia``) cannot hold the exact positions:
+a hybrid field refuses both.
 
 Cost (the algorithm is unchanged, only where the work happens): the fit stores the correspondences, and a level's
 footprint means come straight from them, without the dense grid: each correspondence adds its source position and 1,
@@ -51,13 +52,15 @@ cheaper than the dense grid (``benchmarks/test_bench_warp_modes.py``).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from fuseseg_geo._checks import check_shape, check_size
+from fuseseg_geo._checks import check_shape
+from fuseseg_geo.frames import feature_pixel_centres
 from fuseseg_geo.spline import PolyharmonicSpline
 
 __all__ = ["FILL_KERNEL", "FILL_TRUST", "HybridField"]
@@ -74,13 +77,6 @@ FILL_TRUST = 0.25
 # Both picked on the bundled KITTI frames among six kernels (rows only, up to a third of the weight on the rows
 # above and below) and trusts 0.5 / 0.25 / 0.1: the held-out median at N = 48 spread over 0.33-0.59 px, the strides
 # moved by < 0.05 px (experiments/warp_cross_validation.md).
-
-
-def _fit_to_frame(grid: Tensor, frame_size: tuple[int, int]) -> Tensor:
-    """Crop or zero-pad a ``(B, C, H, W)`` grid at the bottom / right to the frame size."""
-    height, width = frame_size
-    grid = grid[..., :height, :width]
-    return F.pad(grid, (0, width - grid.shape[-1], 0, height - grid.shape[-2]))
 
 
 def _block_mean(grid: Tensor, level_size: tuple[int, int]) -> Tensor:
@@ -187,17 +183,23 @@ def _cells(target_xy: Tensor, mask: Tensor | None) -> tuple[Tensor, Tensor, tupl
 
 
 class HybridField(PolyharmonicSpline):
-    """A fitted spline plus the dense grid of exact source positions of the correspondences (module docstring).
+    """A fitted spline plus the exact source positions of the correspondences (module docstring).
 
-    Build one with :meth:`from_spline` (:class:`~fuseseg_geo.SplineWarp` with ``mode="hybrid"`` does).
+    :class:`~fuseseg_geo.SplineWarp` with ``mode="hybrid"`` builds one; so does the constructor, its one
+    construction path. Calling the field, :meth:`positions` and :meth:`level_positions` give the exact-where-known
+    positions; :attr:`spline` is the spline part alone.
 
     Args:
-        centers, weights, affine, offset, scale, order, valid: the spline's state (:class:`PolyharmonicSpline`).
-        exact: :math:`(B, 2, H, W)` mean source position of the correspondences in each target pixel, 0 elsewhere.
-        coverage: :math:`(B, 1, H, W)` 1 where a target pixel holds a correspondence, 0 elsewhere.
+        spline: the fitted spline (target frame -> source frame).
+        target_xy: :math:`(B, M, 2)` target-frame positions of the correspondences (e.g. range-pixel centres).
+        source_xy: :math:`(B, M, 2)` their source-frame positions.
+        mask: :math:`(B, M)` bool, false for entries to leave out (padding, dropped occlusions).
 
-    A field from :meth:`from_spline` keeps the correspondences instead and builds ``exact`` and ``coverage`` on first
-    access (the levels do not need them).
+    The field keeps copies of the correspondences (it bins them lazily per level and frame, so a caller reusing its
+    buffers in place must not change it) and builds :attr:`exact` and :attr:`coverage` on first access (the levels
+    do not need them). Their grid spans ``[0, floor(max x) + 1) x [0, floor(max y) + 1)`` of the valid target
+    positions, shared by the batch; correspondences at negative positions stay out of it (the spline still covers
+    them).
 
     Example:
         >>> import torch
@@ -205,36 +207,36 @@ class HybridField(PolyharmonicSpline):
         >>> target = torch.tensor([[[0.5, 0.5], [3.5, 0.5], [0.5, 3.5], [3.5, 3.5], [1.5, 1.5]]])
         >>> source = 2 * target
         >>> source[0, 4] += 1.0  # one position the spline (fitted on the four corners) cannot know
-        >>> warp = SplineWarp(num_control_points=4, mode="hybrid")
-        >>> field = warp.fit(target, source)
-        >>> warp.positions(field, torch.tensor([[[1.5, 1.5]]])).tolist()  # exact where known
+        >>> field = SplineWarp(num_control_points=4, mode="hybrid").fit(target, source)
+        >>> field(torch.tensor([[[1.5, 1.5]]])).tolist()  # exact where known
         [[[4.0, 4.0]]]
-        >>> field(torch.tensor([[[1.5, 1.5]]])).round(decimals=3).tolist()  # calling the field: its spline part
+        >>> field.spline(torch.tensor([[[1.5, 1.5]]])).round(decimals=3).tolist()  # the spline part alone
         [[[3.0, 3.0]]]
     """
 
     def __init__(
-        self,
-        centers: Tensor,
-        weights: Tensor,
-        affine: Tensor,
-        offset: Tensor,
-        scale: Tensor,
-        order: int = 1,
-        valid: Tensor | None = None,
-        *,
-        exact: Tensor,
-        coverage: Tensor,
+        self, spline: PolyharmonicSpline, target_xy: Tensor, source_xy: Tensor, mask: Tensor | None = None
     ) -> None:
-        super().__init__(centers, weights, affine, offset, scale, order=order, valid=valid)
-        batch = centers.shape[0]
-        check_shape(exact, "exact", (batch, 2, "H", "W"))
-        check_shape(coverage, "coverage", (batch, 1, *exact.shape[-2:]))
-        self._exact: Tensor | None = exact
-        self._coverage: Tensor | None = coverage
-        self._correspondences: _Correspondences | None = None
+        if not isinstance(spline, PolyharmonicSpline) or isinstance(spline, HybridField):
+            raise TypeError(f"spline must be a fitted PolyharmonicSpline, got {type(spline).__name__}")
+        check_shape(target_xy, "target_xy", (spline.centers.shape[0], "M", 2))
+        check_shape(source_xy, "source_xy", tuple(target_xy.shape))
+        if mask is not None:
+            check_shape(mask, "mask", tuple(target_xy.shape[:2]))
+        super().__init__(*spline.to_tensors()[:5], order=spline.order, valid=spline.valid)
+        # Copies (clone keeps autograd): the field must not change when the caller reuses its buffers in place.
+        self._correspondences = _Correspondences(
+            target_xy.clone(), source_xy.clone(), None if mask is None else mask.clone()
+        )
+        self._exact: Tensor | None = None
+        self._coverage: Tensor | None = None
         self._bins: dict[tuple[int, int], _Bins] = {}
         self._grids: dict[tuple[tuple[int, int], torch.dtype], dict[tuple[int, int], Tensor]] = {}
+
+    @property
+    def correspondences(self) -> tuple[Tensor, Tensor, Tensor | None]:
+        """``(target_xy, source_xy, mask)`` as given to the constructor (the field's copies)."""
+        return tuple(self._correspondences)  # type: ignore[return-value]
 
     @property
     def exact(self) -> Tensor:
@@ -254,8 +256,6 @@ class HybridField(PolyharmonicSpline):
 
     def _extent(self) -> tuple[int, int]:
         """``(H, W)`` of :attr:`exact`, without building it."""
-        if self._exact is not None or self._correspondences is None:
-            return int(self.exact.shape[-2]), int(self.exact.shape[-1])
         return _cells(self._correspondences.target_xy, self._correspondences.mask)[2]
 
     def __repr__(self) -> str:
@@ -265,40 +265,43 @@ class HybridField(PolyharmonicSpline):
 
     @classmethod
     def fit(cls, *args: object, **kwargs: object) -> PolyharmonicSpline:  # type: ignore[override]
-        raise TypeError("HybridField is built from a fitted spline: use HybridField.from_spline or SplineWarp.fit")
+        raise TypeError(
+            "HybridField is built from a fitted spline and its correspondences: HybridField(spline, target_xy, "
+            "source_xy, mask), or SplineWarp(mode='hybrid').fit"
+        )
 
     @classmethod
-    def from_spline(
-        cls, spline: PolyharmonicSpline, target_xy: Tensor, source_xy: Tensor, mask: Tensor | None = None
-    ) -> HybridField:
-        """Add the exact positions of the correspondences to a fitted spline.
+    def from_kornia(cls, *args: object, **kwargs: object) -> PolyharmonicSpline:  # type: ignore[override]
+        raise TypeError("a kornia spline has no correspondences: use PolyharmonicSpline.from_kornia")
 
-        Args:
-            spline: the fitted spline (target frame -> source frame).
-            target_xy: :math:`(B, M, 2)` target-frame positions of the correspondences (e.g. range-pixel centres).
-            source_xy: :math:`(B, M, 2)` their source-frame positions.
-            mask: :math:`(B, M)` bool, false for entries to leave out (padding, dropped occlusions).
+    @property
+    def spline(self) -> PolyharmonicSpline:
+        """The spline part as a plain :class:`PolyharmonicSpline` (shares the tensors)."""
+        return PolyharmonicSpline(*super().to_tensors()[:5], order=self.order, valid=self.valid)
 
-        The grid spans ``[0, floor(max x) + 1) x [0, floor(max y) + 1)`` of the valid target positions, shared by
-        the batch; correspondences at negative positions stay out of it (the spline still covers them).
-        """
-        check_shape(target_xy, "target_xy", (spline.centers.shape[0], "M", 2))
-        check_shape(source_xy, "source_xy", tuple(target_xy.shape))
-        # The grids are built lazily from the correspondences, so the public constructor (which takes them) is
-        # bypassed; the spline's state goes through PolyharmonicSpline's.
-        field = cls.__new__(cls)
-        PolyharmonicSpline.__init__(
-            field, spline.centers, spline.weights, spline.affine, spline.offset, spline.scale,
-            order=spline.order, valid=spline.valid,
-        )  # fmt: skip
-        field._exact = field._coverage = None
-        # Copies (clone keeps autograd): the field must not change when the caller reuses its buffers in place.
-        field._correspondences = _Correspondences(
-            target_xy.clone(), source_xy.clone(), None if mask is None else mask.clone()
+    def to_tensors(self) -> tuple[Tensor, ...]:
+        """Refused: the exported layout holds the spline only, not the exact positions (use ``.spline.to_tensors()``
+        for the spline part, knowing that it is not this field)."""
+        raise TypeError(
+            "HybridField.to_tensors: the tensor layout holds a spline, not the hybrid's exact positions; use "
+            "field.spline.to_tensors() for the spline part alone"
         )
-        field._bins = {}
-        field._grids = {}
-        return field
+
+    def to_kornia(self) -> tuple[Tensor, Tensor, Tensor]:
+        raise TypeError("a HybridField is not a thin-plate spline: use field.spline.to_kornia() for its spline part")
+
+    def _replace(self, convert: Callable[[Tensor], Tensor]) -> HybridField:
+        target_xy, source_xy, mask = self._correspondences
+        return HybridField(
+            self.spline._replace(convert),
+            convert(target_xy),
+            convert(source_xy),
+            None if mask is None else convert(mask),
+        )
+
+    def __call__(self, queries: Tensor) -> Tensor:
+        """The exact-where-known positions at ``queries`` ``(B, Q, 2)``: :meth:`positions`."""
+        return self.positions(queries)
 
     def _build_grid(self) -> None:
         """:attr:`exact` and :attr:`coverage` from the correspondences."""
@@ -393,28 +396,15 @@ class HybridField(PolyharmonicSpline):
             ]
             if finer:
                 pooled = _block_mean(cache[min(finer, key=lambda size: size[0] * size[1])], level_size)
-            elif self._correspondences is not None:
-                pooled = self._scatter(level_size, frame_size, dtype)
-            elif level_size == frame_size:  # a field built from its grids
-                pooled = _fit_to_frame(torch.cat([self.exact, self.coverage], 1).to(dtype), frame_size)
             else:
-                pooled = _block_mean(self._pooled(frame_size, frame_size, dtype), level_size)
+                pooled = self._scatter(level_size, frame_size, dtype)
         else:
             pooled = F.adaptive_avg_pool2d(self._pooled(frame_size, frame_size, dtype), level_size)
         cache[level_size] = pooled
         return pooled
 
-    @property
-    def spline(self) -> PolyharmonicSpline:
-        """The spline part as a plain :class:`PolyharmonicSpline` (shares the tensors)."""
-        return PolyharmonicSpline(
-            self.centers, self.weights, self.affine, self.offset, self.scale, order=self.order, valid=self.valid
-        )
-
     def _level(self, level_size: tuple[int, int], frame_size: tuple[int, int]) -> tuple[Tensor, Tensor]:
         """Spline ``S`` at the level's pixel centres and the hybrid residual ``P - S``, both ``(B, 2, h, w)``."""
-        from fuseseg_geo.warp import feature_pixel_centres  # warp imports this module
-
         height, width = level_size
         batch = self.centers.shape[0]
         dtype, device = self.weights.dtype, self.weights.device
@@ -422,7 +412,7 @@ class HybridField(PolyharmonicSpline):
         own_sum, share = pooled[:, :2], pooled[:, 2:]  # a X and a of the module docstring
         queries = feature_pixel_centres(level_size, frame_size, device, dtype).expand(batch, -1, -1)
         # (B, Q, 2) to (B, 2, h, w): without autograd a free view of the evaluation's (B, 2, Q) buffer
-        spline = super().__call__(queries).transpose(1, 2).reshape(batch, 2, height, width)
+        spline = self._evaluate(queries).transpose(1, 2).reshape(batch, 2, height, width)
         own = torch.addcmul(own_sum, share, spline, value=-1.0)  # a (X - S)
         support = _fill_sums(torch.cat([own, share], 1))
         # (1 - a) b R_nbr with b = min(1, s / (FILL_TRUST sum(K))) and R_nbr = support / s (s: the support's share
@@ -440,9 +430,12 @@ class HybridField(PolyharmonicSpline):
                 ``level_size`` does not divide gets adaptive-average-pooling footprints (pixel ``j`` averages
                 target pixels ``floor(j W / w)`` to ``ceil((j + 1) W / w) - 1``); a grid smaller than the frame is
                 zero-padded (no coverage), a larger one cropped.
+
+        Cached per size as :meth:`PolyharmonicSpline.level_positions`; 0 for invalid samples.
         """
-        level_size = check_size(level_size, "level_size")
-        frame_size = check_size(frame_size, "frame_size")
+        return super().level_positions(level_size, frame_size)
+
+    def _level_positions(self, level_size: tuple[int, int], frame_size: tuple[int, int]) -> Tensor:
         spline, residual = self._level(level_size, frame_size)
         positions = residual.add_(spline).flatten(2).transpose(1, 2)  # in place: the residual is a fresh tensor
         return positions.mul_(self.valid[:, None, None].to(positions.dtype))
@@ -455,7 +448,7 @@ class HybridField(PolyharmonicSpline):
         grid_h, grid_w = self._extent()
         height, width = grid_h + len(FILL_KERNEL) // 2, grid_w + len(FILL_KERNEL[0]) // 2
         _, residual = self._level((height, width), (height, width))  # (B, 2, H, W)
-        spline = super().__call__(query_xy)
+        spline = self._evaluate(query_xy, "query_xy")
         cell = query_xy.detach().floor()
         inside = (cell[..., 0] >= 0) & (cell[..., 0] < width) & (cell[..., 1] >= 0) & (cell[..., 1] < height)
         linear = torch.where(inside, cell[..., 1] * width + cell[..., 0], 0.0).to(torch.int64)  # (B, Q)

@@ -8,7 +8,9 @@ r"""Batched polyharmonic spline interpolation (planar for warps; any dimension w
 with the side conditions :math:`\sum_i w_i = 0, \sum_i w_i c_i = 0`. Order 1 (:math:`\phi(r) = r`) is the
 FuseSeg warp (docs/paper.md "The feature warp"), order 2 the thin-plate spline of kornia / TF Addons.
 
-Where this departs from kornia's ``get_tps_transform`` / ``warp_points_tps`` (kornia 0.9), and why:
+Where this departs from kornia's ``get_tps_transform`` / ``warp_points_tps`` (kornia 0.9.2, whose order-2 spline
+is the same function: :meth:`PolyharmonicSpline.to_kornia` / :meth:`PolyharmonicSpline.from_kornia` convert), and
+why:
 
 - any order, not only the thin-plate kernel, and a ``mask`` of valid centres, so that samples with different
   numbers of correspondences batch together (a masked centre gets an identity row and a zero weight);
@@ -25,7 +27,16 @@ Where this departs from kornia's ``get_tps_transform`` / ``warp_points_tps`` (ko
 - regularisation adds :math:`\sigma \lambda I` with the sign :math:`\sigma` that makes :math:`\sigma \phi`
   conditionally positive definite, so it smooths for every order (TF Addons adds :math:`+\lambda I`, which
   sharpens order 1, :math:`\phi = r` being conditionally *negative* definite, and turns singular at some
-  :math:`\lambda`). :math:`\lambda` acts in the normalised frame.
+  :math:`\lambda`). :math:`\lambda` acts in the normalised frame, so with :math:`\lambda > 0` the spline depends
+  on the normalisation and gradients flow through it (with :math:`\lambda = 0` they are exactly zero and skipped).
+
+Precision: the solve runs in float64 whatever the input; float16 / bfloat16 centres and values are fitted and the
+spline stored in float32 (half precision cannot hold pixel positions: bfloat16 steps by 4 px at 1000 px).
+
+Compilation: fit and evaluation trace with ``torch.compile(fullgraph=True, dynamic=True)`` (no host
+synchronisation; value checks are skipped while tracing, see :mod:`fuseseg_geo._checks`). ``torch.func.vmap`` over
+:meth:`PolyharmonicSpline.fit` is not supported: ``lu_factor`` has no batching rule for the per-sample path and the
+fit is batched already (pass ``(B, N, C)`` and a ``mask`` instead).
 
 Degenerate but legal input (documented behaviour, tested):
 
@@ -37,10 +48,13 @@ Degenerate but legal input (documented behaviour, tested):
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import Tensor
 
-from fuseseg_geo._checks import check_finite, check_floating, check_mask, check_same_device, check_shape
+from fuseseg_geo._checks import check_finite, check_floating, check_mask, check_same_device, check_shape, check_size
+from fuseseg_geo.frames import feature_pixel_centres
 
 __all__ = ["PolyharmonicSpline", "polyharmonic_kernel"]
 
@@ -99,6 +113,11 @@ def _lu_solve(system: Tensor, rhs: Tensor) -> Tensor:
     return torch.stack(rows)
 
 
+def _storage_dtype(dtype: torch.dtype) -> torch.dtype:
+    """The dtype a spline of ``dtype`` input is stored and evaluated in: float32 for half precision."""
+    return torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
+
+
 def _pairwise_squared(a: Tensor, b: Tensor) -> Tensor:
     """``(B, P, Q)`` squared distances from explicit differences (no |a|^2 + |b|^2 - 2ab cancellation)."""
     out = None
@@ -112,8 +131,9 @@ def _pairwise_squared(a: Tensor, b: Tensor) -> Tensor:
 class PolyharmonicSpline:
     r"""A fitted polyharmonic spline :math:`\mathbb{R}^C \to \mathbb{R}^D` per batch sample (C = 2 for warps).
 
-    Build one with :meth:`fit`; the constructor takes the fitted state as plain tensors so that a fit made outside
-    an exported graph can be fed into it (ONNX has no linear solve).
+    Build one with :meth:`fit` (or :meth:`from_kornia`); the constructor takes the fitted state as plain tensors so
+    that a fit made outside an exported graph can be fed into it (ONNX has no linear solve): :meth:`to_tensors` /
+    :meth:`from_tensors` are that layout.
 
     Args:
         centers: :math:`(B, N, C)` centres in the caller's frame.
@@ -124,6 +144,9 @@ class PolyharmonicSpline:
         order: the order :math:`k`.
         valid: :math:`(B,)` bool, false for samples whose fit was degenerate (they evaluate to zero).
     """
+
+    #: The fitted state in the order of :meth:`to_tensors` / :meth:`from_tensors`.
+    TENSOR_NAMES: tuple[str, ...] = ("centers", "weights", "affine", "offset", "scale", "valid")
 
     def __init__(
         self,
@@ -144,14 +167,181 @@ class PolyharmonicSpline:
         self.valid = (
             valid if valid is not None else torch.ones(centers.shape[0], dtype=torch.bool, device=centers.device)
         )
+        self._levels: dict[tuple[tuple[int, int], tuple[int, int], bool], Tensor] = {}
 
     @property
     def num_centers(self) -> int:
         return int(self.centers.shape[1])
 
+    @property
+    def device(self) -> torch.device:
+        return self.weights.device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The dtype the spline evaluates in (of its weights)."""
+        return self.weights.dtype
+
     def __repr__(self) -> str:
         batch, num, _ = self.centers.shape
         return f"PolyharmonicSpline(order={self.order}, batch={batch}, centers={num}, dims={self.weights.shape[-1]})"
+
+    # -- the exchanged layouts ---------------------------------------------------------------------------------
+
+    def to_tensors(self) -> tuple[Tensor, ...]:
+        """The fitted state as tensors, in the order of :data:`TENSOR_NAMES` (``valid`` is ``(B,)`` bool).
+
+        Example:
+            >>> c = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]])
+            >>> spline = PolyharmonicSpline.fit(c, 2 * c)
+            >>> [tuple(t.shape) for t in spline.to_tensors()]
+            [(1, 3, 2), (1, 3, 2), (1, 3, 2), (1, 1, 2), (1, 1, 1), (1,)]
+        """
+        return (self.centers, self.weights, self.affine, self.offset, self.scale, self.valid)
+
+    @classmethod
+    def from_tensors(
+        cls,
+        centers: Tensor,
+        weights: Tensor,
+        affine: Tensor,
+        offset: Tensor,
+        scale: Tensor,
+        valid: Tensor | None = None,
+        *,
+        order: int,
+    ) -> PolyharmonicSpline:
+        """The spline of :meth:`to_tensors`' tensors (``order`` is not a tensor: the caller keeps it).
+
+        Traceable: only shapes are checked, so an exported graph can rebuild the spline from its inputs.
+        """
+        batch = centers.shape[0]
+        check_shape(centers, "centers", (batch, "N", "C"))
+        check_shape(weights, "weights", (batch, centers.shape[1], "D"))
+        check_shape(affine, "affine", (batch, centers.shape[2] + 1, weights.shape[2]))
+        check_shape(offset, "offset", (batch, 1, centers.shape[2]))
+        check_shape(scale, "scale", (batch, 1, 1))
+        if valid is not None:
+            check_shape(valid, "valid", (batch,))
+        return PolyharmonicSpline(centers, weights, affine, offset, scale, order=order, valid=valid)
+
+    def to_kornia(self) -> tuple[Tensor, Tensor, Tensor]:
+        r"""``(kernel_centers, kernel_weights, affine_weights)`` of kornia's thin-plate spline, in the caller's frame.
+
+        ``kornia.geometry.transform.warp_points_tps(q, *spline.to_kornia())`` equals ``spline(q)`` (kornia >= 0.9.2).
+        The normalisation is folded into the weights exactly: with :math:`\hat x = (x - o) / s`,
+        :math:`U(r / s) = U(r) / s^2 - r^2 \log s / s^2`, and :math:`\sum_i w_i r_i^2 = \sum_i w_i |c_i - o|^2` is a
+        constant by the side conditions, so kernel weights :math:`w / s^2`, matrix :math:`A / s` and translation
+        :math:`a_0 - o A / s - \log s / s^2 \sum_i w_i |c_i - o|^2`. Masked centres (zero weight) are moved to the
+        offset, so NaN padding stays out of kornia's sums; invalid samples get zero weights (kornia evaluates them
+        to zero, as this spline does).
+
+        Returns:
+            ``(B, N, 2)`` kernel centres, ``(B, N, 2)`` kernel weights, ``(B, 3, 2)`` affine weights (rows: the
+            translation, then the matrix that multiplies a point as ``p @ A``).
+
+        Raises:
+            ValueError: for an order other than 2 (kornia has only the thin-plate kernel :math:`r^2 \log r`), or a
+                spline that is not planar.
+
+        Example:
+            >>> from kornia.geometry.transform import warp_points_tps
+            >>> c = torch.tensor([[[0.0, 0.0], [9.0, 0.0], [0.0, 9.0], [9.0, 9.0], [4.0, 5.0]]])
+            >>> spline = PolyharmonicSpline.fit(c, c.flip(-1) * 3, order=2)
+            >>> q = torch.tensor([[[2.0, 7.0]]])
+            >>> torch.allclose(warp_points_tps(q, *spline.to_kornia()), spline(q), atol=1e-3)
+            True
+        """
+        if self.order != 2:
+            raise ValueError(
+                f"to_kornia needs an order-2 spline (kornia's thin-plate kernel r^2 log r); this one has order "
+                f"{self.order}, which kornia cannot represent"
+            )
+        if self.centers.shape[-1] != 2:
+            raise ValueError(f"to_kornia needs a planar spline (centers (B, N, 2)), got {tuple(self.centers.shape)}")
+        scale = self.scale  # (B, 1, 1)
+        used = self.weights.ne(0).any(-1, keepdim=True)  # (B, N, 1): masked and dropped centres carry zero weight
+        centred = torch.where(used, self.centers - self.offset, 0.0)
+        keep = self.valid[:, None, None].to(self.weights.dtype)
+        weights = self.weights * keep
+        linear = self.affine[:, 1:] * keep / scale  # (B, 2, 2)
+        constant = (weights * centred.square().sum(-1, keepdim=True)).sum(1, keepdim=True)  # (B, 1, 2)
+        translation = self.affine[:, :1] * keep - self.offset @ linear - scale.log() / scale.square() * constant
+        return centred + self.offset, weights / scale.square(), torch.cat([translation, linear], 1)
+
+    @classmethod
+    def from_kornia(cls, kernel_centers: Tensor, kernel_weights: Tensor, affine_weights: Tensor) -> PolyharmonicSpline:
+        r"""The order-2 spline of kornia's ``get_tps_transform`` weights (kornia >= 0.9.2), so that a kornia fit
+        warps features through :class:`~fuseseg_geo.SplineWarp`.
+
+        The inverse of :meth:`to_kornia`: the state is re-expressed in the normalised frame of the centres (mean,
+        largest radius), which evaluates in float32 more accurately than kornia's pixel-unit kernels.
+
+        Args:
+            kernel_centers: :math:`(B, N, 2)` the kernel centres (the first argument of ``get_tps_transform``).
+            kernel_weights: :math:`(B, N, 2)` kernel weights.
+            affine_weights: :math:`(B, 3, 2)` affine weights (translation, then ``A`` of ``p @ A``).
+
+        Example:
+            >>> from kornia.geometry.transform import get_tps_transform
+            >>> import warnings
+            >>> c = torch.tensor([[[0.0, 0.0], [9.0, 0.0], [0.0, 9.0], [9.0, 9.0], [4.0, 5.0]]])
+            >>> with warnings.catch_warnings():
+            ...     warnings.simplefilter("ignore", FutureWarning)  # kornia 0.9.2's notice on its centres
+            ...     kw, aw = get_tps_transform(c, 2 * c)
+            >>> spline = PolyharmonicSpline.from_kornia(c, kw, aw)
+            >>> spline(torch.tensor([[[1.0, 2.0]]])).round(decimals=3).tolist()
+            [[[2.0, 4.0]]]
+        """
+        check_shape(kernel_centers, "kernel_centers", ("B", "N", 2))
+        check_floating(kernel_centers, "kernel_centers")
+        check_shape(kernel_weights, "kernel_weights", tuple(kernel_centers.shape))
+        check_shape(affine_weights, "affine_weights", (kernel_centers.shape[0], 3, 2))
+        for name, tensor in (("kernel_weights", kernel_weights), ("affine_weights", affine_weights)):
+            if tensor.dtype != kernel_centers.dtype:
+                raise TypeError(
+                    f"{name} must have the dtype of kernel_centers ({kernel_centers.dtype}), got {tensor.dtype}"
+                )
+        check_same_device(
+            {"kernel_centers": kernel_centers, "kernel_weights": kernel_weights, "affine_weights": affine_weights}
+        )
+        offset = kernel_centers.mean(1, keepdim=True)
+        radius = (kernel_centers - offset).norm(dim=-1).amax(1).reshape(-1, 1, 1)
+        scale = torch.where(radius > 0, radius, torch.ones_like(radius))
+        weights = kernel_weights * scale.square()
+        linear = affine_weights[:, 1:] * scale
+        constant = (kernel_weights * (kernel_centers - offset).square().sum(-1, keepdim=True)).sum(1, keepdim=True)
+        translation = affine_weights[:, :1] + offset @ affine_weights[:, 1:] + scale.log() * constant
+        return cls(kernel_centers, weights, torch.cat([translation, linear], 1), offset, scale, order=2)
+
+    # -- moving a fitted spline ----------------------------------------------------------------------------------
+
+    def _replace(self, convert: Callable[[Tensor], Tensor]) -> PolyharmonicSpline:
+        """A plain spline of the converted tensors (subclasses keep their extra state)."""
+        centers, weights, affine, offset, scale, valid = (convert(t) for t in self.to_tensors())
+        return PolyharmonicSpline(centers, weights, affine, offset, scale, order=self.order, valid=valid)
+
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> PolyharmonicSpline:
+        """The spline on another device and / or in another floating dtype (``valid`` stays bool); a new object.
+
+        Example:
+            >>> c = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]])
+            >>> PolyharmonicSpline.fit(c, c).to(dtype=torch.float64).weights.dtype
+            torch.float64
+        """
+        if dtype is not None and not dtype.is_floating_point:
+            raise TypeError(f"dtype must be a floating dtype, got {dtype}")
+
+        def convert(t: Tensor) -> Tensor:
+            return t.to(device=device, dtype=dtype if t.is_floating_point() else None)
+
+        return self._replace(convert)
+
+    def detach(self) -> PolyharmonicSpline:
+        """The spline without autograd history (shares the tensors' storage); a new object."""
+        return self._replace(Tensor.detach)
+
+    # -- fitting --------------------------------------------------------------------------------------------------
 
     @classmethod
     def fit(
@@ -176,7 +366,8 @@ class PolyharmonicSpline:
                 change; ``regularization`` acts in the normalised frame when true, in the caller's when false.
 
         Returns:
-            the fitted :class:`PolyharmonicSpline`, differentiable with respect to ``centers`` and ``values``.
+            the fitted :class:`PolyharmonicSpline`, differentiable with respect to ``centers`` and ``values``; in
+            float32 for float16 / bfloat16 input, else in the input's dtype.
 
         Example:
             >>> c = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]])
@@ -203,6 +394,7 @@ class PolyharmonicSpline:
         check_finite(centers, "centers", valid)
         check_finite(values, "values", valid)
 
+        out_dtype = _storage_dtype(centers.dtype)
         work = torch.float64  # see the module docstring: the solve is cheap and float32 costs accuracy here
         zero = torch.zeros((), dtype=centers.dtype, device=centers.device)
         c = torch.where(valid[..., None], centers, zero).to(work)
@@ -216,15 +408,19 @@ class PolyharmonicSpline:
             earlier = torch.ones(num, num, dtype=torch.bool, device=c.device).tril_(-1)
             valid = valid & ~((squared == 0) & earlier & pair).any(-1)
             pair = valid[:, :, None] & valid[:, None, :]
-
-            count = valid.sum(1).clamp_min(1).to(work)  # (B,)
-            weight = valid.to(work)[..., None]
-            offset = (c * weight).sum(1, keepdim=True) / count[:, None, None]  # (B, 1, C)
-            radius = ((c - offset).norm(dim=-1) * valid).amax(1).reshape(batch, 1, 1)
-            # The interpolant does not depend on offset and scale: they stay out of the autograd graph.
+        count = valid.sum(1).clamp_min(1).to(work)  # (B,)
+        weight = valid.to(work)[..., None]
+        # The interpolant depends on the normalisation only through the regularisation (which acts in the
+        # normalised frame): without it offset and scale stay out of the autograd graph, their gradient being zero.
+        frame = c if regularization > 0 else c.detach()
+        if normalize:
+            offset = (frame * weight).sum(1, keepdim=True) / count[:, None, None]  # (B, 1, C)
+            radius = ((frame - offset).norm(dim=-1) * valid).amax(1).reshape(batch, 1, 1)
             scale = torch.where(radius > 0, radius, torch.ones_like(radius))
-            if not normalize:
-                offset, scale = torch.zeros_like(offset), torch.ones_like(scale)
+        else:
+            offset = c.new_zeros(batch, 1, space)
+            scale = c.new_ones(batch, 1, 1)
+        with torch.no_grad():
             centred = (c - offset) / scale * weight
             cov = centred.transpose(1, 2) @ centred / count[:, None, None]
             # Scale-free flatness test: det / (trace / C)^C is 1 for an isotropic cloud, 0 for a flat one.
@@ -248,15 +444,15 @@ class PolyharmonicSpline:
         system[:, :num, num + 1 :] = normalised * weight
         system[:, num:, :num] = system[:, :num, num:].transpose(1, 2)
         rhs = torch.cat([v * weight, torch.zeros(batch, space + 1, dims, dtype=work, device=c.device)], 1)
-        if not bool(sample_ok.all()):  # a degenerate sample solves the identity system for zeros
-            bad = ~sample_ok
-            system[bad] = torch.eye(num + space + 1, dtype=work, device=c.device)
-            rhs[bad] = 0.0
+        # A degenerate sample solves the identity system for zeros. Without a data-dependent branch (a host
+        # synchronisation, and a graph break under torch.compile): one select over the systems.
+        eye = torch.eye(num + space + 1, dtype=work, device=c.device)
+        system = torch.where(sample_ok[:, None, None], system, eye)
+        rhs = torch.where(sample_ok[:, None, None], rhs, 0.0)
 
         solution = _lu_solve(system, rhs)
-        out_dtype = centers.dtype
         return cls(
-            centers=centers,
+            centers=centers if centers.dtype == out_dtype else centers.to(out_dtype),
             weights=solution[:, :num].to(out_dtype),
             affine=solution[:, num:].to(out_dtype),
             offset=offset.to(out_dtype),
@@ -265,31 +461,77 @@ class PolyharmonicSpline:
             valid=sample_ok,
         )
 
+    # -- evaluation -----------------------------------------------------------------------------------------------
+
     def __call__(self, queries: Tensor) -> Tensor:
         r"""Evaluate at ``queries``.
 
         Args:
-            queries: :math:`(B, Q, C)` points, dtype and device of the centres.
+            queries: :math:`(B, Q, C)` points, dtype and device of the spline (float16 / bfloat16 queries of a
+                float32 spline are upcast).
 
         Returns:
             :math:`(B, Q, D)` values; zero for samples with ``valid == False``.
         """
-        check_shape(queries, "queries", (self.centers.shape[0], "Q", self.centers.shape[-1]))
+        return self._evaluate(queries)
+
+    def positions(self, query_xy: Tensor) -> Tensor:
+        """Source-frame positions ``(B, Q, 2)`` the warp assigns to target-frame points ``(B, Q, 2)``: the spline."""
+        return self._evaluate(query_xy, "query_xy")
+
+    def level_positions(self, level_size: tuple[int, int], frame_size: tuple[int, int]) -> Tensor:
+        """Source positions ``(B, h * w, 2)`` of the pixel centres of a target feature map, row-major.
+
+        Args:
+            level_size: ``(h, w)`` of the target feature map.
+            frame_size: ``(H, W)`` of the target frame it covers (FuseSeg: ``(64, 512)``).
+
+        Evaluated once per distinct ``(level_size, frame_size)`` (and autograd mode) and cached on the field:
+        the feature maps of one forward pass that share a size share the work. The result is shared, so do not
+        modify it in place; the field's tensors are not expected to change after the fit.
+        """
+        level_size = check_size(level_size, "level_size")
+        frame_size = check_size(frame_size, "frame_size")
+        if torch.compiler.is_compiling():  # a traced graph reuses equal subexpressions itself
+            return self._level_positions(level_size, frame_size)
+        key = (level_size, frame_size, torch.is_grad_enabled())
+        if key not in self._levels:
+            self._levels[key] = self._level_positions(level_size, frame_size)
+        return self._levels[key]
+
+    def _level_positions(self, level_size: tuple[int, int], frame_size: tuple[int, int]) -> Tensor:
+        queries = feature_pixel_centres(level_size, frame_size, self.device, self.dtype)
+        return self._evaluate(queries.expand(self.centers.shape[0], -1, -1))
+
+    def _evaluate(self, queries: Tensor, name: str = "queries") -> Tensor:
+        """The spline at ``queries`` (:meth:`__call__`; subclasses that redefine calling keep this)."""
+        check_shape(queries, name, (self.centers.shape[0], "Q", self.centers.shape[-1]))
         if queries.dtype != self.weights.dtype:
-            raise TypeError(f"queries must have dtype {self.weights.dtype}, got {queries.dtype}")
+            if _storage_dtype(queries.dtype) != self.weights.dtype:
+                raise TypeError(f"{name} must have dtype {self.weights.dtype}, got {queries.dtype}")
+            queries = queries.to(self.weights.dtype)
+        if queries.device != self.weights.device:
+            raise ValueError(f"{name} is on {queries.device}, the spline on {self.weights.device}")
         # Masked centres carry zero weight, but their coordinates may be NaN padding: neutralise them.
         centers = torch.nan_to_num((self.centers - self.offset) / self.scale, nan=0.0, posinf=0.0, neginf=0.0)
         normalised = (queries - self.offset) / self.scale
         track = torch.is_grad_enabled() and any(
-            t.requires_grad for t in (queries, self.centers, self.weights, self.affine)
+            t.requires_grad for t in (queries, self.centers, self.weights, self.affine, self.offset, self.scale)
         )
         if track or centers.dtype == torch.float64:
             radial = self._radial_reference(normalised, centers)
+        elif torch.compiler.is_compiling():
+            radial = self._radial_traceable(normalised, centers)
         else:
             radial = self._radial_fast(normalised, centers)
         affine = self.affine
         if track:
             return radial + affine[:, :1] + normalised @ affine[:, 1:]
+        if torch.compiler.is_compiling():  # the in-place sum below, out of place
+            radial = radial + affine[:, :1]
+            for dim in range(normalised.shape[-1]):
+                radial = torch.addcmul(radial, normalised[..., dim : dim + 1], affine[:, dim + 1 : dim + 2])
+            return radial
         # In place on the radial part, one coordinate at a time: every fresh (B, Q, D) temporary costs page faults
         # on CPU, and a K = C matrix product is slow in CPU BLAS for C = 2.
         radial.add_(affine[:, :1])
@@ -298,6 +540,8 @@ class PolyharmonicSpline:
         return radial
 
     def _tile(self, batch: int, num_queries: int) -> int:
+        if torch.compiler.is_compiling():  # one block: the compiler fuses it, and a symbolic count has no tiles
+            return num_queries
         return max(1, min(num_queries, QUERY_TILE_ELEMENTS // max(1, batch * self.num_centers)))
 
     def _radial_reference(self, normalised: Tensor, centers: Tensor) -> Tensor:
@@ -312,6 +556,23 @@ class PolyharmonicSpline:
         if not blocks:
             return normalised.new_zeros(batch, 0, self.weights.shape[-1])
         return torch.cat(blocks, 1) if len(blocks) > 1 else blocks[0]
+
+    def _radial_traceable(self, normalised: Tensor, centers: Tensor) -> Tensor:
+        """:meth:`_radial_fast`'s arithmetic as one out-of-place expression, for graphs that ``torch.compile`` /
+        ``torch.export`` trace: the same distances (so an exported graph matches eager to float rounding), without
+        the reused buffers and ``out=`` views, which a compiler fuses away and which break its graph."""
+        if self.num_centers <= MATMUL_DISTANCE_MAX_CENTERS:
+            centers_aug = torch.cat(
+                [-2.0 * centers, torch.ones_like(centers[..., :1]), centers.square().sum(-1, keepdim=True)], -1
+            )
+            query_aug = torch.cat(
+                [normalised, normalised.square().sum(-1, keepdim=True), torch.ones_like(normalised[..., :1])], -1
+            )
+            squared = torch.bmm(query_aug, centers_aug.transpose(1, 2))
+        else:
+            squared = _pairwise_squared(normalised, centers)
+        kernel = polyharmonic_kernel(squared, self.order)
+        return torch.bmm(self.weights.transpose(1, 2), kernel.transpose(1, 2)).transpose(1, 2)
 
     def _radial_fast(self, normalised: Tensor, centers: Tensor) -> Tensor:
         """Kernel part without autograd, in reused tile buffers; ``(B, Q, D)`` (a transposed view)."""

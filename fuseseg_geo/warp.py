@@ -1,11 +1,7 @@
 """SplineWarp: sample feature maps of one sensor's frame at the positions a fitted spline gives another's.
 
-Convention:
-    Frames use the corner convention of :mod:`fuseseg_geo.calibration`: a frame of size ``(H, W)`` spans
-    ``[0, W] x [0, H]``, pixel ``(r, c)`` has its centre at ``(c + 0.5, r + 0.5)``. A feature map of size
-    ``(h, w)`` covers its whole frame, so its pixel ``(i, j)`` sits at ``((j + 0.5) W / w, (i + 0.5) H / h)``.
-    :func:`frame_to_grid` is the one place that converts frame positions to ``grid_sample``'s normalised
-    coordinates (``align_corners=False``).
+Convention: frames and feature maps as :mod:`fuseseg_geo.frames` defines them (corner convention, a feature map
+covers its whole frame); the sampling is :func:`fuseseg_geo.warp_image_polyharmonic`'s.
 
 FuseSeg (docs/paper.md "The feature warp"): the target frame is the range image, the source the camera image; the spline
 maps range-frame positions to image positions and is fitted once per batch on farthest-point-sampled control
@@ -18,18 +14,22 @@ Beyond the paper (all off by default, so the defaults reproduce it):
 - ``sampler="edge_aware"``: control points on both sides of depth discontinuities
   (:mod:`fuseseg_geo.edge_sampling`); needs the LiDAR range ``target_range`` of each correspondence.
 - ``mode="hybrid"``: the exact positions of the correspondences wherever they are dense, the spline elsewhere
-  (:mod:`fuseseg_geo.hybrid`); ``fit`` returns a :class:`~fuseseg_geo.hybrid.HybridField`, which is a
-  :class:`~fuseseg_geo.spline.PolyharmonicSpline` too.
+  (:mod:`fuseseg_geo.hybrid`); ``fit`` returns a :class:`~fuseseg_geo.hybrid.HybridField`, a
+  :class:`~fuseseg_geo.spline.PolyharmonicSpline` whose positions are the hybrid's.
+
+The warp's output is extrapolated where no correspondence exists (a range pixel whose point projects outside the
+image still gets features from the spline at the edge of the field of view): :meth:`SplineWarp.visibility` says
+where the correspondences are, so that a model can zero the features elsewhere.
 
 Measured on the bundled KITTI frames by cross-validation in ``experiments/warp_cross_validation.md``.
 """
 
 from __future__ import annotations
 
+import warnings
 from typing import Literal
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from fuseseg_geo._checks import (
@@ -41,6 +41,8 @@ from fuseseg_geo._checks import (
     check_size,
 )
 from fuseseg_geo.edge_sampling import _edge_aware_sampling, edge_aware_sampling
+from fuseseg_geo.frames import visibility_mask
+from fuseseg_geo.functional import warp_image_polyharmonic
 from fuseseg_geo.hybrid import HybridField
 from fuseseg_geo.occlusion import DEFAULT_OCCLUSION_RADIUS_PX, camera_occlusion_mask, occlusion_radius
 from fuseseg_geo.sampling import _checked_farthest_point_sampling, farthest_point_sampling
@@ -50,34 +52,7 @@ Sampler = Literal["fps", "edge_aware"]
 Occlusion = Literal["keep", "drop"]
 Mode = Literal["spline", "hybrid"]
 
-__all__ = ["SplineWarp", "feature_pixel_centres", "frame_to_grid"]
-
-
-def feature_pixel_centres(
-    feature_size: tuple[int, int],
-    frame_size: tuple[int, int],
-    device: torch.device | None = None,
-    dtype: torch.dtype = torch.float32,
-) -> Tensor:
-    """Frame positions of the pixel centres of a feature map, row-major, ``(h * w, 2)`` as ``(x, y)``.
-
-    Example:
-        >>> feature_pixel_centres((1, 2), (64, 512)).tolist()
-        [[128.0, 32.0], [384.0, 32.0]]
-    """
-    h, w = check_size(feature_size, "feature_size")
-    height, width = check_size(frame_size, "frame_size")
-    ys = (torch.arange(h, device=device, dtype=dtype) + 0.5) * (height / h)
-    xs = (torch.arange(w, device=device, dtype=dtype) + 0.5) * (width / w)
-    grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
-    return torch.stack([grid_x, grid_y], -1).reshape(-1, 2)
-
-
-def frame_to_grid(positions: Tensor, frame_size: tuple[int, int]) -> Tensor:
-    """Frame positions ``(..., 2)`` to ``grid_sample`` coordinates (``align_corners=False``): ``2 x / W - 1``."""
-    height, width = check_size(frame_size, "frame_size")
-    scale = positions.new_tensor([2.0 / width, 2.0 / height])
-    return positions * scale - 1.0
+__all__ = ["SplineWarp"]
 
 
 class SplineWarp(nn.Module):
@@ -107,7 +82,7 @@ class SplineWarp(nn.Module):
         >>> warp.positions(field, torch.tensor([[[2.0, 6.0]]])).round(decimals=3).tolist()
         [[[4.0, 12.0]]]
         >>> features = torch.rand(1, 3, 16, 16)
-        >>> warp(features, field, (8, 8), (8, 8), (16, 16)).shape
+        >>> warp(features, field, target_size=(8, 8), target_frame_size=(8, 8), source_frame_size=(16, 16)).shape
         torch.Size([1, 3, 8, 8])
     """
 
@@ -234,9 +209,15 @@ class SplineWarp(nn.Module):
         if source_xy.dtype != target_xy.dtype:
             raise TypeError(f"source_xy must have the dtype of target_xy ({target_xy.dtype}), got {source_xy.dtype}")
         check_same_device({"target_xy": target_xy, "source_xy": source_xy})
+        if target_xy.dtype in (torch.float16, torch.bfloat16):
+            # Half precision cannot hold pixel positions through the sampling and the fit (bfloat16 steps by 2 px
+            # at 256 to 512 px): the warp is fitted and evaluated in float32.
+            target_xy, source_xy = target_xy.float(), source_xy.float()
         batch, num, _ = target_xy.shape
         valid = check_mask(mask, "mask", (batch, num), target_xy.device)
-        check_finite(target_xy, "target_xy", valid)  # here, so that the message names fit's argument
+        # Here, so that the messages name fit's arguments (the samplers and the spline see other names).
+        check_finite(target_xy, "target_xy", valid)
+        check_finite(source_xy, "source_xy", valid)
         for name, extra in (("depth", depth), ("target_range", target_range)):
             if extra is not None:
                 check_shape(extra, name, (batch, num))
@@ -263,69 +244,114 @@ class SplineWarp(nn.Module):
         )
         if self.mode == "hybrid":
             trivial = mask is None and self.occlusion == "keep" and num > 0  # valid is all true: no need to test it
-            return HybridField.from_spline(spline, target_xy, source_xy, None if trivial else valid)
+            return HybridField(spline, target_xy, source_xy, None if trivial else valid)
         return spline
 
     def positions(self, field: PolyharmonicSpline, query_xy: Tensor) -> Tensor:
-        """Source-frame positions ``(B, Q, 2)`` that the fitted warp assigns to target-frame points ``(B, Q, 2)``.
-
-        For a :class:`~fuseseg_geo.hybrid.HybridField`, the input-resolution hybrid: the exact position in target
-        pixels that hold a correspondence, the locally corrected spline elsewhere.
-        """
-        if isinstance(field, HybridField):
-            return field.positions(query_xy)
-        return field(query_xy)
+        """Source-frame positions ``(B, Q, 2)`` that the fitted warp assigns to target-frame points ``(B, Q, 2)``:
+        ``field.positions(query_xy)`` (for a :class:`~fuseseg_geo.hybrid.HybridField` the input-resolution hybrid:
+        the exact position in target pixels that hold a correspondence, the locally corrected spline elsewhere)."""
+        return field.positions(query_xy)
 
     def feature_positions(
         self, field: PolyharmonicSpline, target_size: tuple[int, int], target_frame_size: tuple[int, int]
     ) -> Tensor:
         """Source-frame positions ``(B, H' * W', 2)`` (row-major) at which :meth:`forward` samples a target feature
-        map of size ``target_size`` over a target frame of size ``target_frame_size``."""
-        height, width = check_size(target_size, "target_size")
-        frame = check_size(target_frame_size, "target_frame_size")
-        if isinstance(field, HybridField):
-            return field.level_positions((height, width), frame)
-        queries = feature_pixel_centres((height, width), frame, field.weights.device, field.weights.dtype)
-        return field(queries.expand(field.centers.shape[0], -1, -1))
+        map of size ``target_size`` over a target frame of size ``target_frame_size``:
+        ``field.level_positions(target_size, target_frame_size)``."""
+        return field.level_positions(check_size(target_size, "target_size"), target_frame_size)
+
+    @staticmethod
+    def visibility(
+        field_or_target_xy: PolyharmonicSpline | Tensor,
+        level_size: tuple[int, int],
+        frame_size: tuple[int, int],
+        mask: Tensor | None = None,
+    ) -> Tensor:
+        """``(B, h, w)`` bool: the pixels of a target feature map that hold a correspondence.
+
+        A feature pixel is visible if any target-frame pixel of its footprint holds a valid correspondence
+        (:func:`~fuseseg_geo.visibility_mask`); everywhere else :meth:`forward`'s output is the spline's
+        extrapolation (for FuseSeg: range pixels whose point the camera does not see), which a model may zero.
+
+        Args:
+            field_or_target_xy: the ``(B, M, 2)`` target positions of the correspondences given to :meth:`fit`
+                (with their ``mask``), or a :class:`~fuseseg_geo.hybrid.HybridField`, which keeps them. A plain
+                spline keeps only its control points: pass the correspondences instead.
+            level_size: ``(h, w)`` of the target feature map.
+            frame_size: ``(H, W)`` of the target frame.
+            mask: ``(B, M)`` bool, the mask given to :meth:`fit` (with target positions).
+        """
+        if isinstance(field_or_target_xy, HybridField):
+            if mask is not None:
+                raise ValueError("mask is taken from the HybridField; pass it only with target positions")
+            target_xy, _, mask = field_or_target_xy.correspondences
+        elif isinstance(field_or_target_xy, PolyharmonicSpline):
+            raise TypeError(
+                "a PolyharmonicSpline keeps only its control points: pass the (B, M, 2) target_xy (and mask) of "
+                "the correspondences it was fitted on"
+            )
+        else:
+            target_xy = field_or_target_xy
+        return visibility_mask(target_xy, level_size, frame_size, mask)
 
     def forward(
         self,
         source: Tensor,
         field: PolyharmonicSpline,
-        target_size: tuple[int, int],
-        target_frame_size: tuple[int, int],
-        source_frame_size: tuple[int, int],
+        *sizes: tuple[int, int],
+        target_size: tuple[int, int] | None = None,
+        target_frame_size: tuple[int, int] | None = None,
+        source_frame_size: tuple[int, int] | None = None,
     ) -> Tensor:
         """Sample ``source`` features at every pixel of a target feature map.
 
         Args:
-            source: ``(B, C, h, w)`` features covering the source frame.
+            source: ``(B, C, h, w)`` features covering the source frame, on the field's device; any floating
+                dtype (float16 / bfloat16 features are sampled on a float32 grid, the output keeps their dtype).
             field: the spline from :meth:`fit` (or rebuilt from its tensors, e.g. in an exported graph), or the
                 :class:`~fuseseg_geo.hybrid.HybridField` of ``mode="hybrid"``: then each feature pixel averages the
                 exact positions of the target pixels it covers, blended into the spline where they are missing
                 (a ``target_size`` that does not divide ``target_frame_size`` gets adaptive-pooling footprints).
-            target_size: ``(H', W')`` of the target feature map to produce.
+            target_size: ``(H', W')`` of the target feature map to produce (keyword).
             target_frame_size: ``(H_t, W_t)`` of the target frame (FuseSeg: the range image, ``(64, 512)``).
             source_frame_size: ``(H_s, W_s)`` of the source frame (FuseSeg: the camera image, ``(375, 1242)``).
 
+        The three sizes are keyword arguments: they are all ``(H, W)`` pairs, and swapping two of them gives a
+        wrong warp of the right shape. Passing them positionally still works, with a ``FutureWarning``.
+
         Returns:
             ``(B, C, H', W')``: bilinear samples (clamped to the border within the frame's half-pixel rim); zero
-            where the position falls outside the source frame and for samples whose field is not valid.
+            where the position falls outside the source frame and for samples whose field is not valid
+            (:func:`~fuseseg_geo.warp_image_polyharmonic`).
         """
+        if sizes:
+            if len(sizes) != 3 or any(v is not None for v in (target_size, target_frame_size, source_frame_size)):
+                raise TypeError(
+                    "SplineWarp.forward takes the sizes as keywords: warp(source, field, target_size=..., "
+                    "target_frame_size=..., source_frame_size=...)"
+                )
+            warnings.warn(
+                "SplineWarp.forward: pass target_size, target_frame_size and source_frame_size as keywords "
+                "(positional sizes are deprecated: swapping two of them gives a wrong warp of the right shape)",
+                FutureWarning,
+                stacklevel=4,
+            )
+            target_size, target_frame_size, source_frame_size = sizes
+        for name, value in (
+            ("target_size", target_size),
+            ("target_frame_size", target_frame_size),
+            ("source_frame_size", source_frame_size),
+        ):
+            if value is None:
+                raise TypeError(f"SplineWarp.forward needs {name} (H, W) as a keyword argument")
+        check_size(target_size, "target_size")  # type: ignore[arg-type]
+        check_size(target_frame_size, "target_frame_size")  # type: ignore[arg-type]
         check_shape(source, "source", (field.centers.shape[0], None, None, None))
-        check_floating(source, "source")
-        height, width = check_size(target_size, "target_size")
-        batch = source.shape[0]
-        positions = self.feature_positions(field, (height, width), target_frame_size)  # (B, H' W', 2), source frame
-        src_h, src_w = check_size(source_frame_size, "source_frame_size")
-        inside = (
-            (positions[..., 0] >= 0)
-            & (positions[..., 0] < src_w)
-            & (positions[..., 1] >= 0)
-            & (positions[..., 1] < src_h)
+        return warp_image_polyharmonic(
+            source,
+            field,
+            target_size,  # type: ignore[arg-type]
+            target_frame_size=target_frame_size,
+            source_frame_size=source_frame_size,
         )
-        inside = inside & field.valid[:, None]
-        grid = frame_to_grid(positions, source_frame_size).to(source.dtype).reshape(batch, height, width, 2)
-        # "border" keeps the half-pixel rim of the frame at full strength; outside the frame the mask gives zeros.
-        sampled = F.grid_sample(source, grid, mode="bilinear", padding_mode="border", align_corners=False)
-        return sampled * inside.reshape(batch, 1, height, width).to(sampled.dtype)

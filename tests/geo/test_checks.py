@@ -39,3 +39,27 @@ def test_numpy_xyz():
         numpy_xyz(np.zeros((3, 2)))
     with pytest.raises(TypeError, match="points must be a torch.Tensor or numpy.ndarray"):
         numpy_xyz([[1.0, 2.0, 3.0]])  # type: ignore[arg-type]
+
+
+def test_value_checks_switch():
+    import subprocess
+    import sys
+
+    from fuseseg_geo import PolyharmonicSpline, checks_enabled, set_checks_enabled
+
+    bad = torch.rand(1, 4, 2)
+    bad[0, 1, 0] = float("nan")
+    assert checks_enabled()
+    with pytest.raises(ValueError, match="centers holds 1 non-finite"):
+        PolyharmonicSpline.fit(bad, torch.rand(1, 4, 1))
+    with set_checks_enabled(False):  # no host synchronisation: the NaN goes through, to a degenerate sample
+        assert not checks_enabled()
+        assert not PolyharmonicSpline.fit(bad, torch.rand(1, 4, 1)).valid.any()
+    assert checks_enabled()  # restored
+    with pytest.raises(TypeError, match="enabled must be a bool"):
+        set_checks_enabled(0)  # type: ignore[arg-type]
+    code = "import fuseseg_geo; print(fuseseg_geo.checks_enabled())"
+    for value, expected in (("0", "False"), ("off", "False"), ("1", "True")):
+        env = {"FUSESEG_GEO_CHECKS": value, "PATH": ""}
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+        assert out.stdout.strip() == expected

@@ -17,7 +17,9 @@ class _WarpFromTensors(torch.nn.Module):
 
     def forward(self, features, centers, weights, affine, offset, scale):
         field = PolyharmonicSpline(centers, weights, affine, offset, scale, order=1)
-        return self.warp(features, field, (64, 32), (64, 512), (375, 1242))
+        return self.warp(
+            features, field, target_size=(64, 32), target_frame_size=(64, 512), source_frame_size=(375, 1242)
+        )
 
 
 def _fitted(frame):
@@ -52,8 +54,20 @@ def test_cuda_matches_cpu(frames):
     assert torch.equal(idx_gpu.cpu(), idx_cpu)
     warp = SplineWarp(48)
     features = torch.rand(1, 32, 47, 156)
-    cpu = warp(features, warp.fit(target, source), (64, 128), (64, 512), (375, 1242))
-    gpu = warp(features.cuda(), warp.fit(target.cuda(), source.cuda()), (64, 128), (64, 512), (375, 1242))
+    cpu = warp(
+        features,
+        warp.fit(target, source),
+        target_size=(64, 128),
+        target_frame_size=(64, 512),
+        source_frame_size=(375, 1242),
+    )
+    gpu = warp(
+        features.cuda(),
+        warp.fit(target.cuda(), source.cuda()),
+        target_size=(64, 128),
+        target_frame_size=(64, 512),
+        source_frame_size=(375, 1242),
+    )
     torch.testing.assert_close(gpu.cpu(), cpu, atol=1e-4, rtol=1e-4)
     for num in (48, 384):
         spline = PolyharmonicSpline.fit(target[:, :num].cuda(), source[:, :num].cuda())

@@ -45,7 +45,7 @@ def reference_level(field: HybridField, level, frame) -> np.ndarray:
             share[i, j] = cover[r0:r1, c0:c1].mean()
             own_sum[:, i, j] = (exact[:, r0:r1, c0:c1]).mean((1, 2))
     centres = feature_pixel_centres(level, frame, dtype=field.weights.dtype)[None]
-    spline = PolyharmonicSpline.__call__(field, centres)[0].double().numpy().T.reshape(2, h, w)
+    spline = field.spline(centres)[0].double().numpy().T.reshape(2, h, w)
     own = own_sum - share * spline
     kernel = np.array(FILL_KERNEL)
     kh, kw = kernel.shape
@@ -116,7 +116,7 @@ class TestAlgorithm:
         warp = SplineWarp(8, mode="hybrid")
         field = warp.fit(target, source, left)
         centres = feature_pixel_centres((6, 40), (6, 40))[None]
-        residual = (warp.positions(field, centres) - field(centres)).norm(dim=-1).reshape(6, 40)
+        residual = (warp.positions(field, centres) - field.spline(centres)).norm(dim=-1).reshape(6, 40)
         assert (residual[:, 23:] == 0).all()  # beyond the kernel's reach: the spline
         # the correction fades over the two columns after the data instead of stopping at the last one
         fade = residual[:, 19:23].mean(0)
@@ -155,13 +155,17 @@ class TestAlgorithm:
 
 
 class TestField:
-    def test_is_a_spline_whose_call_is_the_spline(self, frame):
+    def test_calling_it_gives_the_hybrid_positions(self, frame):
         hybrid = SplineWarp(24, mode="hybrid").fit(frame.target_xy, frame.source_xy)
         spline = SplineWarp(24).fit(frame.target_xy, frame.source_xy)
         assert isinstance(hybrid, HybridField) and isinstance(hybrid, PolyharmonicSpline)
         assert type(hybrid.spline) is PolyharmonicSpline and "grid=" in repr(hybrid)
         query = frame.target_xy[:, :300]
-        assert torch.equal(hybrid(query), spline(query)) and torch.equal(hybrid.spline(query), spline(query))
+        # code that takes a spline and calls it gets the exact-where-known positions, not the spline part
+        assert torch.equal(hybrid(query), hybrid.positions(query))
+        torch.testing.assert_close(hybrid(query), frame.source_xy[:, :300], atol=2e-3, rtol=0)
+        assert torch.equal(hybrid.spline(query), spline(query))
+        assert not torch.allclose(hybrid(query), spline(query), atol=0.5)
 
     def test_forward_samples_at_the_level_positions(self, frame):
         h, w = 375, 1242
@@ -170,7 +174,11 @@ class TestField:
         warp = SplineWarp(48, mode="hybrid")
         field = warp.fit(frame.target_xy, frame.source_xy)
         for level in ((64, 512), (64, 128), (64, 32)):
-            out = warp(image, field, level, (64, 512), (h, w))[0].permute(1, 2, 0).reshape(-1, 2)
+            out = (
+                warp(image, field, target_size=level, target_frame_size=(64, 512), source_frame_size=(h, w))[0]
+                .permute(1, 2, 0)
+                .reshape(-1, 2)
+            )
             positions = warp.feature_positions(field, level, (64, 512))[0]
             inside = (positions > 1).all(-1) & (positions[:, 0] < w - 1) & (positions[:, 1] < h - 1)
             assert inside.sum() > 0.5 * len(inside)
@@ -191,20 +199,28 @@ class TestField:
             alone = warp.feature_positions(warp.fit(f.target_xy, f.source_xy), (64, 64), (64, 512))
             torch.testing.assert_close(together[b], alone[0], atol=2e-3, rtol=0)
 
-    def test_built_from_its_grids_it_warps_alike(self, frame):
-        # the public constructor (the grids) and from_spline (the correspondences, grids built on demand)
+    def test_one_construction_path(self, frame):
+        # SplineWarp(mode="hybrid").fit is the constructor on the fitted spline and the correspondences
+        warp = SplineWarp(24)
         field = SplineWarp(24, mode="hybrid").fit(frame.target_xy, frame.source_xy)
-        rebuilt = HybridField(*_state(field), exact=field.exact, coverage=field.coverage)
-        for level, size in (
-            ((64, 128), (64, 512)),
-            ((64, 32), (64, 512)),
-            ((60, 100), (64, 512)),
-            ((16, 64), (32, 128)),
-        ):
-            torch.testing.assert_close(
-                rebuilt.level_positions(level, size), field.level_positions(level, size), atol=1e-3, rtol=0
-            )
-        torch.testing.assert_close(rebuilt.positions(frame.target_xy), field.positions(frame.target_xy))
+        built = HybridField(warp.fit(frame.target_xy, frame.source_xy), frame.target_xy, frame.source_xy)
+        for level, size in (((64, 128), (64, 512)), ((60, 100), (64, 512)), ((16, 64), (32, 128))):
+            assert torch.equal(built.level_positions(level, size), field.level_positions(level, size))
+        assert torch.equal(built(frame.target_xy), field(frame.target_xy))
+        assert torch.equal(built.exact, field.exact) and torch.equal(built.coverage, field.coverage)
+
+    def test_to_and_detach_keep_the_hybrid(self, frame):
+        source = frame.source_xy.clone().requires_grad_()
+        field = SplineWarp(24, mode="hybrid").fit(frame.target_xy, source)
+        query = frame.target_xy[:, ::7]
+        moved = field.to(dtype=torch.float64)
+        assert (
+            isinstance(moved, HybridField) and moved.weights.dtype == torch.float64 and moved.valid.dtype == torch.bool
+        )
+        torch.testing.assert_close(moved(query.double()).float(), field(query), atol=1e-4, rtol=0)
+        detached = field.detach()
+        assert isinstance(detached, HybridField) and not detached(query).requires_grad and field(query).requires_grad
+        torch.testing.assert_close(detached(query), field(query).detach(), rtol=1e-5, atol=2e-3)
 
     def test_fit_does_not_follow_the_callers_buffers(self, frame):
         # the field bins its correspondences when a level is first read: it must have copied them at fit
@@ -222,7 +238,9 @@ class TestField:
         field = warp.fit(target, 2 * target)
         assert field.valid.tolist() == [False, True]
         assert (warp.positions(field, target)[0] == 0).all()
-        out = warp(torch.ones(2, 4, 8, 8), field, (8, 8), (8, 8), (16, 16))
+        out = warp(
+            torch.ones(2, 4, 8, 8), field, target_size=(8, 8), target_frame_size=(8, 8), source_frame_size=(16, 16)
+        )
         assert (out[0] == 0).all() and out[1].sum() > 0
 
     def test_grid_outside_or_smaller_than_the_frame(self):
@@ -235,14 +253,16 @@ class TestField:
         assert warp.feature_positions(field, (10, 20), (10, 20)).shape == (1, 200, 2)  # frame larger than the grid
         assert warp.feature_positions(field, (2, 3), (4, 6)).shape == (1, 6, 2)  # smaller: cropped
         far = warp.positions(field, torch.tensor([[[-50.0, 3.0], [100.0, 2.0]]]))
-        torch.testing.assert_close(far, field(torch.tensor([[[-50.0, 3.0], [100.0, 2.0]]])))
+        torch.testing.assert_close(far, field.spline(torch.tensor([[[-50.0, 3.0], [100.0, 2.0]]])))
 
     def test_gradients(self, frame):
         warp = SplineWarp(24, mode="hybrid")
         source = frame.source_xy.clone().requires_grad_()
         field = warp.fit(frame.target_xy, source)
         features = torch.rand(1, 4, 12, 39, requires_grad=True)
-        warp(features, field, (64, 32), (64, 512), (375, 1242)).sum().backward()
+        warp(
+            features, field, target_size=(64, 32), target_frame_size=(64, 512), source_frame_size=(375, 1242)
+        ).sum().backward()
         assert features.grad is not None and features.grad.abs().sum() > 0
         assert source.grad is not None and source.grad.abs().sum() > 0
 
@@ -259,7 +279,7 @@ class TestField:
     def test_bad_input(self):
         target, source = wavy()
         field = SplineWarp(6, mode="hybrid").fit(target, source)
-        with pytest.raises(TypeError, match="from_spline"):
+        with pytest.raises(TypeError, match=r"HybridField\(spline, target_xy"):
             HybridField.fit(target, source)
         with pytest.raises(ValueError, match="level_size"):
             field.level_positions((0, 4), (8, 12))
@@ -267,17 +287,20 @@ class TestField:
             field.level_positions((4, 4), (8,))  # type: ignore[arg-type]
         with pytest.raises(ValueError, match="query_xy"):
             field.positions(torch.rand(2, 3, 2))
-        with pytest.raises(ValueError, match="exact"):
-            HybridField(*_state(field), exact=torch.zeros(1, 3, 4, 4), coverage=torch.zeros(1, 1, 4, 4))
-        with pytest.raises(ValueError, match="coverage"):
-            HybridField(*_state(field), exact=torch.zeros(1, 2, 4, 4), coverage=torch.zeros(1, 1, 4, 5))
+        with pytest.raises(ValueError, match="source_xy"):
+            HybridField(field.spline, target, source[:, 1:])
+        with pytest.raises(ValueError, match="mask"):
+            HybridField(field.spline, target, source, torch.ones(1, 3, dtype=torch.bool))
+        with pytest.raises(TypeError, match="spline must be a fitted PolyharmonicSpline"):
+            HybridField(field, target, source)
+        # the exchanged layouts hold a spline: a hybrid refuses them rather than export its spline part silently
+        with pytest.raises(TypeError, match=r"field.spline.to_tensors\(\)"):
+            field.to_tensors()
+        with pytest.raises(TypeError, match="spline part"):
+            field.to_kornia()
 
     def test_docstrings(self):
         assert doctest.testmod(fuseseg_geo.hybrid, raise_on_error=False).failed == 0
-
-
-def _state(field: PolyharmonicSpline) -> tuple:
-    return field.centers, field.weights, field.affine, field.offset, field.scale, field.order, field.valid
 
 
 class TestModels:
@@ -318,7 +341,7 @@ class TestModels:
         # ... and the same weights with the paper's warp export and run the spline part exactly
         model.warp = SplineWarp(24)
         with torch.no_grad():
-            graph = inference_graph(model)(*plain, *spline_tensors(field))
+            graph = inference_graph(model)(*plain, *spline_tensors(field.spline))
         torch.testing.assert_close(graph, spline)
 
     @pytest.mark.filterwarnings("ignore::UserWarning")

@@ -212,6 +212,18 @@ class TestAutograd:
 
         assert torch.autograd.gradcheck(fn, (centers, values, query), fast_mode=True)
 
+    @pytest.mark.parametrize("order", [1, 2, 3])
+    def test_gradcheck_with_regularization(self, order):
+        # with lambda > 0 the spline depends on the normalisation (lambda acts in the normalised frame), so the
+        # gradient must flow through the offset and scale computed from the centres
+        centers, values, query = _problem(batch=2, num=8, queries=5, dims=2, seed=3)
+        inputs = tuple(t.requires_grad_(True) for t in (centers, values, query))
+
+        def fn(c, v, q):
+            return PolyharmonicSpline.fit(c, v, order=order, regularization=0.1)(q)
+
+        assert torch.autograd.gradcheck(fn, inputs)
+
     def test_gradient_at_a_centre_is_finite(self):
         centers, values, _ = _problem(batch=1, num=8)
         query = centers.clone().requires_grad_(True)
@@ -236,6 +248,45 @@ class TestScale:
             with monkeypatch.context() as patch:
                 patch.setattr(spline_module, "QUERY_TILE_ELEMENTS", 2 * 20 * 7)
                 torch.testing.assert_close(spline(query), whole, rtol=tol, atol=tol * 100)
+
+
+class TestStateAndPrecision:
+    def test_tensor_layout_round_trip(self):
+        centers, values, query = _problem(batch=2, num=12, dims=2)
+        spline = PolyharmonicSpline.fit(centers, values, order=2, mask=torch.rand(2, 12) > 0.2)
+        tensors = spline.to_tensors()
+        assert len(tensors) == len(PolyharmonicSpline.TENSOR_NAMES) and tensors[-1].dtype == torch.bool
+        rebuilt = PolyharmonicSpline.from_tensors(*tensors, order=2)
+        assert torch.equal(rebuilt(query), spline(query)) and torch.equal(rebuilt.valid, spline.valid)
+        with pytest.raises(ValueError, match="affine"):
+            PolyharmonicSpline.from_tensors(*tensors[:2], tensors[2][:, :2], *tensors[3:], order=2)
+
+    def test_to_and_detach(self):
+        centers, values, query = _problem(batch=2, num=10, dims=2, dtype=torch.float32)
+        centers.requires_grad_(True)
+        spline = PolyharmonicSpline.fit(centers, values)
+        wide = spline.to(dtype=torch.float64)
+        assert wide.weights.dtype == wide.offset.dtype == torch.float64 and wide.valid.dtype == torch.bool
+        torch.testing.assert_close(wide(query.double()).float(), spline(query), atol=1e-3, rtol=1e-5)
+        detached = spline.detach()
+        assert spline(query).requires_grad and not detached(query).requires_grad
+        # (the detached spline takes the float32 fast path, the tracked one the differentiable expression)
+        torch.testing.assert_close(detached(query), spline(query).detach(), rtol=1e-5, atol=2e-3)
+        with pytest.raises(TypeError, match="floating"):
+            spline.to(dtype=torch.int32)
+
+    @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+    def test_half_precision_input_is_fitted_in_float32(self, dtype, frames):
+        # the correspondences as given (rounded to the half dtype), fitted and stored in float32: the same spline
+        # as the float32 fit of those rounded values, to < 0.01 px (a half-precision solve was pixels off)
+        frame = frames["000001"]
+        ctrl = torch.arange(0, frame.target_xy.shape[1], 400)
+        target, source = frame.target_xy[:, ctrl].to(dtype), frame.source_xy[:, ctrl].to(dtype)
+        half = PolyharmonicSpline.fit(target, source)
+        full = PolyharmonicSpline.fit(target.float(), source.float())
+        assert half.weights.dtype == torch.float32
+        query = frame.target_xy[:, ::13]
+        assert (half(query.to(dtype)) - full(query.to(dtype).float())).norm(dim=-1).max() < 0.01
 
 
 class TestBadInput:

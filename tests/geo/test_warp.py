@@ -43,7 +43,9 @@ class TestRealFrames:
             (1280, (12, 39), (64, 32)),
         ]:
             features = torch.rand(2, channels, *rgb_size)
-            out = warp(features, field, level_size, (64, 512), (375, 1242))
+            out = warp(
+                features, field, target_size=level_size, target_frame_size=(64, 512), source_frame_size=(375, 1242)
+            )
             assert out.shape == (2, channels, *level_size) and torch.isfinite(out).all()
         # the fit of a padded batch equals each sample's own fit
         for b, f in enumerate(batch):
@@ -60,7 +62,7 @@ class TestRealFrames:
         image = torch.stack([xs, ys])[None]
         warp = SplineWarp(48)
         field = warp.fit(frame.target_xy, frame.source_xy)
-        out = warp(image, field, (64, 512), (64, 512), (h, w))
+        out = warp(image, field, target_size=(64, 512), target_frame_size=(64, 512), source_frame_size=(h, w))
         positions = warp.positions(field, feature_pixel_centres((64, 512), (64, 512))[None]).reshape(64, 512, 2)
         inside = (out[0].abs().sum(0) > 0) & (positions[..., 0] > 1) & (positions[..., 0] < w - 1)
         inside &= (positions[..., 1] > 1) & (positions[..., 1] < h - 1)
@@ -72,7 +74,12 @@ class TestSampling:
         warp, field = _identity_field((16, 24))
         features = torch.rand(2, 3, 16, 24)
         field = warp.fit(*(feature_pixel_centres((4, 4), (16, 24))[None].expand(2, -1, -1),) * 2)
-        torch.testing.assert_close(warp(features, field, (16, 24), (16, 24), (16, 24)), features, atol=1e-5, rtol=0)
+        torch.testing.assert_close(
+            warp(features, field, target_size=(16, 24), target_frame_size=(16, 24), source_frame_size=(16, 24)),
+            features,
+            atol=1e-5,
+            rtol=0,
+        )
 
     def test_scaling_warp_equals_area_sampling_of_the_source(self):
         # target frame (8, 8), source frame (16, 16) = target scaled by 2; source features (16, 16)
@@ -80,7 +87,7 @@ class TestSampling:
         warp = SplineWarp(25)
         field = warp.fit(target, 2 * target)
         features = torch.rand(1, 2, 16, 16)
-        out = warp(features, field, (8, 8), (8, 8), (16, 16))
+        out = warp(features, field, target_size=(8, 8), target_frame_size=(8, 8), source_frame_size=(16, 16))
         # target pixel centre (j + .5, i + .5) -> source (2j + 1, 2i + 1): the corner of 4 source pixels
         expected = F.avg_pool2d(features, 2)
         torch.testing.assert_close(out, expected, atol=1e-5, rtol=0)
@@ -89,7 +96,9 @@ class TestSampling:
         target = feature_pixel_centres((4, 4), (8, 8))[None]
         warp = SplineWarp(16)
         field = warp.fit(target, target + torch.tensor([6.0, 0.0]))  # shifted right by 6 px
-        out = warp(torch.ones(1, 1, 8, 8), field, (8, 8), (8, 8), (8, 8))
+        out = warp(
+            torch.ones(1, 1, 8, 8), field, target_size=(8, 8), target_frame_size=(8, 8), source_frame_size=(8, 8)
+        )
         assert (out[0, 0, :, :2] == 1).all() and (out[0, 0, :, 2:] == 0).all()
 
     def test_invalid_field_gives_zeros(self):
@@ -98,20 +107,27 @@ class TestSampling:
         warp = SplineWarp(3)
         field = warp.fit(target, target)
         assert field.valid.tolist() == [False, True]
-        out = warp(torch.ones(2, 4, 8, 8), field, (8, 8), (8, 8), (8, 8))
+        out = warp(
+            torch.ones(2, 4, 8, 8), field, target_size=(8, 8), target_frame_size=(8, 8), source_frame_size=(8, 8)
+        )
         assert (out[0] == 0).all() and (out[1] == 1).all()
 
     def test_no_correspondences(self):
         warp = SplineWarp(8)
         field = warp.fit(torch.zeros(1, 0, 2), torch.zeros(1, 0, 2))
         assert not field.valid.any()
-        assert (warp(torch.ones(1, 2, 4, 4), field, (3, 5), (6, 10), (4, 4)) == 0).all()
+        assert (
+            warp(torch.ones(1, 2, 4, 4), field, target_size=(3, 5), target_frame_size=(6, 10), source_frame_size=(4, 4))
+            == 0
+        ).all()
 
     def test_reverse_direction_range_features_into_the_image(self, frame):
         warp = SplineWarp(48)
         field = warp.fit(frame.source_xy, frame.target_xy)  # image frame -> range frame
         range_features = torch.ones(1, 8, 64, 128)
-        out = warp(range_features, field, (47, 156), (375, 1242), (64, 512))
+        out = warp(
+            range_features, field, target_size=(47, 156), target_frame_size=(375, 1242), source_frame_size=(64, 512)
+        )
         assert out.shape == (1, 8, 47, 156)
         covered = out[0, 0] > 0
         assert 0.2 < covered.float().mean() < 0.9  # the LiDAR covers the lower part of the image
@@ -123,22 +139,38 @@ class TestSampling:
         field = warp.fit(frame.target_xy, frame.source_xy)
         conv = torch.nn.Conv2d(64, 16, 1)
         features = torch.rand(1, 64, 12, 39)
-        after = conv(warp(features, field, (64, 32), (64, 512), (375, 1242)))
-        before = warp(F.conv2d(features, conv.weight), field, (64, 32), (64, 512), (375, 1242))
+        after = conv(
+            warp(features, field, target_size=(64, 32), target_frame_size=(64, 512), source_frame_size=(375, 1242))
+        )
+        before = warp(
+            F.conv2d(features, conv.weight),
+            field,
+            target_size=(64, 32),
+            target_frame_size=(64, 512),
+            source_frame_size=(375, 1242),
+        )
         torch.testing.assert_close(after, before + conv.bias[:, None, None], atol=1e-5, rtol=1e-5)
 
     def test_gradients_reach_the_source_features(self, frame):
         warp = SplineWarp(24)
         field = warp.fit(frame.target_xy, frame.source_xy)
         features = torch.rand(1, 4, 12, 39, requires_grad=True)
-        warp(features, field, (64, 32), (64, 512), (375, 1242)).sum().backward()
+        warp(
+            features, field, target_size=(64, 32), target_frame_size=(64, 512), source_frame_size=(375, 1242)
+        ).sum().backward()
         assert features.grad is not None and features.grad.abs().sum() > 0
 
     def test_float64_and_non_divisible_sizes(self):
         target = feature_pixel_centres((4, 4), (7, 9), dtype=torch.float64)[None]
         warp = SplineWarp(16)
         field = warp.fit(target, target)
-        out = warp(torch.rand(1, 2, 7, 9, dtype=torch.float64), field, (3, 5), (7, 9), (7, 9))
+        out = warp(
+            torch.rand(1, 2, 7, 9, dtype=torch.float64),
+            field,
+            target_size=(3, 5),
+            target_frame_size=(7, 9),
+            source_frame_size=(7, 9),
+        )
         assert out.dtype == torch.float64 and out.shape == (1, 2, 3, 5)
 
 
@@ -167,14 +199,43 @@ class TestBadInput:
         with pytest.raises(ValueError, match="mask"):
             warp.fit(torch.rand(1, 5, 2), torch.rand(1, 5, 2), torch.ones(1, 4, dtype=torch.bool))
 
+    def test_nan_source_positions_are_named_wherever_they_are(self, frame):
+        # a NaN image position away from every control point used to pass silently (and poison the hybrid's grid)
+        for index in (0, frame.source_xy.shape[1] // 2 + 1):
+            source = frame.source_xy.clone()
+            source[0, index, 1] = float("nan")
+            for mode in ("spline", "hybrid"):
+                with pytest.raises(ValueError, match="source_xy holds 1 non-finite"):
+                    SplineWarp(48, mode=mode).fit(frame.target_xy, source)
+        mask = torch.ones(frame.target_xy.shape[:2], dtype=torch.bool)
+        mask[0, 5] = False
+        source = frame.source_xy.clone()
+        source[0, 5] = float("nan")
+        assert SplineWarp(48).fit(frame.target_xy, source, mask).valid.all()  # masked: ignored
+
     def test_forward(self):
         warp, field = _identity_field((8, 8))
         with pytest.raises(ValueError, match="source"):
-            warp(torch.rand(2, 3, 8, 8), field, (8, 8), (8, 8), (8, 8))
+            warp(torch.rand(2, 3, 8, 8), field, target_size=(8, 8), target_frame_size=(8, 8), source_frame_size=(8, 8))
         with pytest.raises(ValueError, match="target_size"):
-            warp(torch.rand(1, 3, 8, 8), field, (0, 8), (8, 8), (8, 8))
+            warp(torch.rand(1, 3, 8, 8), field, target_size=(0, 8), target_frame_size=(8, 8), source_frame_size=(8, 8))
         with pytest.raises(ValueError, match="frame_size"):
-            warp(torch.rand(1, 3, 8, 8), field, (8, 8), (8,), (8, 8))
+            warp(torch.rand(1, 3, 8, 8), field, target_size=(8, 8), target_frame_size=(8,), source_frame_size=(8, 8))
+        with pytest.raises(TypeError, match="needs source_frame_size"):
+            warp(torch.rand(1, 3, 8, 8), field, target_size=(8, 8), target_frame_size=(8, 8))
+        with pytest.raises(TypeError, match="as keywords"):
+            warp(torch.rand(1, 3, 8, 8), field, (8, 8), (8, 8), target_frame_size=(8, 8))
+        with pytest.raises(ValueError, match="features on another device|image is on meta"):
+            warp(torch.empty(1, 3, 8, 8, device="meta"), field, target_size=(8, 8), target_frame_size=(8, 8),
+                 source_frame_size=(8, 8))  # fmt: skip
+
+    def test_positional_sizes_still_work_with_a_warning(self):
+        warp, field = _identity_field((8, 8))
+        features = torch.rand(1, 3, 8, 8)
+        with pytest.warns(FutureWarning, match="as keywords"):
+            old = warp(features, field, (4, 4), (8, 8), (8, 8))
+        assert torch.equal(old, warp(features, field, target_size=(4, 4), target_frame_size=(8, 8),
+                                     source_frame_size=(8, 8)))  # fmt: skip
 
 
 class TestOptions:
@@ -205,7 +266,13 @@ class TestOptions:
         warp = SplineWarp(48, sampler=sampler, occlusion=occlusion, mode=mode)
         field = warp.fit(frame.target_xy, frame.source_xy, depth=depth, target_range=ranges)
         for rgb_size, level in (((47, 156), (64, 128)), ((24, 78), (64, 64)), ((12, 39), (64, 32))):
-            out = warp(torch.rand(1, 8, *rgb_size), field, level, (64, 512), (375, 1242))
+            out = warp(
+                torch.rand(1, 8, *rgb_size),
+                field,
+                target_size=level,
+                target_frame_size=(64, 512),
+                source_frame_size=(375, 1242),
+            )
             assert out.shape == (1, 8, *level) and torch.isfinite(out).all() and out.abs().sum() > 0
         positions = warp.positions(field, frame.target_xy)
         error = (positions - frame.source_xy).norm(dim=-1)
@@ -235,7 +302,12 @@ class TestOptions:
         assert warp.occluded(source, depth).sum() == 29
         field = warp.fit(target, source, depth=depth)
         assert not field.valid.any() and int(field.coverage.sum()) == 1
-        assert (warp(torch.ones(1, 2, 8, 8), field, (4, 4), (8, 8), (32, 32)) == 0).all()
+        assert (
+            warp(
+                torch.ones(1, 2, 8, 8), field, target_size=(4, 4), target_frame_size=(8, 8), source_frame_size=(32, 32)
+            )
+            == 0
+        ).all()
 
     def test_edge_aware_without_discontinuities_is_fps(self, frame):
         warp = SplineWarp(48, sampler="edge_aware")
@@ -257,7 +329,16 @@ class TestOptions:
             field = warp.fit(torch.zeros(1, 0, 2), torch.zeros(1, 0, 2), depth=torch.zeros(1, 0),
                              target_range=torch.zeros(1, 0))  # fmt: skip
             assert not field.valid.any()
-            assert (warp(torch.ones(1, 2, 4, 4), field, (3, 5), (6, 10), (4, 4)) == 0).all()
+            assert (
+                warp(
+                    torch.ones(1, 2, 4, 4),
+                    field,
+                    target_size=(3, 5),
+                    target_frame_size=(6, 10),
+                    source_frame_size=(4, 4),
+                )
+                == 0
+            ).all()
 
     def test_bad_input_names_the_argument(self):
         for kwargs, name in (
@@ -297,5 +378,63 @@ class TestOptions:
         for mode in ("spline", "hybrid"):
             warp = SplineWarp(24, mode=mode)
             field = warp.fit(frame.target_xy, frame.source_xy)
-            out = warp(torch.rand(1, 3, 12, 39), field, (60, 100), (64, 512), (375, 1242))
+            out = warp(
+                torch.rand(1, 3, 12, 39),
+                field,
+                target_size=(60, 100),
+                target_frame_size=(64, 512),
+                source_frame_size=(375, 1242),
+            )
             assert out.shape == (1, 3, 60, 100) and torch.isfinite(out).all()
+
+
+class TestVisibility:
+    def test_masks_the_extrapolated_range_pixels(self, frame):
+        # range pixels whose point is outside the image get features from the spline's extrapolation; the
+        # visibility mask is false exactly there (at the full resolution: the in-image correspondences)
+        corr = frame.correspondences
+        warp = SplineWarp(48)
+        field = warp.fit(frame.target_xy, frame.source_xy)
+        out = warp(torch.ones(1, 1, 47, 156), field, target_size=(64, 512), target_frame_size=(64, 512),
+                   source_frame_size=(375, 1242))[0, 0]  # fmt: skip
+        seen = warp.visibility(frame.target_xy, (64, 512), (64, 512))[0]
+        has_point = torch.zeros(64, 512, dtype=torch.bool)
+        cells = corr.range_xy.long()
+        has_point[cells[:, 1], cells[:, 0]] = True
+        extrapolated = has_point & ~seen & (out > 0)
+        assert extrapolated.sum() > 0.01 * has_point.sum()  # without the mask they would get features
+        assert (seen <= has_point).all()
+        hybrid = SplineWarp(48, mode="hybrid").fit(frame.target_xy, frame.source_xy)
+        assert torch.equal(
+            warp.visibility(hybrid, (64, 128), (64, 512)), warp.visibility(frame.target_xy, (64, 128), (64, 512))
+        )
+        with pytest.raises(TypeError, match="control points"):
+            warp.visibility(field, (64, 128), (64, 512))
+
+
+class TestLevelCache:
+    @pytest.mark.parametrize("mode", ["spline", "hybrid"])
+    def test_each_distinct_level_is_evaluated_once(self, frame, mode, monkeypatch):
+        field = SplineWarp(48, mode=mode).fit(frame.target_xy, frame.source_xy)
+        calls = []
+        evaluate = type(field)._level_positions
+
+        def counted(self, *args):
+            calls.append(args)
+            return evaluate(self, *args)
+
+        monkeypatch.setattr(type(field), "_level_positions", counted)
+        features = torch.rand(1, 4, 12, 39)
+        warp = SplineWarp(48)
+        outs = [warp(features, field, target_size=size, target_frame_size=(64, 512), source_frame_size=(375, 1242))
+                for size in ((64, 128), (64, 64), (64, 128), (64, 64))]  # fmt: skip
+        assert len(calls) == 2 and torch.equal(outs[0], outs[2]) and torch.equal(outs[1], outs[3])
+        monkeypatch.undo()
+        # the cached levels are the uncached ones (the hybrid pools a coarser level from a finer: float rounding)
+        fresh = SplineWarp(48, mode=mode).fit(frame.target_xy, frame.source_xy)
+        torch.testing.assert_close(
+            fresh.level_positions((64, 64), (64, 512)), field.level_positions((64, 64), (64, 512)), atol=1e-3, rtol=0
+        )
+        with torch.no_grad():  # another autograd mode is another entry
+            field.level_positions((64, 64), (64, 512))
+        assert len(field._levels) == 3
