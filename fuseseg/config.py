@@ -470,16 +470,16 @@ def _validate_sensor(sensor: str | dict[str, Any]) -> None:
 
 
 def _validate_variant(variant: str) -> None:
-    """A registered model name or an import path; the registry (and torch) is only imported for other names."""
+    """A registered model name or an importable path; the registry (and torch) is only imported for other names
+    than the paper's, so that a bad name fails here, before anything runs."""
     if variant in PAPER_VARIANTS:
         return
-    from fuseseg.models.registry import is_import_path, list_models
+    from fuseseg.models.registry import get_model
 
-    if not is_import_path(variant) and variant not in list_models():
-        raise ConfigError(
-            f"model.variant: {variant!r} is neither a registered model ({', '.join(list_models())}) nor an import "
-            "path 'package.module:Class'"
-        )
+    try:
+        get_model(variant)
+    except ValueError as e:
+        raise ConfigError(f"model.variant: {e}") from e
 
 
 def changed_keys(before: Mapping[str, Any], after: Config | Mapping[str, Any]) -> dict[str, tuple[Any, Any]]:

@@ -102,8 +102,8 @@ def test_unknown_key_names_it_and_suggests(tmp_path: Path) -> None:
         ("data.fov_deg=45", r"data.fov_deg: expected a list"),
         (
             "model.variant=resnet",
-            r"model.variant: 'resnet' is neither a registered model \(fuseseg, fuseseg_rrgb, "
-            r"sqseg, sqseg_rgb.*\) nor an import path 'package.module:Class'",
+            r"model.variant: Unknown model 'resnet': expected one of fuseseg, fuseseg_rrgb, sqseg, sqseg_rgb.* or an "
+            r"import path 'package.module:Class'",
         ),
         ("model.num_control_points=2", r"model.num_control_points must be >= 3 .*, got 2"),
         ("optim.lr_gamma=-0.5", r"optim.lr_gamma must lie in \(0, 1\] .*, got -0.5"),
