@@ -51,6 +51,8 @@ _REASONS = {
     errno.EPERM: "operation not permitted",
     errno.ENOENT: "the folder does not exist",
     errno.ENOTDIR: "a parent is not a folder",
+    errno.EEXIST: "a file stands where its folder should be",
+    errno.EISDIR: "it is a folder",
 }
 
 
