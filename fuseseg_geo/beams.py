@@ -20,7 +20,7 @@ from torch import Tensor
 
 from fuseseg_geo._checks import numpy_xyz
 
-__all__ = ["beam_ids_from_scan_order", "median_beam_elevations"]
+__all__ = ["beam_ids_from_scan_order", "median_beam_elevations", "scan_order_beam_ids"]
 
 
 def beam_ids_from_scan_order(points: Tensor | np.ndarray) -> Tensor | np.ndarray:
@@ -33,7 +33,8 @@ def beam_ids_from_scan_order(points: Tensor | np.ndarray) -> Tensor | np.ndarray
         :math:`(N,)` int64 beam ids, 0 for the first (top) beam, of the same kind (tensor or array) as ``points``;
         a tensor keeps ``points``' device. An empty sweep gives an empty result.
 
-    Points with a non-finite azimuth (NaN coordinates) never open a beam; they take the id of the beam they sit in.
+    Points without an azimuth (NaN coordinates, or on the z axis such as the (0, 0, 0) that sensors write for "no
+    return") never open a beam; they take the id of the beam they sit in (and get no pixel in a range image).
 
     Example:
         >>> import numpy as np
@@ -44,27 +45,68 @@ def beam_ids_from_scan_order(points: Tensor | np.ndarray) -> Tensor | np.ndarray
         [0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1]
     """
     xyz = numpy_xyz(points)
-    num = xyz.shape[0]
-    ids = np.zeros(num, dtype=np.int64)
-    if num > 1:
-        azimuth = np.arctan2(xyz[:, 1], xyz[:, 0])
-        finite = np.isfinite(azimuth)
-        # A crossing is a step from a negative to a non-negative azimuth between two finite neighbours.
-        crossing = np.flatnonzero(finite[:-1] & finite[1:] & (azimuth[:-1] < 0) & (azimuth[1:] >= 0)) + 1
-        in_back = finite & (np.abs(np.where(finite, azimuth, 0.0)) > math.pi / 2)
-        back_seen = np.concatenate([[0], np.cumsum(in_back)])  # back_seen[i]: back-half points before i
-        starts = []
-        last = 0
-        for c in crossing.tolist():
-            if back_seen[c] - back_seen[last] > 0:
-                starts.append(c)
-                last = c
-        if starts:
-            step = np.zeros(num, dtype=np.int64)
-            step[np.asarray(starts)] = 1
-            ids = np.cumsum(step)
+    azimuth = torch.from_numpy(np.arctan2(xyz[:, 1], xyz[:, 0]))
+    has_azimuth = torch.from_numpy(np.isfinite(azimuth.numpy()) & (np.hypot(xyz[:, 0], xyz[:, 1]) > 0))
+    ids = scan_order_beam_ids(azimuth, has_azimuth)
     if isinstance(points, Tensor):
-        return torch.from_numpy(ids).to(points.device)
+        return ids.to(points.device)
+    return ids.numpy()
+
+
+def scan_order_beam_ids(azimuth: Tensor, has_azimuth: Tensor, sweep_starts: Tensor | None = None) -> Tensor:
+    """Beam ids of one or several concatenated sweeps from their azimuths (the core of
+    :func:`beam_ids_from_scan_order`, on the azimuths a range projection computes anyway).
+
+    Args:
+        azimuth: ``(N,)`` float azimuth ``atan2(y, x)`` of every point, sweeps one after the other.
+        has_azimuth: ``(N,)`` bool, false for points without an azimuth (they never open a beam).
+        sweep_starts: ``(B,)`` int64 index of the first point of each sweep, increasing, starting at 0; default
+            one sweep.
+
+    Returns:
+        ``(N,)`` int64 beam ids, counted from 0 in each sweep, on ``azimuth``'s device.
+    """
+    num = azimuth.shape[0]
+    device = azimuth.device
+    if num == 0:
+        return torch.zeros(0, dtype=torch.int64, device=device)
+    if sweep_starts is None:
+        sweep_starts = torch.zeros(1, dtype=torch.int64, device=device)
+    starts_host = sweep_starts.tolist()
+    az = torch.where(has_azimuth, azimuth, torch.zeros((), dtype=azimuth.dtype, device=device))
+    # A crossing is a step from a negative to a non-negative azimuth between two consecutive points that have an
+    # azimuth (points without one in between are skipped: they neither open nor hide a crossing).
+    with_azimuth = torch.nonzero(has_azimuth).squeeze(1)
+    valid_az = az[with_azimuth]
+    step_at = torch.nonzero((valid_az[:-1] < 0) & (valid_az[1:] >= 0)).squeeze(1)
+    crossing, previous = with_azimuth[step_at + 1], with_azimuth[step_at]
+    in_back = has_azimuth & (az.abs() > math.pi / 2)
+    back_seen = torch.cat([in_back.new_zeros(1, dtype=torch.int64), in_back.cumsum(0)])  # back-half points before i
+    # The rule is sequential over the few crossings (tens to hundreds per sweep): decide them on the host.
+    sweep_of = (torch.searchsorted(sweep_starts, crossing, right=True) - 1).tolist()
+    # a step from the last point of one sweep to the first of the next is no crossing
+    same_sweep = (torch.searchsorted(sweep_starts, previous, right=True) - 1).tolist()
+    crossing_host = crossing.tolist()
+    seen_at = back_seen[crossing].tolist()
+    seen_at_start = back_seen[sweep_starts].tolist()
+    opened = []
+    sweep, last_seen = -1, 0
+    for c, b, b_previous, seen in zip(crossing_host, sweep_of, same_sweep, seen_at):
+        if b != sweep:
+            sweep, last_seen = b, seen_at_start[b]
+        if b_previous != b:
+            continue
+        if seen - last_seen > 0:
+            opened.append(c)
+            last_seen = seen
+    step = torch.zeros(num, dtype=torch.int64, device=device)
+    if opened:
+        step[torch.tensor(opened, dtype=torch.int64, device=device)] = 1
+    ids = step.cumsum(0)
+    if len(starts_host) > 1:
+        lengths = torch.diff(sweep_starts, append=sweep_starts.new_tensor([num]))
+        at_start = torch.cat([ids, ids[-1:]])[sweep_starts]  # an empty last sweep starts at N
+        ids = ids - torch.repeat_interleave(at_start, lengths)
     return ids
 
 

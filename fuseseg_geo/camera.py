@@ -103,7 +103,7 @@ def check_rigid(matrix: Tensor, name: str, tolerance: float = RIGID_TOLERANCE) -
             f"{name} is not rigid: its rotation is off orthonormal by {error:.3g} (tolerance {tolerance}) or is a "
             "reflection; expected a LiDAR-to-camera rotation and translation [R | t; 0 0 0 1]"
         )
-    if float((m[..., 3, :] - bottom).abs().amax()) > 1e-9:
+    if float((m[..., 3, :] - bottom).abs().amax()) > tolerance:
         raise ValueError(f"Invalid bottom row of {name}, expected (0, 0, 0, 1). Got {m[..., 3, :].tolist()}")
 
 

@@ -1,14 +1,23 @@
 """Range images of a LiDAR sweep: the beam-id image of FuseSeg / LaserNet and SqueezeSeg's spherical image.
 
 Convention:
-    Points are in the LiDAR frame, x forward, y left, z up; azimuth ``phi = atan2(y, x)`` (positive to the left),
-    elevation ``atan2(z, hypot(x, y))``. Column 0 is the leftmost azimuth ``fov_deg[1]`` (+45 deg, the car's
-    left, as SqueezeSeg), ``col = floor((fov_deg[1] - phi) / (fov_deg[1] - fov_deg[0]) * width)``. Row 0 is the
-    top beam (``mode="beam"``) or the top zenith bin (``mode="spherical"``). A pixel ``(row, col)`` spans
+    Azimuth ``phi = atan2(y, x) - azimuth_origin`` (positive to the left, wrapped to ``[-180, 180)`` deg), so that
+    ``phi = 0`` is the sensor's forward direction whatever its frame: ``azimuth_origin_deg=0`` for x forward
+    (KITTI: x forward, y left, z up), ``90`` for y forward (nuScenes: x right, y forward, z up). Elevation
+    ``atan2(z, hypot(x, y))``. Column 0 is the leftmost azimuth ``fov_deg[1]`` (+45 deg, the car's left, as
+    SqueezeSeg), ``col = floor((fov_deg[1] - phi) / (fov_deg[1] - fov_deg[0]) * width)``; the image centre is the
+    middle of the field of view (forward for a symmetric one, in both frames). Row 0 is the top beam
+    (``mode="beam"``) or the top zenith bin (``mode="spherical"``). A pixel ``(row, col)`` spans
     ``[col, col + 1) x [row, row + 1)`` of the range frame; its centre is ``(col + 0.5, row + 0.5)``.
 
+    Beam rows come from, in this order: ``beam_ids`` passed to the call (the sensor's ring numbers, mapped to rows
+    by ``sensor.rings``; the row itself without a sensor), the sensor's table (``beam_source="table"``), or
+    KITTI's scan order (``beam_source="scan_order"``, :func:`~fuseseg_geo.beam_ids_from_scan_order`).
+
     When several points fall into one pixel, the one whose azimuth is nearest the pixel's centre azimuth wins
-    (docs/paper.md "LiDAR geometry"); ties go to the lower point index, so the winner never depends on scatter order.
+    (``winner="azimuth"``, docs/paper.md "LiDAR geometry"), or the closest return (``winner="range"``, the rule of
+    lidar-bonnetal / semantic-kitti-api); ties go to the lower point index, so the winner never depends on scatter
+    order.
 
     Points that are not finite or have zero range (sensors write (0, 0, 0) for "no return") get no pixel.
 """
@@ -16,6 +25,7 @@ Convention:
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -24,12 +34,14 @@ import torch
 from torch import Tensor
 
 from fuseseg_geo._checks import as_tensor
-from fuseseg_geo.beams import beam_ids_from_scan_order, median_beam_elevations
+from fuseseg_geo.beams import scan_order_beam_ids
 from fuseseg_geo.sensors import SensorSpec
 
 __all__ = ["RangeImage", "RangeProjector"]
 
 CHANNELS = ("x", "y", "z", "range", "intensity")
+
+PointsInput = Tensor | np.ndarray | Sequence[Tensor | np.ndarray]
 
 
 @dataclass
@@ -42,12 +54,17 @@ class RangeImage:
         index: ``(H, W)`` int64 index of the input point shown in each pixel, -1 where empty.
         pixel: ``(N, 2)`` int64 ``(row, col)`` of every input point, -1 for points outside the field of view
             (or not finite, or at the origin). Several points may share a pixel; only ``index`` says which won.
+        lengths: None for one sweep. For a batch of ``B`` sweeps (:class:`RangeProjector` given several), the
+            ``(B,)`` int64 point counts, and the fields above gain a leading ``B``: ``data (B, 5, H, W)``,
+            ``mask`` / ``index`` ``(B, H, W)`` (indices into each sweep), ``pixel (B, N_max, 2)`` (-1 past a
+            sweep's length). :meth:`unbind` gives the per-sweep images.
     """
 
     data: Tensor
     mask: Tensor
     index: Tensor
     pixel: Tensor
+    lengths: Tensor | None = None
 
     @property
     def height(self) -> int:
@@ -59,7 +76,24 @@ class RangeImage:
 
     @property
     def num_points(self) -> int:
-        return int(self.pixel.shape[0])
+        return int(self.pixel.shape[-2])
+
+    @property
+    def is_batched(self) -> bool:
+        return self.lengths is not None
+
+    def unbind(self) -> list[RangeImage]:
+        """The per-sweep range images of a batch (a one-element list for a single image)."""
+        if self.lengths is None:
+            return [self]
+        return [
+            RangeImage(self.data[b], self.mask[b], self.index[b], self.pixel[b, : int(n)])
+            for b, n in enumerate(self.lengths.tolist())
+        ]
+
+    def _single(self, method: str) -> None:
+        if self.lengths is not None:
+            raise ValueError(f"{method} works on one range image; call unbind() on a batch first")
 
     def pixels_to_points(self, values: Tensor, fill: float | int = -1) -> Tensor:
         """Give every point the value of its pixel (pixel predictions back to the whole sweep).
@@ -74,6 +108,7 @@ class RangeImage:
         Returns:
             ``(N,)`` or ``(N, C)``, dtype of ``values``.
         """
+        self._single("pixels_to_points")
         if values.shape[-2:] != self.mask.shape:
             raise ValueError(
                 f"Invalid shape for values, expected (H, W) or (C, H, W) with (H, W) = {tuple(self.mask.shape)}. "
@@ -98,6 +133,7 @@ class RangeImage:
         Returns:
             ``(H, W)`` or ``(C, H, W)``: the value of the point shown in each pixel.
         """
+        self._single("points_to_pixels")
         if values.shape[0] != self.num_points:
             raise ValueError(f"values must have one row per point ({self.num_points}), got {tuple(values.shape)}")
         index = self.index.to(values.device)
@@ -108,24 +144,32 @@ class RangeImage:
         return torch.where((index >= 0)[..., None], picked, fill_t).permute(2, 0, 1)
 
     def to(self, device: torch.device | str) -> RangeImage:
-        return RangeImage(self.data.to(device), self.mask.to(device), self.index.to(device), self.pixel.to(device))
+        lengths = None if self.lengths is None else self.lengths.to(device)
+        return RangeImage(
+            self.data.to(device), self.mask.to(device), self.index.to(device), self.pixel.to(device), lengths
+        )
 
 
 class RangeProjector:
-    """Project a sweep onto a range image.
+    """Project a sweep (or a batch of sweeps) onto a range image.
 
     Args:
         height: rows; in ``"beam"`` mode the number of beams of the sensor.
         width: azimuth bins over ``fov_deg``.
-        fov_deg: ``(min, max)`` horizontal field of view in degrees (azimuth, positive left); ``(-180, 180)``
-            is a full turn. Column 0 is ``max``.
+        fov_deg: ``(min, max)`` horizontal field of view in degrees (azimuth from the forward direction, positive
+            left); ``(-180.0, 180.0)`` is a full turn. Column 0 is ``max``.
         mode: ``"beam"`` (rows are beam ids, FuseSeg) or ``"spherical"`` (uniform elevation bins, SqueezeSeg).
         vertical_fov_deg: ``(min, max)`` elevation range for ``"spherical"`` mode; defaults to the HDL-64E's
             ``(-25.0, 2.0)`` as mounted in KITTI. Row 0 is ``max``.
-        sensor: beam table used to validate recovered beam ids and to assign beams when ``beam_source="table"``.
-        beam_source: where ``"beam"`` mode takes missing beam ids from: ``"scan_order"`` (KITTI ``.bin``
-            order, :func:`beam_ids_from_scan_order`) or ``"table"`` (``sensor.assign_beams``, for re-ordered
-            points).
+        sensor: the beam table: maps ring numbers passed as ``beam_ids`` to rows (``sensor.rings``), validates
+            their range, and assigns beams with ``beam_source="table"``. Never assumed from ``height``.
+        beam_source: where ``"beam"`` mode takes rows from when the call passes no ``beam_ids``: ``"scan_order"``
+            (KITTI ``.bin`` order, :func:`~fuseseg_geo.beam_ids_from_scan_order`) or ``"table"``
+            (``sensor.assign_beams``, for re-ordered points; needs ``sensor``).
+        azimuth_origin_deg: azimuth ``atan2(y, x)`` in degrees of the sensor's forward direction: 0 when x is
+            forward (KITTI), 90 when y is forward (nuScenes).
+        winner: which of the points in one pixel is shown: ``"azimuth"`` (nearest the pixel's centre azimuth) or
+            ``"range"`` (the closest).
 
     Example:
         >>> import torch
@@ -133,6 +177,9 @@ class RangeProjector:
         >>> image = RangeProjector(64, 512)(points, beam_ids=torch.tensor([40, 40]))
         >>> image.pixel.tolist()
         [[40, 256], [40, 104]]
+        >>> nuscenes = RangeProjector(32, 1024, (-180.0, 180.0), sensor=SensorSpec.nuscenes(), azimuth_origin_deg=90.0)
+        >>> nuscenes(torch.tensor([[0.0, 10.0, -1.0, 0.0]]), beam_ids=torch.tensor([0])).pixel.tolist()  # ring 0
+        [[31, 512]]
     """
 
     def __init__(
@@ -144,11 +191,15 @@ class RangeProjector:
         vertical_fov_deg: tuple[float, float] = (-25.0, 2.0),
         sensor: SensorSpec | None = None,
         beam_source: Literal["scan_order", "table"] = "scan_order",
+        azimuth_origin_deg: float = 0.0,
+        winner: Literal["azimuth", "range"] = "azimuth",
     ) -> None:
         if mode not in ("beam", "spherical"):
             raise ValueError(f"mode must be 'beam' or 'spherical', got {mode!r}")
         if beam_source not in ("scan_order", "table"):
             raise ValueError(f"beam_source must be 'scan_order' or 'table', got {beam_source!r}")
+        if winner not in ("azimuth", "range"):
+            raise ValueError(f"winner must be 'azimuth' or 'range', got {winner!r}")
         if not (isinstance(height, int) and height > 0 and isinstance(width, int) and width > 0):
             raise ValueError(f"height and width must be positive ints, got height={height!r}, width={width!r}")
         low, high = (float(v) for v in fov_deg)
@@ -157,128 +208,303 @@ class RangeProjector:
         vlow, vhigh = (float(v) for v in vertical_fov_deg)
         if not (-90.0 <= vlow < vhigh <= 90.0):
             raise ValueError(f"vertical_fov_deg must be (min, max) with -90 <= min < max <= 90, got {vertical_fov_deg}")
-        if sensor is None and mode == "beam":
-            sensor = SensorSpec.hdl64e() if height == 64 else None
+        origin = float(azimuth_origin_deg)
+        if not (math.isfinite(origin) and -360.0 <= origin <= 360.0):
+            raise ValueError(f"azimuth_origin_deg must be a finite angle in [-360, 360], got {azimuth_origin_deg!r}")
+        if sensor is not None and not isinstance(sensor, SensorSpec):
+            raise TypeError(f"sensor must be a SensorSpec, got {type(sensor).__name__}")
         if sensor is not None and mode == "beam" and sensor.num_beams != height:
             raise ValueError(f"sensor {sensor.name!r} has {sensor.num_beams} beams but height={height}")
         if beam_source == "table" and sensor is None:
-            raise ValueError("beam_source='table' needs a sensor whose beam count equals height")
+            raise ValueError(
+                "beam_source='table' needs sensor= (e.g. SensorSpec.hdl64e() for KITTI): the projector never "
+                "assumes a sensor from height"
+            )
         self.height, self.width = height, width
         self.fov_deg = (low, high)
         self.vertical_fov_deg = (vlow, vhigh)
         self.mode = mode
         self.sensor = sensor
         self.beam_source = beam_source
+        self.azimuth_origin_deg = origin
+        self.winner = winner
+        self._ring_to_row = None if sensor is None else sensor.ring_to_row()
 
     def __repr__(self) -> str:
+        sensor = None if self.sensor is None else self.sensor.name
         return (
             f"RangeProjector(height={self.height}, width={self.width}, fov_deg={self.fov_deg}, "
-            f"mode={self.mode!r}, beam_source={self.beam_source!r})"
+            f"mode={self.mode!r}, beam_source={self.beam_source!r}, sensor={sensor!r}, "
+            f"azimuth_origin_deg={self.azimuth_origin_deg}, winner={self.winner!r})"
         )
 
-    def __call__(self, points: Tensor | np.ndarray, beam_ids: Tensor | np.ndarray | None = None) -> RangeImage:
-        """Project ``points`` ``(N, 4)`` (x, y, z, intensity) to a :class:`RangeImage`.
+    def __call__(
+        self,
+        points: PointsInput,
+        beam_ids: Tensor | np.ndarray | Sequence[Tensor | np.ndarray] | None = None,
+        lengths: Tensor | np.ndarray | Sequence[int] | None = None,
+    ) -> RangeImage:
+        """Project ``points`` to a :class:`RangeImage`.
 
         Args:
-            points: ``(N, 4)`` float tensor or array; ``(N, 3)`` is accepted and gives zero intensity.
-            beam_ids: ``(N,)`` beam ids for ``"beam"`` mode; recovered per ``beam_source`` when missing.
-                Ignored in ``"spherical"`` mode.
+            points: one sweep ``(N, 4)`` (x, y, z, intensity; ``(N, 3)`` gives zero intensity), a list of ``B``
+                sweeps, or a padded batch ``(B, N, 4)`` with ``lengths``; float tensors or arrays.
+            beam_ids: ``(N,)`` integer ring numbers for ``"beam"`` mode (mapped to rows by the sensor's table;
+                rows themselves without a sensor); -1 marks a point without a beam (no pixel). For a batch, a list
+                of ``(N_b,)`` or a padded ``(B, N)``. Recovered per ``beam_source`` when missing; ignored in
+                ``"spherical"`` mode.
+            lengths: ``(B,)`` points per sweep of a padded batch (default: all ``N``).
+
+        Returns:
+            one :class:`RangeImage`, or for a batch a batched one (``lengths`` set; :meth:`RangeImage.unbind`),
+            whose every sweep equals what the single call gives.
 
         Raises:
-            ValueError: malformed input, or (``"beam"`` mode without ``beam_ids``) the scan order does not give
-                ``height`` beams with decreasing elevations, as for shuffled or ego-motion corrected points.
+            ValueError: malformed input; ``beam_ids`` outside ``[-1, height)``; or (``"beam"`` mode from the scan
+                order) a sweep whose scan order does not give ``height`` beams with decreasing elevations, as for
+                shuffled or ego-motion corrected points.
         """
-        pts = as_tensor(points, "points")
-        if pts.ndim != 2 or pts.shape[1] not in (3, 4):
-            raise ValueError(f"Invalid shape for points, expected Nx4 (x, y, z, intensity). Got {tuple(pts.shape)}")
-        if not pts.is_floating_point():
-            raise TypeError(f"points must be floating point, got {pts.dtype}")
-        if pts.shape[1] == 3:
-            pts = torch.cat([pts, pts.new_zeros(pts.shape[0], 1)], 1)
-        xyz = pts[:, :3].to(torch.float64)
-        rng = xyz.norm(dim=1)
-        usable = torch.isfinite(xyz).all(1) & (rng > 0)
+        batched = isinstance(points, (list, tuple)) or getattr(points, "ndim", 0) == 3
+        flat, starts, counts, num_max = _flatten_points(points, lengths, batched)
+        ids = None
+        if beam_ids is not None and self.mode == "beam":
+            ids = _flatten_beam_ids(beam_ids, counts, num_max, batched, flat.device)
+        image = self._project(flat, starts, counts, ids)
+        if not batched:
+            return RangeImage(image.data[0], image.mask[0], image.index[0], image.pixel)
+        return RangeImage(image.data, image.mask, image.index, _pad_pixels(image.pixel, counts, num_max), counts)
 
-        azimuth = torch.atan2(xyz[:, 1], xyz[:, 0])
+    # ------------------------------------------------------------------------------------------- core
+    def _project(self, pts: Tensor, starts: Tensor, counts: Tensor, beam_ids: Tensor | None) -> RangeImage:
+        """One pass over ``B`` concatenated sweeps ``pts (T, 4)``: ``data`` / ``mask`` / ``index`` get a leading
+        ``B``, ``pixel`` stays ``(T, 2)``."""
+        batch, total = int(counts.shape[0]), int(pts.shape[0])
+        height, width = self.height, self.width
+        device = pts.device
+        xyz = pts[:, :3].to(torch.float64)
+        x, y, z = xyz.unbind(1)
+        rho = torch.hypot(x, y)
+        rng = xyz.norm(dim=1)
+        usable = torch.isfinite(rng) & (rng > 0)
+        azimuth = torch.atan2(y, x)
+        if self.azimuth_origin_deg:
+            azimuth = torch.remainder(azimuth - math.radians(self.azimuth_origin_deg) + math.pi, 2 * math.pi) - math.pi
         low, high = (math.radians(v) for v in self.fov_deg)
-        bins = (high - azimuth) / (high - low) * self.width
+        bins = (high - azimuth) / (high - low) * width
         col = torch.floor(bins)
         if self.fov_deg == (-180.0, 180.0):
-            col = col.clamp_(0, self.width - 1)  # azimuth == -pi lands on the right edge of a full turn
-        inside = usable & (col >= 0) & (col < self.width)
-        # azimuth distance to the centre of the column, the tie-break of docs/paper.md ("nearest the pixel centre wins")
-        centre_distance = (bins - col - 0.5).abs()
+            col = col.clamp_(0, width - 1)  # azimuth == -pi lands on the right edge of a full turn
+        inside = usable & (col >= 0) & (col < width)
 
         if self.mode == "beam":
-            row = self._beam_rows(pts, beam_ids)
+            row = self._beam_rows(pts, xyz, azimuth, rho, usable, starts, counts, beam_ids)
         else:
-            elevation = torch.atan2(xyz[:, 2], xyz[:, :2].norm(dim=1))
+            elevation = torch.atan2(z, rho)
             vlow, vhigh = (math.radians(v) for v in self.vertical_fov_deg)
-            row = torch.floor((vhigh - elevation) / (vhigh - vlow) * self.height).to(torch.int64)
-        inside &= (row >= 0) & (row < self.height)
+            row = torch.floor((vhigh - elevation) / (vhigh - vlow) * height).to(torch.int64)
+        inside &= (row >= 0) & (row < height)
 
-        col = torch.where(inside, col, torch.zeros_like(col)).to(torch.int64)
-        row = torch.where(inside, row, torch.zeros_like(row))
-        pixel = torch.where(
-            inside[:, None], torch.stack([row, col], 1), torch.full_like(torch.stack([row, col], 1), -1)
-        )
+        sweep = torch.repeat_interleave(torch.arange(batch, device=device), counts)  # (T,)
+        pixels = batch * height * width
+        col_id = col.to(torch.int64)
+        linear = torch.where(inside, (sweep * height + row) * width + col_id, torch.full_like(col_id, pixels))
+        # "azimuth": the distance to the column's centre azimuth; "range": the return's range.
+        key = (bins - col - 0.5).abs() if self.winner == "azimuth" else rng
+        # The winner per pixel in two scatter passes (no sort): the smallest key, then the lowest index among the
+        # points that reach it. A plain scatter with repeated indices would leave the winner to write order.
+        key = torch.where(inside, key, torch.full_like(key, math.inf))
+        best = torch.full((pixels + 1,), math.inf, dtype=key.dtype, device=device)
+        best.scatter_reduce_(0, linear, key, "amin")
+        candidate = inside & (key == best[linear])
+        order = torch.arange(total, device=device)
+        winner = torch.full((pixels + 1,), total, dtype=torch.int64, device=device)
+        winner.scatter_reduce_(0, torch.where(candidate, linear, torch.full_like(linear, pixels)), order, "amin")
+        winner = winner[:pixels]
+        shown = winner < total
+        picked = winner.clamp_max(max(total - 1, 0))
 
-        index = self._winners(row, col, centre_distance, inside)
-        shown = index >= 0
-        picked = index.clamp_min(0).reshape(-1)
-        channels = torch.stack([xyz[:, 0], xyz[:, 1], xyz[:, 2], rng, pts[:, 3].to(torch.float64)], 0)
-        if channels.shape[1] == 0:  # an empty sweep: nothing to gather from
-            channels = channels.new_zeros(5, 1)
-        data = channels[:, picked].reshape(5, self.height, self.width)
-        data = torch.where(shown, data, torch.zeros((), dtype=data.dtype, device=data.device)).to(torch.float32)
-        return RangeImage(data=data, mask=shown, index=index, pixel=pixel)
+        if total:
+            intensity = pts[:, 3] if pts.shape[1] == 4 else torch.zeros_like(rng)
+            channels = torch.stack([pts[:, 0], pts[:, 1], pts[:, 2], rng.to(pts.dtype), intensity], 0)
+            data = channels.to(torch.float32)[:, picked]  # (5, B * H * W)
+            data = torch.where(shown, data, torch.zeros((), dtype=data.dtype, device=device))
+        else:
+            data = torch.zeros(5, pixels, dtype=torch.float32, device=device)
+        data = data.reshape(5, batch, height, width).transpose(0, 1)
+        first = torch.repeat_interleave(starts, height * width)  # (B * H * W,) index of each sweep's first point
+        index = torch.where(shown, picked - first, torch.full_like(picked, -1)).reshape(batch, height, width)
+        rowcol = torch.stack([row, col_id], 1)
+        pixel = torch.where(inside[:, None], rowcol, torch.full_like(rowcol, -1))
+        return RangeImage(data=data, mask=shown.reshape(batch, height, width), index=index, pixel=pixel)
 
-    def _beam_rows(self, points: Tensor, beam_ids: Tensor | np.ndarray | None) -> Tensor:
-        num = points.shape[0]
+    def _beam_rows(
+        self,
+        pts: Tensor,
+        xyz: Tensor,
+        azimuth: Tensor,
+        rho: Tensor,
+        usable: Tensor,
+        starts: Tensor,
+        counts: Tensor,
+        beam_ids: Tensor | None,
+    ) -> Tensor:
         if beam_ids is not None:
-            ids = as_tensor(beam_ids, "beam_ids").to(points.device)
-            if ids.shape != (num,):
-                raise ValueError(f"Invalid shape for beam_ids, expected ({num},). Got {tuple(ids.shape)}")
-            if ids.is_floating_point() or ids.dtype == torch.bool:
-                raise TypeError(f"beam_ids must be an integer tensor, got {ids.dtype}")
-            return ids.to(torch.int64)
-        if num == 0:
-            return torch.zeros(0, dtype=torch.int64, device=points.device)
+            return self._rows_from_ids(beam_ids)
+        if pts.shape[0] == 0:
+            return torch.zeros(0, dtype=torch.int64, device=pts.device)
         if self.beam_source == "table":
             assert self.sensor is not None
-            return self.sensor.assign_beams(points)  # type: ignore[return-value]
-        ids = beam_ids_from_scan_order(points)
-        assert isinstance(ids, Tensor)
-        self._check_scan_order(points, ids)
+            return self.sensor.assign_beams(xyz)  # type: ignore[return-value]
+        ids = scan_order_beam_ids(azimuth, torch.isfinite(azimuth) & (rho > 0), starts)
+        self._check_scan_order(xyz, ids, rho, usable, starts, counts)
         return ids
 
-    def _check_scan_order(self, points: Tensor, ids: Tensor) -> None:
-        found = int(ids.max()) + 1
-        if found != self.height:
+    def _rows_from_ids(self, ids: Tensor) -> Tensor:
+        if ids.numel():
+            low, high = int(ids.min()), int(ids.max())
+            if low < -1 or high >= self.height:
+                sensor = self.sensor
+                what = f"the {self.height} rings of sensor {sensor.name!r}" if sensor else f"{self.height} rows"
+                raise ValueError(
+                    f"beam_ids hold values {low}..{high}, outside {what} (0..{self.height - 1}, or -1 for no beam)"
+                )
+        if self._ring_to_row is None or self.sensor is None or self.sensor.rings is None:
+            return ids
+        lookup = torch.cat([self._ring_to_row, self._ring_to_row.new_full((1,), -1)]).to(ids.device)
+        return lookup[torch.where(ids < 0, torch.full_like(ids, self.height), ids)]
+
+    def _check_scan_order(
+        self, xyz: Tensor, ids: Tensor, rho: Tensor, usable: Tensor, starts: Tensor, counts: Tensor
+    ) -> None:
+        batch, height = int(counts.shape[0]), self.height
+        sweep = torch.repeat_interleave(torch.arange(batch, device=ids.device), counts)
+        found = torch.full((batch,), -1, dtype=torch.int64, device=ids.device)
+        found.scatter_reduce_(0, sweep, ids, "amax")
+        found = (found + 1).tolist()
+        for b, beams in enumerate(found):
+            if counts[b] and beams != height:
+                where = f"sweep {b}: " if batch > 1 else ""
+                raise ValueError(
+                    f"{where}points do not look like a sweep in scan order: the scan order gives {beams} beams, "
+                    f"expected {height}. For shuffled or ego-motion corrected points pass beam_ids, or use "
+                    "RangeProjector(..., sensor=..., beam_source='table')."
+                )
+        # Median elevation per (sweep, beam). Scan-order ids never decrease within a sweep, so the groups are
+        # contiguous runs: a padded (groups, longest run) table and one nanmedian, no sort of the sweep.
+        keep = torch.nonzero(usable).squeeze(1)
+        if keep.numel() == 0:
+            return
+        group = sweep[keep] * height + ids[keep]
+        elevation = torch.atan2(xyz[keep, 2], rho[keep])
+        sizes = torch.bincount(group, minlength=batch * height)
+        offsets = torch.cumsum(sizes, 0) - sizes
+        slot = torch.arange(keep.numel(), device=ids.device) - offsets[group]
+        table = torch.full((batch * height, int(sizes.max())), math.nan, dtype=elevation.dtype, device=ids.device)
+        table[group, slot] = elevation
+        medians = table.nanmedian(dim=1).values.reshape(batch, height)
+        step = medians[:, 1:] < medians[:, :-1]
+        bad = ~(step | torch.isnan(medians[:, 1:]) | torch.isnan(medians[:, :-1])).all(1)
+        if bool(bad.any()):
+            b = int(torch.nonzero(bad)[0])
+            where = f"sweep {b}: " if batch > 1 else ""
             raise ValueError(
-                f"points do not look like a sweep in scan order: the scan order gives {found} beams, expected "
-                f"{self.height}. For shuffled or ego-motion corrected points pass beam_ids, or use "
-                "RangeProjector(..., beam_source='table')."
-            )
-        medians = median_beam_elevations(points, ids)
-        if not bool(np.all(medians[1:] < medians[:-1])):
-            raise ValueError(
-                "points do not look like a sweep in scan order: the median elevations of the recovered beams do "
-                "not decrease from beam 0 (top) down. Pass beam_ids or use beam_source='table'."
+                f"{where}points do not look like a sweep in scan order: the median elevations of the recovered beams "
+                "do not decrease from beam 0 (top) down. Pass beam_ids or use sensor=... with beam_source='table'."
             )
 
-    def _winners(self, row: Tensor, col: Tensor, centre_distance: Tensor, inside: Tensor) -> Tensor:
-        """``(H, W)`` index of the winning point per pixel, -1 where empty; deterministic (see module doc)."""
-        index = torch.full((self.height * self.width,), -1, dtype=torch.int64, device=row.device)
-        candidates = torch.nonzero(inside).squeeze(1)
-        if candidates.numel():
-            linear = row[candidates] * self.width + col[candidates]
-            # Two stable sorts give the lexicographic order (pixel, distance, point index): the first point of
-            # each pixel run wins. Scatter with repeated indices would leave the winner to write order.
-            by_distance = torch.argsort(centre_distance[candidates], stable=True)
-            by_pixel = by_distance[torch.argsort(linear[by_distance], stable=True)]
-            sorted_linear = linear[by_pixel]
-            first = torch.ones_like(sorted_linear, dtype=torch.bool)
-            first[1:] = sorted_linear[1:] != sorted_linear[:-1]
-            index[sorted_linear[first]] = candidates[by_pixel[first]]
-        return index.reshape(self.height, self.width)
+
+def _flatten_points(
+    points: PointsInput, lengths: Tensor | np.ndarray | Sequence[int] | None, batched: bool
+) -> tuple[Tensor, Tensor, Tensor, int]:
+    """``(T, 4)`` concatenated points, ``(B,)`` start offsets, ``(B,)`` counts and the longest sweep's length."""
+    if isinstance(points, (list, tuple)):
+        if lengths is not None:
+            raise ValueError("lengths is for a padded (B, N, 4) batch; a list of sweeps gives its own lengths")
+        if not points:
+            raise ValueError("points must hold at least one sweep, got an empty list")
+        sweeps = [_check_points(as_tensor(p, f"points[{i}]"), f"points[{i}]") for i, p in enumerate(points)]
+        devices = {s.device for s in sweeps}
+        if len(devices) > 1:
+            raise ValueError(f"the sweeps of points must share one device, got {devices}")
+        dtype = torch.promote_types(sweeps[0].dtype, torch.float32)
+        for s in sweeps[1:]:
+            dtype = torch.promote_types(dtype, s.dtype)
+        flat = torch.cat([s.to(dtype) for s in sweeps], 0) if len(sweeps) > 1 else sweeps[0]
+        counts = torch.tensor([s.shape[0] for s in sweeps], dtype=torch.int64, device=flat.device)
+    else:
+        pts = as_tensor(points, "points")
+        if not batched:
+            flat = _check_points(pts, "points")
+            counts = torch.tensor([flat.shape[0]], dtype=torch.int64, device=flat.device)
+        else:
+            if pts.shape[-1] not in (3, 4):
+                raise ValueError(
+                    f"Invalid shape for points, expected BxNx4 (x, y, z, intensity). Got {tuple(pts.shape)}"
+                )
+            _check_points(pts[0], "points")
+            batch, num = pts.shape[:2]
+            if lengths is None:
+                counts = torch.full((batch,), num, dtype=torch.int64, device=pts.device)
+            else:
+                counts = torch.as_tensor(np.asarray(lengths) if not isinstance(lengths, Tensor) else lengths)
+                counts = counts.to(device=pts.device, dtype=torch.int64)
+                if counts.shape != (batch,) or bool((counts < 0).any()) or bool((counts > num).any()):
+                    raise ValueError(f"lengths must be ({batch},) counts in [0, {num}], got {counts.tolist()}")
+            keep = torch.arange(num, device=pts.device)[None] < counts[:, None]
+            flat = pts[keep]
+    if flat.shape[1] == 3:
+        flat = torch.cat([flat, flat.new_zeros(flat.shape[0], 1)], 1)
+    starts = torch.cumsum(counts, 0) - counts
+    num_max = int(counts.max()) if counts.numel() else 0
+    if not batched:
+        num_max = int(flat.shape[0])
+    return flat, starts, counts, num_max
+
+
+def _check_points(pts: Tensor, name: str) -> Tensor:
+    if pts.ndim != 2 or pts.shape[1] not in (3, 4):
+        raise ValueError(f"Invalid shape for {name}, expected Nx4 (x, y, z, intensity). Got {tuple(pts.shape)}")
+    if not pts.is_floating_point():
+        raise TypeError(f"{name} must be floating point, got {pts.dtype}")
+    return pts
+
+
+def _flatten_beam_ids(
+    beam_ids: Tensor | np.ndarray | Sequence[Tensor | np.ndarray],
+    counts: Tensor,
+    num_max: int,
+    batched: bool,
+    device: torch.device,
+) -> Tensor:
+    if isinstance(beam_ids, (list, tuple)):
+        if not batched or len(beam_ids) != counts.shape[0]:
+            raise ValueError(f"beam_ids must be a list of one (N_b,) array per sweep ({int(counts.shape[0])})")
+        parts = [_check_ids(as_tensor(v, f"beam_ids[{i}]"), f"beam_ids[{i}]", int(n)) for i, (v, n) in
+                 enumerate(zip(beam_ids, counts.tolist()))]  # fmt: skip
+        return torch.cat(parts).to(device) if parts else torch.zeros(0, dtype=torch.int64, device=device)
+    ids = as_tensor(beam_ids, "beam_ids")
+    if not batched:
+        return _check_ids(ids, "beam_ids", int(counts[0])).to(device)
+    if ids.ndim != 2 or ids.shape[0] != counts.shape[0] or ids.shape[1] < num_max:
+        raise ValueError(
+            f"Invalid shape for beam_ids, expected ({int(counts.shape[0])}, N) like points. Got {tuple(ids.shape)}"
+        )
+    _check_ids(ids[0], "beam_ids", int(ids.shape[1]))
+    keep = torch.arange(ids.shape[1], device=ids.device)[None] < counts.to(ids.device)[:, None]
+    return ids[keep].to(device=device, dtype=torch.int64)
+
+
+def _check_ids(ids: Tensor, name: str, num: int) -> Tensor:
+    if ids.shape != (num,):
+        raise ValueError(f"Invalid shape for {name}, expected ({num},). Got {tuple(ids.shape)}")
+    if ids.is_floating_point() or ids.is_complex() or ids.dtype == torch.bool:
+        raise TypeError(f"{name} must be an integer tensor, got {ids.dtype}")
+    return ids.to(torch.int64)
+
+
+def _pad_pixels(pixel: Tensor, counts: Tensor, num_max: int) -> Tensor:
+    batch = int(counts.shape[0])
+    out = torch.full((batch, num_max, 2), -1, dtype=torch.int64, device=pixel.device)
+    keep = torch.arange(num_max, device=pixel.device)[None] < counts[:, None]
+    out[keep] = pixel
+    return out

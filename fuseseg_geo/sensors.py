@@ -6,6 +6,10 @@ Convention:
     ``z = h_b + rho * tan(incl_b)``. The height matters: the HDL-64E's lasers sit 0.12-0.21 m above the origin, so
     ``atan2(z, rho)`` alone spreads 1-2.4 degrees within one beam near the sensor and mixes neighbouring beams.
     A point belongs to the beam minimising ``|incl_b - atan2(z - h_b, rho)|``.
+
+    Rows and rings: the table lists beams top to bottom (row 0 = top beam, as in a range image); ``rings[row]`` is
+    the sensor's own ring number of that row, for sensors whose point clouds carry a ring column in another order
+    (nuScenes' HDL-32E numbers its rings from the bottom). Without ``rings`` the ring number is the row.
 """
 
 from __future__ import annotations
@@ -57,6 +61,8 @@ class SensorSpec:
         name: human-readable sensor name.
         inclinations_deg: ``(num_beams,)`` beam inclinations in degrees, strictly decreasing (top beam first).
         heights_m: ``(num_beams,)`` height of each beam's origin above the sensor origin, in metres.
+        rings: ``(num_beams,)`` the sensor's ring number of each row (a permutation of ``0 .. num_beams - 1``), or
+            None when ring numbers are rows.
 
     Example:
         >>> spec = SensorSpec.hdl64e()
@@ -67,6 +73,7 @@ class SensorSpec:
     name: str
     inclinations_deg: tuple[float, ...]
     heights_m: tuple[float, ...]
+    rings: tuple[int, ...] | None = None
 
     def __post_init__(self) -> None:
         incl = np.asarray(self.inclinations_deg, dtype=np.float64)
@@ -81,10 +88,26 @@ class SensorSpec:
             raise ValueError(f"SensorSpec {self.name!r}: inclinations_deg must be strictly decreasing (top beam first)")
         object.__setattr__(self, "inclinations_deg", tuple(float(v) for v in incl))
         object.__setattr__(self, "heights_m", tuple(float(v) for v in heights))
+        if self.rings is not None:
+            rings = tuple(int(r) for r in self.rings)
+            if sorted(rings) != list(range(incl.size)):
+                raise ValueError(
+                    f"SensorSpec {self.name!r}: rings must be a permutation of 0..{incl.size - 1} (one ring number "
+                    f"per row), got {list(self.rings)}"
+                )
+            object.__setattr__(self, "rings", None if rings == tuple(range(incl.size)) else rings)
 
     @property
     def num_beams(self) -> int:
         return len(self.inclinations_deg)
+
+    def ring_to_row(self) -> Tensor:
+        """``(num_beams,)`` int64: the range-image row of each ring number (the inverse of ``rings``)."""
+        if self.rings is None:
+            return torch.arange(self.num_beams, dtype=torch.int64)
+        rows = torch.empty(self.num_beams, dtype=torch.int64)
+        rows[torch.tensor(self.rings)] = torch.arange(self.num_beams)
+        return rows
 
     # ----------------------------------------------------------------------------------------------- presets
     @classmethod
@@ -125,6 +148,18 @@ class SensorSpec:
         """
         return cls("Ouster OS1-64", _OS1_64_ALTITUDES, (0.0,) * len(_OS1_64_ALTITUDES))
 
+    @classmethod
+    def nuscenes(cls) -> SensorSpec:
+        """nuScenes' LIDAR_TOP, a Velodyne HDL-32E: 32 beams from +10.67 to -30.67 deg in 4/3 deg steps
+        (HDL-32E User's Manual, vertical angles), heights zero (one origin).
+
+        nuScenes' ring column numbers the beams from the *bottom* (ring 0 is -30.67 deg): ``rings`` maps row 0 (top)
+        to ring 31. On the bundled nuScenes sweep the median elevation of every ring lies within 0.1 deg of its
+        table row (see tests/geo/test_sensors.py).
+        """
+        incl = tuple(round(10.0 + 2.0 / 3.0 - k * 4.0 / 3.0, 4) for k in range(32))
+        return cls("Velodyne HDL-32E (nuScenes)", incl, (0.0,) * 32, tuple(range(31, -1, -1)))
+
     # --------------------------------------------------------------------------------------------- fitting
     @classmethod
     def fit(
@@ -133,28 +168,39 @@ class SensorSpec:
         beam_ids: Tensor | np.ndarray,
         name: str = "fitted",
         num_beams: int | None = None,
+        fit_heights: bool = True,
     ) -> SensorSpec:
-        r"""Fit a beam table from a sweep whose beam ids are known (e.g. from the scan order).
+        r"""Fit a beam table from a sweep whose beam ids are known (from the scan order, or a ring column).
 
+        The fitted rows are the beams sorted top to bottom; when the ids are not already in that order (a ring
+        column numbered from the bottom, or in firing order) the table records them as ``rings``.
         Per beam, least squares of ``z = h_b + rho * tan(incl_b)``, then one refit on the points whose residual
         is below three median absolute residuals (+2 cm), which removes the few returns that the scan-order rule
         attributes to a neighbouring beam at its start or end.
 
         Args:
             points: :math:`(N, C)`, :math:`C \ge 3`, columns x, y, z.
-            beam_ids: :math:`(N,)` integer beam ids in ``[0, num_beams)``.
+            beam_ids: :math:`(N,)` integer beam (ring) ids in ``[0, num_beams)``.
             name: the name of the fitted sensor.
             num_beams: number of beams; defaults to ``max(beam_ids) + 1``.
+            fit_heights: fit each beam's height; False gives zero heights and the median elevation as the
+                inclination, for sensors whose beams share one origin or sweeps where a beam sees little else than
+                flat ground at one distance (nuScenes' lower beams), which leaves height and inclination unresolved.
 
         Raises:
-            ValueError: a beam has fewer than 2 finite points, or the fitted inclinations are not decreasing.
+            ValueError: ids outside ``[0, num_beams)``, a beam with fewer than 2 finite points, or two beams with
+                the same fitted inclination.
         """
         # Lists are welcome here (a table typed by hand): numpy_xyz itself takes tensors and arrays only.
         xyz = numpy_xyz(points if isinstance(points, (Tensor, np.ndarray)) else np.asarray(points))
         ids = beam_ids.detach().cpu().numpy() if isinstance(beam_ids, Tensor) else np.asarray(beam_ids)
         if ids.shape != (xyz.shape[0],):
             raise ValueError(f"Invalid shape for beam_ids, expected ({xyz.shape[0]},). Got {ids.shape}")
+        if ids.dtype.kind not in "iu":
+            raise TypeError(f"beam_ids must be integers, got dtype {ids.dtype}")
         num_beams = int(ids.max()) + 1 if num_beams is None and ids.size else (num_beams or 0)
+        if ids.size and (ids.min() < 0 or ids.max() >= num_beams):
+            raise ValueError(f"beam_ids must lie in [0, {num_beams}), got values {int(ids.min())}..{int(ids.max())}")
         rho = np.hypot(xyz[:, 0], xyz[:, 1])
         finite = np.isfinite(xyz).all(1) & (rho > 0)
         incl, heights = [], []
@@ -162,6 +208,10 @@ class SensorSpec:
             sel = finite & (ids == b)
             if sel.sum() < 2:
                 raise ValueError(f"beam {b} has {int(sel.sum())} finite points; at least 2 are needed to fit it")
+            if not fit_heights:
+                heights.append(0.0)
+                incl.append(float(np.degrees(np.median(np.arctan2(xyz[sel, 2], rho[sel])))))
+                continue
             design = np.stack([np.ones(sel.sum()), rho[sel]], 1)
             coef = np.linalg.lstsq(design, xyz[sel, 2], rcond=None)[0]
             resid = np.abs(xyz[sel, 2] - design @ coef)
@@ -170,7 +220,13 @@ class SensorSpec:
                 coef = np.linalg.lstsq(design[keep], xyz[sel, 2][keep], rcond=None)[0]
             heights.append(float(coef[0]))
             incl.append(float(np.degrees(np.arctan(coef[1]))))
-        return cls(name, tuple(incl), tuple(heights))
+        order = np.argsort(-np.asarray(incl), kind="stable")  # rows top to bottom
+        return cls(
+            name,
+            tuple(incl[i] for i in order),
+            tuple(heights[i] for i in order),
+            tuple(int(i) for i in order),
+        )
 
     def assign_beams(self, points: Tensor | np.ndarray) -> Tensor | np.ndarray:
         r"""Beam id of every point from the table (for points that carry no scan order).

@@ -3,6 +3,7 @@ import pytest
 import torch
 
 from fuseseg_geo import beam_ids_from_scan_order, median_beam_elevations
+from fuseseg_geo.beams import scan_order_beam_ids
 
 
 def _turns(num_beams: int, per_beam: int, jitter: float = 0.0, seed: int = 0) -> np.ndarray:
@@ -67,3 +68,32 @@ class TestBeamIdsFromScanOrder:
     def test_bad_type(self):
         with pytest.raises(TypeError, match="points"):
             beam_ids_from_scan_order([[0.0, 0.0, 0.0]])
+
+
+class TestNoReturnPoints:
+    def test_zero_points_open_no_beam(self):
+        points = _turns(3, 200)
+        holes = [5, 199, 200, 333, 599]  # 199 | 200 straddle the start of beam 1
+        points[holes] = 0.0  # (0, 0, 0): "no return"
+        ids = beam_ids_from_scan_order(points)
+        keep = np.setdiff1d(np.arange(600), holes)
+        np.testing.assert_array_equal(ids[keep], np.repeat(np.arange(3), 200)[keep])
+        assert ids.max() == 2
+
+    def test_kitti_sweep_with_no_returns_keeps_64_beams(self, frames):
+        points = frames["000001"].points.copy()
+        holes = np.random.default_rng(0).choice(len(points), 10, replace=False)
+        expected = beam_ids_from_scan_order(points)
+        points[holes, :3] = 0.0
+        ids = beam_ids_from_scan_order(points)
+        assert ids.max() + 1 == 64
+        keep = np.setdiff1d(np.arange(len(points)), holes)
+        np.testing.assert_array_equal(ids[keep], expected[keep])
+
+    def test_concatenated_sweeps_count_from_zero_each(self, frames):
+        a, b = frames["000000"].points, frames["000001"].points
+        both = np.concatenate([a, b])
+        azimuth = torch.from_numpy(np.arctan2(both[:, 1], both[:, 0]).astype(np.float64))
+        ids = scan_order_beam_ids(azimuth, torch.ones(len(both), dtype=torch.bool), torch.tensor([0, len(a)]))
+        np.testing.assert_array_equal(ids[: len(a)].numpy(), beam_ids_from_scan_order(a))
+        np.testing.assert_array_equal(ids[len(a) :].numpy(), beam_ids_from_scan_order(b))

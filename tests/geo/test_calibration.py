@@ -138,3 +138,24 @@ class TestFiles:
     def test_bad_image_size(self, frame):
         with pytest.raises(ValueError, match="image_size"):
             frame.calibration.correspondences(frame.range_image, (375,))
+
+
+def test_an_image_passed_as_calibration(tmp_path):
+    import cv2
+
+    path = tmp_path / "000000.png"
+    cv2.imwrite(str(path), np.full((16, 16, 3), 255, np.uint8))
+    with pytest.raises(ValueError, match=r"000000.png: not a text calibration file"):
+        LidarCameraCalibration.from_kitti_object(path)
+
+
+def test_the_calibration_makes_a_camera(frame):
+    camera = frame.calibration.camera((375, 1242))
+    # P2 = K [I | t]: the camera's intrinsics are P2's left 3 x 3, its extrinsic adds the baseline t
+    torch.testing.assert_close(camera.intrinsics, frame.calibration.p_rect[:, :3])
+    np.testing.assert_allclose(
+        (camera.intrinsics @ camera.lidar_to_camera[:3]).numpy(),
+        frame.calibration.projection.numpy(),
+        rtol=1e-10,
+        atol=1e-8,
+    )

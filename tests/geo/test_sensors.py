@@ -88,7 +88,7 @@ class TestSqueezeSegNpyFrames:
         assert frame.shape == (64, 512, 6)
         rows, cols = np.nonzero(frame[..., 4] > 0)
         points = frame[rows, cols][:, [0, 1, 2, 3]]
-        image = RangeProjector(64, 512, beam_source="table")(points)
+        image = RangeProjector(64, 512, sensor=SensorSpec.hdl64e(), beam_source="table")(points)
         back_in_place = (image.pixel == torch.from_numpy(np.stack([rows, cols], 1))).all(1)
         assert back_in_place.float().mean() >= 0.999
         # and the projected channels equal the file's own (x, y, z, range, intensity) where the pixel is kept
@@ -96,3 +96,39 @@ class TestSqueezeSegNpyFrames:
         expected = torch.from_numpy(frame[rows, cols][:, [0, 1, 2, 4, 3]]).T
         got = image.data[:, torch.from_numpy(rows), torch.from_numpy(cols)]
         torch.testing.assert_close(got[:, kept], expected[:, kept], atol=2e-3, rtol=1e-4)
+
+
+class TestRings:
+    def test_nuscenes_preset(self, nuscenes):
+        spec = SensorSpec.nuscenes()
+        assert spec.num_beams == 32 and spec.inclinations_deg[0] == pytest.approx(10.67, abs=0.01)
+        assert spec.inclinations_deg[-1] == pytest.approx(-30.67, abs=0.01)
+        assert spec.rings == tuple(range(31, -1, -1)) and spec.ring_to_row().tolist() == list(range(31, -1, -1))
+        # each ring's median elevation sits on its table row
+        elevation = np.degrees(
+            np.arctan2(nuscenes.points[:, 2], np.hypot(nuscenes.points[:, 0], nuscenes.points[:, 1]))
+        )
+        medians = np.array([np.median(elevation[nuscenes.ring == spec.rings[row]]) for row in range(32)])
+        np.testing.assert_allclose(medians, spec.inclinations_deg, atol=0.1)
+
+    def test_fit_from_a_ring_column_orders_rows_top_down(self, nuscenes, opencalib):
+        fitted = SensorSpec.fit(nuscenes.points, nuscenes.ring, name="nuscenes", fit_heights=False)
+        assert fitted.rings == tuple(range(31, -1, -1)) and set(fitted.heights_m) == {0.0}
+        np.testing.assert_allclose(fitted.inclinations_deg, SensorSpec.nuscenes().inclinations_deg, atol=0.1)
+        cloud = opencalib.cloud
+        points = np.stack([cloud["x"], cloud["y"], cloud["z"]], 1)
+        table = SensorSpec.fit(points, cloud["ring"].astype(np.int64))
+        assert np.all(np.diff(table.inclinations_deg) < 0) and sorted(table.rings) == list(range(64))
+        elevation = np.degrees(np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1])))
+        medians = np.array([np.median(elevation[cloud["ring"] == r]) for r in table.rings])
+        assert np.all(np.diff(medians) < 0)  # the rows' rings go top to bottom
+
+    def test_invalid_rings(self):
+        with pytest.raises(ValueError, match="permutation"):
+            SensorSpec("x", (1.0, 0.0), (0.0, 0.0), (0, 0))
+        assert SensorSpec("x", (1.0, 0.0), (0.0, 0.0), (0, 1)).rings is None  # identity is no mapping
+        points = np.random.default_rng(0).normal(size=(10, 3))
+        with pytest.raises(ValueError, match=r"beam_ids must lie in \[0, 2\)"):
+            SensorSpec.fit(points, np.array([0] * 5 + [1] * 4 + [-1]), num_beams=2)
+        with pytest.raises(TypeError, match="integers"):
+            SensorSpec.fit(points, np.zeros(10))
