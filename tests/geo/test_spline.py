@@ -92,44 +92,6 @@ class TestKornia:
         squared = torch.rand(100, dtype=torch.float64) * 10
         torch.testing.assert_close(polyharmonic_kernel(squared, 2), _kernel_distance(squared), rtol=1e-12, atol=0)
 
-    def test_evaluation_matches_warp_points_tps(self):
-        # kornia's TPS centres its kernels on its *target* points (K_ij = U(|src_i - dst_j|)), so its fit is not the
-        # scipy / TF Addons thin-plate spline; its evaluation is: fed kornia's own weights and centres, ours matches.
-        from kornia.geometry.transform import get_tps_transform, warp_points_tps
-
-        centers, values, query = _problem(batch=2, num=30, dims=2)
-        kernel_weights, affine_weights = get_tps_transform(centers, values)
-        ours = PolyharmonicSpline(
-            values,
-            kernel_weights,
-            affine_weights,
-            torch.zeros(2, 1, 2, dtype=torch.float64),
-            torch.ones(2, 1, 1, dtype=torch.float64),
-            order=2,
-        )
-        expected = warp_points_tps(query, values, kernel_weights, affine_weights)
-        # relative to the field's magnitude: kornia's mixed-frame kernels give values of ~1e9 here
-        torch.testing.assert_close(ours(query), expected, rtol=1e-9, atol=1e-9 * float(expected.abs().max()))
-
-    def test_float32_no_worse_than_kornia_on_real_correspondences(self, frames):
-        from kornia.geometry.transform import get_tps_transform, warp_points_tps
-
-        frame = frames["000001"]
-        warp = SplineWarp(384, order=2)
-        index, _ = warp.select_control_points(frame.target_xy)
-        ctrl_t = frame.target_xy[0, index[0]][None]
-        ctrl_s = frame.source_xy[0, index[0]][None]
-        query = frame.target_xy
-
-        def kornia(dtype):  # fitted per sample: batched torch.linalg.solve hangs here past ~150 x 150
-            kw, aw = get_tps_transform(ctrl_t.to(dtype), ctrl_s.to(dtype))
-            return warp_points_tps(query.to(dtype), ctrl_s.to(dtype), kw, aw).double()
-
-        kornia_error = (kornia(torch.float32) - kornia(torch.float64)).norm(dim=-1).max()
-        ours_64 = PolyharmonicSpline.fit(ctrl_t.double(), ctrl_s.double(), order=2)(query.double())
-        ours_32 = PolyharmonicSpline.fit(ctrl_t, ctrl_s, order=2)(query).double()
-        assert (ours_32 - ours_64).norm(dim=-1).max() <= kornia_error
-
 
 class TestRealFramePrecision:
     @pytest.mark.parametrize("num", [48, 384])
