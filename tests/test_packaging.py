@@ -62,8 +62,8 @@ def _key(name: str) -> str:
 
 
 def _build(project: Path, out: Path) -> Path:
-    cmd = [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(out), str(project)]
-    subprocess.run(cmd, check=True)
+    flags = ["-q", "--no-deps", "--no-build-isolation", "-w", str(out)]
+    subprocess.run([sys.executable, "-m", "pip", "wheel", *flags, str(project)], check=True)
     (wheel,) = out.glob("*.whl")
     return wheel
 
