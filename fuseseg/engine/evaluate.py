@@ -86,6 +86,11 @@ def evaluate_model(
             start = time.perf_counter()
             with amp_context(amp, device):
                 logits = model(**inputs)
+            if not bool(torch.isfinite(logits).all()):  # argmax would call every pixel class 0: a silent score
+                names = batch.get("name", [])
+                raise ValueError(
+                    f"the model's output holds NaN / infinite values on frames {list(names)[:4]}; no score computed"
+                )
             pred = logits.argmax(1).cpu()
             seconds += time.perf_counter() - start
             labels, mask = batch["labels"], batch["mask"]

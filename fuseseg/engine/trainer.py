@@ -69,7 +69,7 @@ from fuseseg.engine.modeling import (
     seed_everything,
     set_deterministic,
 )
-from fuseseg.engine.run_folder import RunFolderError, RunLock, check_run_folder, clear_run
+from fuseseg.engine.run_folder import RUN_FILES, RunFolderError, RunLock, check_run_folder, clear_run
 
 __all__ = ["EPOCH_FIELDS", "RESUME_FREE_KEYS", "TrainResult", "Trainer", "TrainingError", "changed_keys"]
 
@@ -286,7 +286,14 @@ class Trainer:
             info = self._lock.took_over
             print(f"fuseseg: {self.out_dir}: took over the lock of process {info.get('pid')} (no longer running)",
                   file=sys.stderr)  # fmt: skip
-        for path in clean_stale_temporaries(self.out_dir):
+        # Holding the lock, no other process writes here: any temporary file of a run file is a leftover (also
+        # one named by an older version, without its writer's pid).
+        leftovers = set(clean_stale_temporaries(self.out_dir))
+        for name in RUN_FILES:
+            for path in self.out_dir.glob(f".{name}.*.tmp"):
+                path.unlink(missing_ok=True)
+                leftovers.add(path)
+        for path in sorted(leftovers):
             print(f"fuseseg: removed {path} (left by an interrupted write)", file=sys.stderr)
         if overwrite:
             removed = clear_run(self.out_dir)

@@ -141,3 +141,15 @@ def test_a_damaged_log_line_is_named(tiny_config: Path, stopped_run: Path, capsy
     capsys.readouterr()
     assert main(_train(tiny_config, "--resume", "--set", "train.steps=4")) == 2
     assert f"{log}: line 2 is damaged" in capsys.readouterr().err
+
+
+def test_a_leftover_temporary_checkpoint_is_removed_on_resume(
+    tiny_config: Path, stopped_run: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Also one named without its writer's pid (by an older version): the run's lock says nobody else writes."""
+    old = stopped_run / ".last.pt.k2j4_x9q.tmp"
+    old.write_bytes(b"\0" * 1000)
+    capsys.readouterr()
+    assert main(_train(tiny_config, "--resume", "--set", "train.steps=4")) == 0
+    assert f"removed {old} (left by an interrupted write)" in capsys.readouterr().err
+    assert not [p.name for p in stopped_run.iterdir() if p.name.endswith(".tmp")]

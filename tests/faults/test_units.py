@@ -156,3 +156,22 @@ def test_the_bundled_frames_pass_and_degenerate_calibrations_do_not() -> None:
         check_frame(image[:, ::2, ::2], calib, "img.png", "calib.txt")
     with pytest.raises(ValueError, match=f"image is {h} x {w} .* but the calibration states 376 x 1241"):
         check_frame(image, calib, "img.png", "calib.txt", expected_size=(376, 1241))
+
+
+def test_non_finite_predictions_are_an_error_not_a_score(tiny_config: Path) -> None:
+    from fuseseg.config import load_config
+    from fuseseg.engine.data import build_dataset
+    from fuseseg.engine.evaluate import evaluate_model
+
+    class Broken(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.w = torch.nn.Parameter(torch.ones(()))
+
+        def forward(self, range_image: torch.Tensor, **_: object) -> torch.Tensor:
+            b, _, h, w = range_image.shape
+            return torch.full((b, 4, h, w), math.nan) * self.w
+
+    data = build_dataset(load_config(tiny_config).data, "val", train=False)
+    with pytest.raises(ValueError, match="NaN / infinite values on frames"):
+        evaluate_model(Broken(), data, batch_size=2)
