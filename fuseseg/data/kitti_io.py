@@ -54,8 +54,8 @@ def read_velodyne(path: str | Path) -> Tensor:
             f"{path}: {size} bytes is not a multiple of {_POINT_BYTES}; expected rows of float32 "
             f"(x, y, z, reflectance), {_POINT_BYTES} bytes each (the file is truncated or not a KITTI sweep)"
         )
-    points = np.fromfile(path, dtype="<f4").reshape(-1, 4)
-    return torch.from_numpy(points.copy())
+    points = np.fromfile(path, dtype="<f4").reshape(-1, 4)  # a fresh, writable array: no copy needed
+    return torch.from_numpy(points)
 
 
 def read_image(path: str | Path) -> Tensor:
@@ -75,7 +75,7 @@ def read_image(path: str | Path) -> Tensor:
         shape = f"{bgr.shape} {bgr.dtype}"
         raise ValueError(f"{path}: expected an 8-bit 3-channel colour image, got an array of {shape}")
     rgb = np.ascontiguousarray(bgr[:, :, ::-1].transpose(2, 0, 1))  # OpenCV decodes BGR, H x W x 3
-    return torch.from_numpy(rgb).to(torch.float32).div_(255.0)
+    return torch.from_numpy(rgb).div(255.0)  # uint8 / float -> float32 in one pass (no float copy to divide)
 
 
 def check_image_size(

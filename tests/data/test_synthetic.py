@@ -17,8 +17,8 @@ from fuseseg.data.synthetic.materials import Material
 from fuseseg.data.synthetic.objects import Part
 from fuseseg.data.synthetic.primitives import Box, GroundPlane
 from fuseseg.data.synthetic.probe import knn_accuracy, person_features
-from fuseseg.data.synthetic.raycast import LidarConfig, scan
-from fuseseg.data.synthetic.render import Camera, camera_visibility
+from fuseseg.data.synthetic.raycast import LidarConfig, hits_by_part, scan
+from fuseseg.data.synthetic.render import Camera, _pixel_geometry, camera_visibility, footprints, render
 from fuseseg.data.synthetic.scene import Scene
 from fuseseg_geo import LidarCameraCalibration, SensorSpec, beam_ids_from_scan_order
 
@@ -294,3 +294,34 @@ def test_colour_separates_the_person_kinds_that_the_lidar_cannot() -> None:
     ped_or_mannequin = confusion[np.ix_([0, 2], [0, 2])]
     assert np.trace(ped_or_mannequin) / ped_or_mannequin.sum() < 0.65
     assert lidar_acc < 0.6 and colour_acc > 0.9, (lidar_acc, colour_acc)
+
+
+class TestShortcuts:
+    """The per-frame shortcuts give the answers of the plain computations."""
+
+    def test_hits_by_part_are_the_per_part_passes(self) -> None:
+        part = np.random.default_rng(0).integers(-1, 180, 50_000)
+        expected = [(int(p), np.flatnonzero(part == p)) for p in np.unique(part[part >= 0])]
+        got = hits_by_part(part)
+        assert [p for p, _ in got] == [p for p, _ in expected]
+        assert all(np.array_equal(a, b) for (_, a), (_, b) in zip(got, expected))
+        assert hits_by_part(np.full(5, -1)) == [] and hits_by_part(np.zeros(0, dtype=np.int64)) == []
+        wide = np.array([40_000, -1, 3, 40_000])  # ids past 16 bits sort as int64
+        assert [(p, s.tolist()) for p, s in hits_by_part(wide)] == [(3, [2]), (40_000, [0, 3])]
+
+    def test_shared_footprints_and_cached_rays_change_nothing(self, data: SyntheticScenes) -> None:
+        frame = data.frame(1)
+        scene, camera = frame.scene, data.camera
+        boxes = footprints(camera, scene.parts)
+        assert boxes == [camera.footprint(part) for part in scene.parts]
+        cfg = data.config
+        rng = lambda: np.random.default_rng(5)  # noqa: E731
+        alone = render(scene, camera, rng(), data.render_scale, cfg.image_noise)
+        np.testing.assert_array_equal(render(scene, camera, rng(), data.render_scale, cfg.image_noise, boxes), alone)
+        directions = camera.pixel_rays(data.render_scale)
+        np.testing.assert_array_equal(_pixel_geometry(camera, data.render_scale)[0], directions)
+        surface, measured = frame.sweep.surface, frame.sweep.points[:, :3]
+        np.testing.assert_array_equal(
+            camera_visibility(scene, camera, surface, measured, boxes=boxes),
+            camera_visibility(scene, camera, surface, measured),
+        )

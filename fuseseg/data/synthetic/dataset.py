@@ -21,7 +21,7 @@ from torch.utils.data import Dataset
 
 from fuseseg.data.sample import Sample, build_sample
 from fuseseg.data.synthetic.raycast import LidarConfig, LidarSweep, scan
-from fuseseg.data.synthetic.render import Camera, camera_visibility, render
+from fuseseg.data.synthetic.render import Camera, camera_visibility, footprints, render
 from fuseseg.data.synthetic.scene import Scene, SceneConfig, sample_scene
 from fuseseg_geo import LidarCameraCalibration, RangeProjector, SensorSpec
 
@@ -172,8 +172,9 @@ class SyntheticScenes(Dataset[Sample]):
         scene = sample_scene(np.random.default_rng(scene_seq), cfg.scene)
         sweep = scan(scene, self.sensor.inclinations_deg, self.sensor.heights_m, np.random.default_rng(lidar_seq),
                      cfg.lidar)  # fmt: skip
-        image = render(scene, self.camera, np.random.default_rng(camera_seq), self.render_scale, cfg.image_noise)
-        visible = camera_visibility(scene, self.camera, sweep.surface, sweep.points[:, :3])
+        boxes = footprints(self.camera, scene.parts)  # the parts' image rectangles, for both camera passes
+        image = render(scene, self.camera, np.random.default_rng(camera_seq), self.render_scale, cfg.image_noise, boxes)
+        visible = camera_visibility(scene, self.camera, sweep.surface, sweep.points[:, :3], boxes=boxes)
         return SyntheticFrame(scene, sweep, image, visible, self.camera)
 
     def __getitem__(self, index: int) -> Sample:

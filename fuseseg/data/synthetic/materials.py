@@ -66,7 +66,9 @@ class Material:
 def _noise(points: np.ndarray, scale: float, phase: float) -> np.ndarray:
     """``(R,)`` smooth pseudo-noise in [-1, 1] of ``(R, 3)`` points: a mean of four oriented sinusoids."""
     arg = linear(points, _NOISE_FREQ / max(scale, 1e-6)) + phase * np.arange(1, 5)
-    return np.sin(arg).mean(axis=1)
+    waves = np.sin(arg, out=arg)
+    # The mean by columns, in the order mean(axis=1) adds them: a reduction over a length-4 axis is slow.
+    return (((waves[:, 0] + waves[:, 1]) + waves[:, 2]) + waves[:, 3]) / 4
 
 
 def _road_layout(material: Material, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -21,7 +21,7 @@ from fuseseg.data.synthetic.materials import reflectance
 from fuseseg.data.synthetic.objects import Part
 from fuseseg.data.synthetic.scene import Scene
 
-__all__ = ["LidarConfig", "LidarSweep", "cast", "scan"]
+__all__ = ["LidarConfig", "LidarSweep", "cast", "hits_by_part", "scan"]
 
 
 def cast(
@@ -53,6 +53,20 @@ def cast(
             hit = idx[closer]
             t_best[hit], part_best[hit] = t[closer], p
     return t_best, part_best
+
+
+def hits_by_part(part: np.ndarray) -> list[tuple[int, np.ndarray]]:
+    """``(p, indices)`` for every part ``p >= 0`` in ``part`` ``(R,)``, ascending, with its rays' ascending indices.
+
+    The same groups as ``np.flatnonzero(part == p)`` for each ``p`` in ``np.unique(part)``, from one stable sort
+    (by radix on 16-bit ids) instead of one full pass per part: a frame hits 100-200 parts.
+    """
+    keys = part.astype(np.int16) if part.size and part.min() >= -(2**15) and part.max() < 2**15 else part
+    order = np.argsort(keys, kind="stable")
+    ordered = part[order]
+    cuts = np.flatnonzero(ordered[1:] != ordered[:-1]) + 1
+    starts, ends = np.concatenate([[0], cuts]), np.concatenate([cuts, [ordered.size]])
+    return [(int(ordered[a]), order[a:b]) for a, b in zip(starts.tolist(), ends.tolist()) if a < b and ordered[a] >= 0]
 
 
 @dataclass(frozen=True)
@@ -161,8 +175,7 @@ def scan(
     cosine = np.empty(hit.size)
     refl = np.empty(hit.size)
     drop_p = np.full(hit.size, cfg.dropout)
-    for p in np.unique(part):  # per part hit, not per ray
-        sel = np.flatnonzero(part == p)
+    for p, sel in hits_by_part(part):  # per part hit, not per ray
         material = scene.parts[p].material
         normal = scene.parts[p].shape.normal(surface[sel])
         cosine[sel] = np.abs((normal * directions[hit[sel]]).sum(axis=1))

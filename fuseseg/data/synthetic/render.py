@@ -22,10 +22,10 @@ import numpy as np
 from fuseseg.data.synthetic.materials import albedo
 from fuseseg.data.synthetic.objects import Part
 from fuseseg.data.synthetic.primitives import linear
-from fuseseg.data.synthetic.raycast import cast
+from fuseseg.data.synthetic.raycast import cast, hits_by_part
 from fuseseg.data.synthetic.scene import Scene
 
-__all__ = ["Camera", "camera_visibility", "render"]
+__all__ = ["Camera", "camera_visibility", "footprints", "render"]
 
 _NEAR = 0.1  # metres; parts entirely nearer than this to the image plane (or behind it) are not seen
 _SKY_HORIZON = np.array([0.78, 0.84, 0.90])
@@ -100,12 +100,18 @@ def _scaled(size: tuple[int, int], scale: float) -> tuple[int, int]:
     return max(1, round(size[0] * scale)), max(1, round(size[1] * scale))
 
 
-def _grid_candidates(camera: Camera, parts: Sequence[Part], scale: float) -> list[np.ndarray | None]:
-    """Per part, the row-major indices of the resized image's pixels inside its footprint."""
+def footprints(camera: Camera, parts: Sequence[Part]) -> list[tuple[float, float, float, float] | None]:
+    """:meth:`Camera.footprint` of every part: :func:`render` and :func:`camera_visibility` of one frame share it."""
+    return [camera.footprint(part) for part in parts]
+
+
+def _grid_candidates(
+    camera: Camera, boxes: Sequence[tuple[float, float, float, float] | None], scale: float
+) -> list[np.ndarray | None]:
+    """Per part footprint, the row-major indices of the resized image's pixels inside it."""
     h, w = _scaled(camera.size, scale)
     out: list[np.ndarray | None] = []
-    for part in parts:
-        box = camera.footprint(part)
+    for box in boxes:
         if box is None:
             out.append(np.zeros(0, dtype=np.int64))
             continue
@@ -117,8 +123,36 @@ def _grid_candidates(camera: Camera, parts: Sequence[Part], scale: float) -> lis
     return out
 
 
+_GEOMETRY_CACHE: dict[tuple[bytes, tuple[int, int], float], tuple[np.ndarray, ...]] = {}
+
+
+def _pixel_geometry(camera: Camera, scale: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per pixel of the render (read-only, cached per camera and scale: every sample of a data set shares them):
+    ray directions ``(R, 3)``, unit directions ``(R, 3)``, direction lengths ``(R, 1)`` and the sky colour
+    ``(R, 3)``."""
+    key = (camera.projection.tobytes(), tuple(camera.size), float(scale))
+    if key not in _GEOMETRY_CACHE:
+        directions = camera.pixel_rays(scale)
+        length = np.linalg.norm(directions, axis=1, keepdims=True)
+        unit = directions / length
+        up = np.clip(unit[:, 2], 0.0, 1.0)[:, None] ** 0.5
+        sky = _SKY_HORIZON * (1.0 - up) + _SKY_ZENITH * up
+        for array in (directions, unit, length, sky):
+            array.flags.writeable = False
+        if len(_GEOMETRY_CACHE) >= 4:  # a few cameras / scales at most (10 MB each at half resolution)
+            _GEOMETRY_CACHE.pop(next(iter(_GEOMETRY_CACHE)))
+        _GEOMETRY_CACHE[key] = (directions, unit, length, sky)
+    directions, unit, length, sky = _GEOMETRY_CACHE[key]
+    return directions, unit, length, sky
+
+
 def render(
-    scene: Scene, camera: Camera, rng: np.random.Generator, scale: float = 0.5, noise: float = 0.01
+    scene: Scene,
+    camera: Camera,
+    rng: np.random.Generator,
+    scale: float = 0.5,
+    noise: float = 0.01,
+    boxes: Sequence[tuple[float, float, float, float] | None] | None = None,
 ) -> np.ndarray:
     """Render the camera image of ``scene``.
 
@@ -129,21 +163,19 @@ def render(
         scale: render at ``scale`` times the camera's resolution, then resize to it (bilinear); 1 renders every
             pixel. The models see the image through stride-8+ features, so 0.5 loses nothing they use.
         noise: standard deviation of the additive Gaussian pixel noise.
+        boxes: the parts' :func:`footprints` in ``camera``, if already computed.
 
     Returns:
         ``(H, W, 3)`` float32 RGB in [0, 1].
     """
     h, w = _scaled(camera.size, scale)
-    directions = camera.pixel_rays(scale)
+    directions, unit, length, sky = _pixel_geometry(camera, scale)
     origin = camera.center[None, :]
-    t, part = cast(scene.parts, origin, directions, _grid_candidates(camera, scene.parts, scale))
+    boxes = footprints(camera, scene.parts) if boxes is None else boxes
+    t, part = cast(scene.parts, origin, directions, _grid_candidates(camera, boxes, scale))
 
-    unit = directions / np.linalg.norm(directions, axis=1, keepdims=True)
-    up = np.clip(unit[:, 2], 0.0, 1.0)[:, None] ** 0.5
-    sky = _SKY_HORIZON * (1.0 - up) + _SKY_ZENITH * up
     color = sky.copy()
-    for p in np.unique(part[part >= 0]):
-        sel = np.flatnonzero(part == p)
+    for p, sel in hits_by_part(part):
         points = origin + t[sel, None] * directions[sel]
         normal = scene.parts[p].shape.normal(points)
         facing = np.sign(-(normal * unit[sel]).sum(axis=1, keepdims=True))  # light the side the camera sees
@@ -151,7 +183,7 @@ def render(
         diffuse = np.clip(linear(normal, scene.sun[None, :]), 0.0, None)
         ambient = 0.45 + 0.15 * normal[:, 2:3]  # the sky lights up-facing surfaces more
         lit = albedo(scene.parts[p].material, points) * (ambient + 0.7 * diffuse)
-        distance = t[sel, None] * np.linalg.norm(directions[sel], axis=1, keepdims=True)
+        distance = t[sel, None] * length[sel]
         haze = 1.0 - np.exp(-distance / 400.0)
         color[sel] = lit * (1.0 - haze) + _SKY_HORIZON * haze
     image = color.reshape(h, w, 3).astype(np.float32)
@@ -168,6 +200,7 @@ def camera_visibility(
     surface: np.ndarray,
     measured: np.ndarray | None = None,
     tolerance_m: float = 2e-3,
+    boxes: Sequence[tuple[float, float, float, float] | None] | None = None,
 ) -> np.ndarray:
     """True camera visibility of LiDAR returns.
 
@@ -185,6 +218,7 @@ def camera_visibility(
             ``LidarCameraCalibration.correspondences``, so among valid correspondences "not visible" means
             "occluded" and nothing else.
         tolerance_m: how much nearer than the point a hit may be and still count as the point itself.
+        boxes: the parts' :func:`footprints` in ``camera``, if already computed.
 
     Returns:
         ``(N,)`` bool.
@@ -198,8 +232,7 @@ def camera_visibility(
     directions = surface[idx] - origin  # t = 1 at the point
     uv_in = camera.project(surface[idx])[0]  # culling follows the ray, which ends at the true point
     candidates: list[np.ndarray | None] = []
-    for part in scene.parts:
-        box = camera.footprint(part)
+    for box in footprints(camera, scene.parts) if boxes is None else boxes:
         if box is None:
             candidates.append(np.zeros(0, dtype=np.int64))
         elif not np.isfinite(box[0]):
