@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 import torch
 
-__all__ = ["DEMO_VARIANTS", "run_demo"]
+__all__ = ["DEMO_VARIANTS", "quick_overrides", "run_demo"]
 
 DEMO_VARIANTS = ("sqseg", "fuseseg")
 # Fractions of the remaining budget: FuseSeg's step costs more than SqueezeSeg's (its MobileNetV2 branch).
@@ -41,7 +41,8 @@ def _say(text: str) -> None:
     print(text, flush=True)
 
 
-def _quick_overrides() -> list[str]:
+def quick_overrides() -> list[str]:
+    """``--set`` values of the ``demo`` preset's smoke size (``fuseseg demo --quick``): seconds, not results."""
     return [
         "data.synthetic_train_samples=4",
         "data.synthetic_val_samples=2",
@@ -139,7 +140,7 @@ def run_demo(out: str | Path = "demo_out", budget_min: float = 9.0, quick: bool 
         f"It finishes in under 10 minutes on 2 CPU cores (measured: 4.5 min on 2 shared cores; each training run is "
         f"capped so that the whole demo stays within {budget_min:g} min). Output: {out.resolve()}"
     )
-    overrides = [f"data.cache_dir={out / 'cache'}"] + (_quick_overrides() if quick else [])
+    overrides = [f"data.cache_dir={out / 'cache'}"] + (quick_overrides() if quick else [])
     base = load_config("demo", overrides)
     torch.set_num_threads(base.train.threads or torch.get_num_threads())
 

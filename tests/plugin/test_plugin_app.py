@@ -9,28 +9,22 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from fuseseg.cli import main
 from fuseseg.engine.checkpoint import load_checkpoint
+from fuseseg.engine.demo import quick_overrides
 from fuseseg_geo import samples
 
 HERE = Path(__file__).resolve().parent
 VARIANT = "my_fusion.models:TwoLevelFusion"
 KITTI = samples.kitti_object_root() / "training"
-TINY = {
-    "data": {
-        "synthetic_train_samples": 4,
-        "synthetic_val_samples": 2,
-        "synthetic_options": {"azimuth_steps": 256},
-        "range_width": 32,
-        "image_scale": 0.125,
-    },
-    # The model's own setting goes through model.options; the warp keys reach it because it takes them.
-    "model": {"variant": VARIANT, "num_control_points": 8, "warp_occlusion": "drop", "options": {"width": 8}},
-    "train": {"steps": 2, "batch_size": 2, "log_every": 1, "checkpoint_every": 2, "threads": 1, "progress": False},
-    "eval": {"batch_size": 2},
-}
+# The model's own setting goes through model.options; the warp keys reach it because it takes them.
+MODEL = [
+    "model.variant=" + VARIANT,
+    "model.num_control_points=8",
+    "model.warp_occlusion=drop",
+    "model.options={width: 8}",
+]
 
 
 @pytest.fixture
@@ -43,10 +37,10 @@ def test_own_model_through_the_app(
     user_path: None, tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     run = tmp_path / "run"
-    config = tmp_path / "mine.yaml"
-    config.write_text(yaml.safe_dump({**TINY, "train": {**TINY["train"], "out_dir": str(run)}}))
-
-    assert main(["train", "--config", str(config)]) == 0
+    # The demo preset switches SqueezeSeg's CRF off; this model has none, so the key goes back to its default
+    # (a changed key that the model does not take is an error, never silently unused).
+    sets = [*quick_overrides(), *MODEL, "model.crf=true", "train.progress=false", f"train.out_dir={run}"]
+    assert main(["train", "--config", "demo", *(arg for s in sets for arg in ("--set", s))]) == 0
     checkpoint = load_checkpoint(run / "last.pt")
     assert checkpoint["variant"] == VARIANT and checkpoint["step"] == 2
     assert checkpoint["config"]["model"]["options"] == {"width": 8}
