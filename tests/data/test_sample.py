@@ -46,6 +46,20 @@ class TestCollate:
         assert torch.equal(batch["image"][0, :, :6, :10], a["image"])
         assert torch.all(batch["image"][0, :, :, 10:] == 0) and torch.all(batch["image"][1, :, 5:] == 0)
 
+    def test_fusion_entries_are_padded_with_the_correspondences(self, fake_sample: FakeSample) -> None:
+        a, b = fake_sample(7, 3), fake_sample(4, 5)
+        batch = collate([a, b])
+        for key in ("corr_depth", "corr_range"):
+            assert batch[key].shape == (2, 5) and batch[key].dtype == torch.float32
+            assert torch.equal(batch[key][0, :3], a[key]) and torch.all(batch[key][0, 3:] == 0)
+        assert batch["focal_px"].shape == (2,) and batch["focal_px"].tolist() == [a["focal_px"], b["focal_px"]]
+
+    def test_correspondence_entries_of_different_lengths_are_an_error(self, fake_sample: FakeSample) -> None:
+        broken = dict(fake_sample(3, 4, name="odd"))
+        broken["corr_depth"] = broken["corr_depth"][:2]
+        with pytest.raises(ValueError, match=r"sample 1 \(odd\): its corr entries differ in length: .*'corr_depth': 2"):
+            collate([fake_sample(3, 4), broken])  # type: ignore[list-item]
+
     def test_model_keys_present(self, fake_sample: FakeSample) -> None:
         batch = collate([fake_sample(3, 2)])
         kwargs = {k: batch[k] for k in MODEL_INPUT_KEYS}
