@@ -83,12 +83,17 @@ def read_calibration(path: Path) -> Any:
 
     if not path.is_file():
         raise FileNotFoundError(f"calibration not found: {path}")
-    if path.name == "calib_cam_to_cam.txt":
-        velo = path.with_name("calib_velo_to_cam.txt")
-        if not velo.is_file():
-            raise FileNotFoundError(f"{path} is a KITTI raw calibration but {velo} is missing")
-        return LidarCameraCalibration.from_kitti_raw(path, velo, camera=2)
-    return LidarCameraCalibration.from_kitti_object(path)
+    try:
+        if path.name == "calib_cam_to_cam.txt":
+            velo = path.with_name("calib_velo_to_cam.txt")
+            if not velo.is_file():
+                raise FileNotFoundError(f"{path} is a KITTI raw calibration but {velo} is missing")
+            return LidarCameraCalibration.from_kitti_raw(path, velo, camera=2)
+        return LidarCameraCalibration.from_kitti_object(path)
+    except ValueError as error:  # e.g. a matrix with NaN entries: say which file
+        if str(path) in str(error):
+            raise
+        raise ValueError(f"{path}: {error}") from error
 
 
 def read_frame(frame: Frame, cfg: Config) -> dict[str, Any]:
@@ -114,7 +119,10 @@ def read_frame(frame: Frame, cfg: Config) -> dict[str, Any]:
     projector = range_projector(sensor_from_config(cfg.data.sensor), cfg.data.range_width, cfg.data.fov_deg,
                                 cfg.data.azimuth_origin_deg or 0.0)  # fmt: skip
     labels = torch.full((points.shape[0],), IGNORE_INDEX, dtype=torch.int64)
-    sample = build_sample(points, labels, image, calib, projector=projector, name=frame.stem)
+    try:
+        sample = build_sample(points, labels, image, calib, projector=projector, name=frame.stem)
+    except ValueError as error:  # e.g. a sweep not in scan order: say which file, as the data sets do
+        raise ValueError(f"{frame.velodyne}: {error}") from error
     return scale_sample_image(sample, cfg.data.image_scale)  # type: ignore[arg-type]
 
 

@@ -76,6 +76,17 @@ def mixed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, str
     f = _frame(root, "000008")
     f["image_2"].write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(range(256)) * 8)
     bad["000008"] = "cannot be decoded as an image"
+    f = _frame(root, "000009")
+    np.random.default_rng(0).permutation(np.fromfile(f["velodyne"], dtype=np.float32).reshape(-1, 4)).tofile(
+        f["velodyne"]
+    )
+    bad["000009"] = "points do not look like a sweep in scan order"
+    f = _frame(root, "000010")
+    text = f["calib"].read_text().splitlines()
+    f["calib"].write_text(
+        "\n".join(("P2: nan" + ln[ln.index(" ", 4) :]) if ln.startswith("P2:") else ln for ln in text)
+    )
+    bad["000010"] = "non-finite"
     return root, bad
 
 
@@ -114,10 +125,10 @@ def test_a_bad_single_frame_is_one_error_line(
 ) -> None:
     root, bad = mixed
     capsys.readouterr()
-    for name in ("000003", "000004", "000005"):
+    for name in ("000003", "000004", "000005", "000009", "000010"):
         assert main(["infer", *_single(root, name), "--out", str(tmp_path), *model]) == 2
         err = capsys.readouterr().err
-        assert err.count("\n") == 1 and bad[name] in err and str(root) in err
+        assert err.count("\n") == 1 and bad[name] in err and f"{root}/" in err and name in err, err
     assert not list(tmp_path.iterdir())
 
 
