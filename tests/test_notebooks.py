@@ -19,7 +19,7 @@ pytest.importorskip("nbclient")
 pytest.importorskip("ipykernel")
 
 ROOT = Path(__file__).resolve().parents[1]
-EXPECTED = ("01_range_image", "02_spline_warp", "03_fuseseg", "04_plug_in_your_model")
+EXPECTED = ("01_range_image", "02_spline_warp", "03_fuseseg", "04_plug_in_your_model", "05_any_rig")
 
 
 def _load_runner():
