@@ -1,12 +1,13 @@
 """beam_ids_from_scan_order: smoke, exceptions, shapes, values against a loop and the real frames, torch.compile.
 
 The reference is the documented rule written as a plain loop over the points: a new beam starts where the azimuth
-steps from negative to non-negative between two finite neighbours, once the current beam has had a point in the
-back half (|azimuth| > 90 deg) since it started. On the real KITTI frames the ids must give 64 beams, top to
-bottom (docs/paper.md "LiDAR geometry").
+steps from negative to non-negative between two consecutive points that have one, once the current beam has had a
+point in the back half (|azimuth| > 90 deg) since it started. Points without an azimuth (NaN, or on the z axis like
+the (0, 0, 0) of a missing return) take the current beam's id and are skipped. On the real KITTI frames the ids
+must give 64 beams, top to bottom (docs/paper.md "LiDAR geometry").
 
-There is no gradient case: the ids are integers computed on the host (numpy), so inputs that require grad are
-accepted and the result carries none.
+There is no gradient case: the ids are integers computed on the host, so inputs that require grad are accepted
+and the result carries none.
 """
 
 from __future__ import annotations
@@ -23,8 +24,11 @@ from fuseseg_geo import beam_ids_from_scan_order
 def _loop_reference(xyz: np.ndarray) -> list[int]:
     ids, beam, back_since_start, previous = [], 0, False, math.nan
     for x, y, _ in xyz.astype(np.float64).tolist():
+        if not (math.isfinite(x) and math.isfinite(y)) or math.hypot(x, y) == 0:
+            ids.append(beam)  # no azimuth: it neither opens nor hides a crossing
+            continue
         azimuth = math.atan2(y, x)
-        if previous < 0 <= azimuth and back_since_start:  # NaN fails both comparisons
+        if previous < 0 <= azimuth and back_since_start:
             beam, back_since_start = beam + 1, False
         back_since_start |= abs(azimuth) > math.pi / 2
         ids.append(beam)
@@ -34,7 +38,8 @@ def _loop_reference(xyz: np.ndarray) -> list[int]:
 
 def _sweep(num_beams: int, points_per_beam: int, seed: int, nan_fraction: float = 0.0) -> np.ndarray:
     """A scan-ordered sweep: every beam turns from just right of the front through the back to just left of it,
-    with azimuth jitter (crossing zero just after its start), and optionally NaN points."""
+    with azimuth jitter (crossing zero just after its start), and optionally points without an azimuth: NaN,
+    (0, 0, 0) and (0, 0, z), some of them right at a beam change."""
     rng = np.random.default_rng(seed)
     beams = []
     for b in range(num_beams):
@@ -46,7 +51,13 @@ def _sweep(num_beams: int, points_per_beam: int, seed: int, nan_fraction: float 
         beams.append(np.stack([distance * np.cos(azimuth), distance * np.sin(azimuth), z], 1))
     xyz = np.concatenate(beams)
     if nan_fraction:
-        xyz[rng.random(len(xyz)) < nan_fraction] = np.nan
+        without = np.flatnonzero(rng.random(len(xyz)) < nan_fraction)
+        xyz[without[0::3]] = np.nan
+        xyz[without[1::3]] = 0.0
+        xyz[without[2::3], :2] = 0.0
+        xyz[2 * points_per_beam - 1] = np.nan  # the last point of beam 1
+        xyz[2 * points_per_beam] = 0.0  # the first of beam 2, a missing return
+        xyz[3 * points_per_beam] = np.nan  # the first of beam 3
     return xyz
 
 
@@ -99,6 +110,7 @@ class TestBeamIdsFromScanOrder:
         ids = beam_ids_from_scan_order(points)
         assert not ids.requires_grad and ids.tolist() == _loop_reference(points.detach().numpy())
 
+    @pytest.mark.slow
     def test_dynamo(self, device: torch.device) -> None:
         # A host-side (numpy) preprocessing step: it may break the graph, but it must give the same ids compiled.
         torch._dynamo.reset()
