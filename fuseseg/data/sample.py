@@ -370,10 +370,12 @@ def build_sample(
     n = points.shape[0]
     height, width = projector.height, projector.width
     finite = torch.isfinite(points).all(dim=1)
-    kept = torch.nonzero(finite).squeeze(1)  # (K,) indices into the sweep
+    every = n > 0 and bool(finite.all())  # the usual sweep: projected as it is, no subset to copy and map back
+    kept = torch.arange(n) if every else torch.nonzero(finite).squeeze(1)  # (K,) indices into the sweep
 
     labels_out = point_labels.to(torch.int64).clone()
-    labels_out[~finite] = IGNORE_INDEX
+    if not every:
+        labels_out[~finite] = IGNORE_INDEX
     point_pixel = torch.full((n, 2), -1, dtype=torch.int64)
     if kept.numel() == 0:
         # The projector cannot recover beams from nothing: an empty sweep is an all-empty frame.
@@ -382,12 +384,14 @@ def build_sample(
         index = torch.full((height, width), -1, dtype=torch.int64)
         corr = no_camera()
     else:
-        sub_beams = None if beam_ids is None else beam_ids[kept]
-        ri = projector(points[kept], beam_ids=sub_beams)
+        sweep = points if every else points[kept]
+        ri = projector(sweep, beam_ids=beam_ids if every or beam_ids is None else beam_ids[kept])
         data, mask = ri.data.to(torch.float32), ri.mask
-        # Indices of the projected subset -> indices of the full sweep.
-        index = torch.where(mask, kept[ri.index.clamp(min=0)], torch.full_like(ri.index, -1))
-        point_pixel[kept] = ri.pixel
+        if every:  # the projected points are the sweep: its maps are the sample's (index is -1 where empty)
+            index, point_pixel = ri.index, ri.pixel
+        else:  # indices of the projected subset -> indices of the full sweep
+            index = torch.where(mask, kept[ri.index.clamp(min=0)], torch.full_like(ri.index, -1))
+            point_pixel[kept] = ri.pixel
         found = calibration.correspondences(ri, image_size=(int(image.shape[1]), int(image.shape[2])))
         valid = found.valid
         corr = {
