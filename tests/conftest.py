@@ -34,8 +34,9 @@ DEFAULT_DEVICES = "cpu"
 DEFAULT_DTYPES = "float32,float64"
 
 # (rtol, atol) per dtype. The half formats get a few units of their rounding (2^-10 half, 2^-7 bfloat16): their
-# results are a handful of roundings off. float32 and float64 get room for the error growth of a small solve
-# (condition numbers up to ~1e3 on top of 2^-23 / 2^-52). The absolute parts cover results near 0.
+# results are a handful of roundings off. float32 gets room for the error growth of a small solve (condition
+# numbers up to ~1e3 on top of 2^-23); float64 keeps torch.testing's own default, which is far looser than its
+# rounding. The absolute parts cover results near 0.
 _TOLERANCES = {
     torch.float16: (5e-3, 1e-3),
     torch.bfloat16: (3e-2, 1e-2),
