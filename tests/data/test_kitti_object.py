@@ -297,6 +297,45 @@ class TestBadInput:
         with pytest.raises(ValueError, match=r"000000\.txt, line 1: expected 15 fields"):
             KittiObjectDataset(kitti_copy, ["000000"])[0]
 
+    @pytest.mark.parametrize("dims", ["nan 0.48 1.20", "-1.89 0.48 1.20", "1.89 0.00 1.20"])
+    def test_label_with_a_bad_box_size_is_an_error_not_a_dropped_box(self, kitti_copy: Path, dims: str) -> None:
+        path = kitti_copy / "training" / "label_2" / "000000.txt"
+        path.write_text(path.read_text().replace("1.89 0.48 1.20", dims))
+        with pytest.raises(ValueError, match=r"label_2.000000\.txt, line 1: box dimensions \(h, w, l\)"):
+            KittiObjectDataset(kitti_copy, ["000000"])[0]
+
+    def test_an_absurd_point_leaves_the_rest_of_the_sweep_alone(self, kitti_copy: Path, frames: list[Sample]) -> None:
+        path = kitti_copy / "training" / "velodyne" / "000000.bin"
+        points = np.fromfile(path, dtype=np.float32).reshape(-1, 4)
+        points[5000, :3] = 1e30  # finite, so it is projected; it is in no box
+        points.tofile(path)
+        s, clean = KittiObjectDataset(kitti_copy, ["000000"])[0], frames[0]
+        others = torch.ones(len(points), dtype=torch.bool)
+        others[5000] = False
+        assert torch.equal(s["point_pixel"][others], clean["point_pixel"][others])
+        assert torch.equal(s["point_labels"][others], clean["point_labels"][others])
+        assert int(s["point_labels"][5000]) == 0
+        assert int((s["mask"] != clean["mask"]).sum()) <= 1  # at most the absurd point's own pixel
+
+    def test_a_rejected_sweep_names_its_file(self, kitti_copy: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+        # Whatever the projection refuses (e.g. its beam check), the loader says which file it was.
+        class Refusing:
+            height, width = 64, 512
+
+            def __call__(self, points, beam_ids=None):
+                raise ValueError("65 beams, not in scan order")
+
+        data = KittiObjectDataset(kitti_copy, ["000000"])
+        monkeypatch.setattr(data, "projector", Refusing())
+        with pytest.raises(ValueError, match=r"velodyne.000000\.bin: 65 beams, not in scan order"):
+            data[0]
+
+    def test_an_image_passed_as_calibration_names_the_path(self, kitti_copy: Path) -> None:
+        calib = kitti_copy / "training" / "calib" / "000000.txt"
+        shutil.copy(kitti_copy / "training" / "image_2" / "000000.png", calib)
+        with pytest.raises(ValueError, match=r"calib.000000\.txt"):
+            KittiObjectDataset(kitti_copy, ["000000"])[0]
+
     def test_malformed_calibration(self, kitti_copy: Path) -> None:
         path = kitti_copy / "training" / "calib" / "000000.txt"
         path.write_text("\n".join(line for line in path.read_text().splitlines() if not line.startswith("P2")))

@@ -162,3 +162,29 @@ class TestBadInput:
         path.write_text(path.read_text().replace("<objectType>Cyclist</objectType>", "<objectType>Bus</objectType>"))
         with pytest.raises(ValueError, match=r"\['Bus'\] in .*tracklet_labels\.xml"):
             KittiRawDataset(tmp_path, ["2011_09_26_0001_0000000010"])[0]
+
+
+class TestBadFiles:
+    def test_an_image_passed_as_calibration_names_the_path(self, tmp_path: Path, kitti_root: Path) -> None:
+        build_raw_tree(tmp_path, kitti_root)
+        calib = tmp_path / "2011_09_26" / "calib_cam_to_cam.txt"
+        shutil.copy(kitti_root / "training" / "image_2" / "000001.png", calib)
+        with pytest.raises(ValueError, match=r"2011_09_26.calib_cam_to_cam\.txt"):
+            KittiRawDataset(tmp_path, ["2011_09_26_0001_0000000010"])[0]
+
+    def test_a_sweep_not_in_scan_order_names_its_file(self, tmp_path: Path, kitti_root: Path) -> None:
+        build_raw_tree(tmp_path, kitti_root)
+        path = tmp_path / "2011_09_26" / "2011_09_26_drive_0001_sync" / "velodyne_points" / "data" / "0000000010.bin"
+        points = np.fromfile(path, dtype=np.float32).reshape(-1, 4)
+        np.random.default_rng(0).permutation(points).tofile(path)
+        with pytest.raises(ValueError, match=r"0000000010\.bin: points do not look like a sweep in scan order"):
+            KittiRawDataset(tmp_path, ["2011_09_26_0001_0000000010"])[0]
+
+    def test_a_tracklet_with_a_bad_size_names_the_file(self, tmp_path: Path, kitti_root: Path) -> None:
+        build_raw_tree(tmp_path, kitti_root)
+        path = tmp_path / "2011_09_26" / "2011_09_26_drive_0001_sync" / "tracklet_labels.xml"
+        text = path.read_text()
+        start = text.index("<h>") + 3
+        path.write_text(text[:start] + "nan" + text[text.index("</h>") :])
+        with pytest.raises(ValueError, match=r"tracklet_labels\.xml, tracklet 0: box size"):
+            KittiRawDataset(tmp_path, ["2011_09_26_0001_0000000010"])[0]
