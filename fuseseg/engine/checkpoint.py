@@ -136,6 +136,8 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
             weights are not finite.
     """
     path = Path(path)
+    if path.is_dir():
+        raise CheckpointError(f"{path} is a folder; give a checkpoint file (e.g. {path / 'last.pt'})")
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
     try:

@@ -586,6 +586,11 @@ class Trainer:
 
     def _loop(self, started: float) -> str:
         cfg = self.cfg
+        if self.step >= cfg.train.steps and self.step > 0:  # a resumed run that is done: no second final evaluation
+            if self.world.is_main:
+                print(f"fuseseg: the run is at step {self.step} and train.steps is {cfg.train.steps}: nothing to "
+                      "train (raise train.steps to continue it)", file=sys.stderr)  # fmt: skip
+            return "finished"
         progress = None
         if cfg.train.progress and self.world.is_main:
             from tqdm import tqdm

@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from faultkit import run_child, run_cli_limited, sha
+from faultkit import remount_read_only, run_child, run_cli_limited, sha
 
 from fuseseg.cli import main
 from fuseseg_geo import samples
@@ -173,3 +173,35 @@ def test_a_file_size_limit_on_labels_is_a_clear_error(
     last = proc.stderr.strip().splitlines()[-1]
     assert last.startswith(f"fuseseg infer: error: cannot write {label}: the file size limit") and "unchanged" in last
     assert label.read_bytes() == b"previous labels" and sorted(p.name for p in out.iterdir()) == [label.name]
+
+
+def test_a_read_only_output_folder_stops_at_once_with_one_line(
+    mixed: tuple[Path, dict[str, str]], model: list[str], tmpfs: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    root, _ = mixed
+    remount_read_only(tmpfs)
+    capsys.readouterr()
+    assert main(["infer", "--input", str(root.parent), "--out", str(tmpfs), *model]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"cannot write {tmpfs}/000000.label.npy: the file system is read-only" in err
+
+
+def test_non_finite_output_writes_no_labels(mixed: tuple[Path, dict[str, str]], tmp_path: Path) -> None:
+    import torch
+
+    from fuseseg.config import load_config
+    from fuseseg.engine.infer import Frame, infer_frames
+
+    class Broken(torch.nn.Module):
+        def forward(self, range_image: torch.Tensor, **_: object) -> torch.Tensor:
+            b, _, h, w = range_image.shape
+            return torch.full((b, 4, h, w), float("nan"))
+
+    root, _ = mixed
+    frame = Frame(root / "velodyne" / "000000.bin", root / "image_2" / "000000.png", root / "calib" / "000000.txt")
+    cfg = load_config(overrides=["model.variant=sqseg"])
+    failures = infer_frames(Broken(), cfg, [frame], tmp_path, torch.device("cpu"), pictures=False)
+    assert [f.reason for f in failures] == [
+        "the model's output holds 131072 NaN / infinite values for this frame; no labels written"
+    ]
+    assert not list(tmp_path.iterdir())

@@ -97,6 +97,7 @@ def test_resume_with_changed_keys_is_refused_naming_each(
         ("train.batch_size=4", "train.batch_size (2 -> 4)"),
         ("optim.name=adamw", "optim.name ('sgd' -> 'adamw')"),
         ("data.flip_p=0.25", "data.flip_p (0.5 -> 0.25)"),
+        ("train.amp=bf16", "train.amp ('auto' -> 'bf16')"),
     ]:
         assert main(_train(tiny_config, "--resume", "--set", "train.steps=6", "--set", change)) == 2, change
         err = capsys.readouterr().err
@@ -153,3 +154,27 @@ def test_a_leftover_temporary_checkpoint_is_removed_on_resume(
     assert main(_train(tiny_config, "--resume", "--set", "train.steps=4")) == 0
     assert f"removed {old} (left by an interrupted write)" in capsys.readouterr().err
     assert not [p.name for p in stopped_run.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_resume_edge_cases_say_what_they_do(
+    tiny_config: Path, stopped_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from fuseseg.engine.checkpoint import save_checkpoint
+
+    capsys.readouterr()
+    assert main(_train(tiny_config, "--resume", "--set", "train.steps=3")) == 0  # already there
+    assert "the run is at step 3 and train.steps is 3: nothing to train" in capsys.readouterr().err
+    # A checkpoint of two processes resumed by one: the process count is a changed key like any other.
+    ckpt = load_checkpoint(stopped_run / "last.pt")
+    two = save_checkpoint(tmp_path / "two.pt", {**ckpt, "world_size": 2})
+    assert main(_train(tiny_config, f"--resume={two}", "--set", "train.steps=4")) == 2
+    assert "processes (torchrun) (2 -> 1)" in capsys.readouterr().err
+    # An export-like file without the optimiser cannot be resumed.
+    bare = save_checkpoint(tmp_path / "bare.pt", {k: ckpt[k] for k in ("variant", "model", "config")})
+    assert main(_train(tiny_config, f"--resume={bare}", "--set", "train.steps=4")) == 2
+    assert "cannot resume training: it lacks 'optimizer'" in capsys.readouterr().err
+    empty = tmp_path / "empty"
+    assert main(_train(tiny_config, "--resume", "--set", f"train.out_dir={empty}")) == 2
+    assert f"--resume: no checkpoint {empty / 'last.pt'}" in capsys.readouterr().err
+    assert main(["evaluate", "--checkpoint", str(stopped_run)]) == 2
+    assert f"{stopped_run} is a folder; give a checkpoint file" in capsys.readouterr().err
