@@ -128,3 +128,36 @@ def test_augmentation_is_refused_for_a_rig() -> None:
     cfg = load_config(overrides=["data.source=nuscenes_info", f"data.train_split={INFO}", "data.sensor=nuscenes"])
     with pytest.raises(ValueError, match="data.augment=false"):
         build_dataset(cfg.data, "train", train=True)
+
+
+def test_fuseseg_with_six_cameras_merges_the_per_camera_warps() -> None:
+    """One fit for the six (sample, camera) pairs; the merged features equal six single-camera warps averaged over
+    the cameras that see each pixel, and are zero where none does."""
+    from fuseseg.data import collate
+    from fuseseg.data.nuscenes import NuScenesInfoDataset
+    from fuseseg.models import FuseSeg
+    from fuseseg.models.fusion import fit_rig_warp
+    from fuseseg_geo import SplineWarp, visibility_mask
+
+    batch = collate([NuScenesInfoDataset(INFO, range_width=512, image_scale=0.2)[0]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = FuseSeg(crf=False).eval()
+    field = fit_rig_warp(model.warp, batch)
+    image_size = tuple(batch["image"].shape[-2:])
+    sizes = {"target_size": (32, 128), "target_frame_size": (32, 512), "source_frame_size": image_size}
+    features = torch.rand(6, 8, 6, 10, generator=torch.Generator().manual_seed(0))  # (B * K, C, h, w)
+    merged = model.warp_features(features, field, **sizes)
+    single, seen = [], []
+    for k in range(6):
+        corr = (batch["corr_range_xy"][:, k], batch["corr_image_xy"][:, k], batch["corr_mask"][:, k])
+        single.append(SplineWarp(48)(features[k : k + 1], SplineWarp(48).fit(*corr), **sizes)[0])
+        seen.append(visibility_mask(corr[0], (32, 128), (32, 512), corr[2])[0])
+    weight = torch.stack(seen).float()[:, None]
+    expected = (torch.stack(single) * weight).sum(0) / weight.sum(0).clamp_min(1)
+    torch.testing.assert_close(merged[0], expected, rtol=1e-5, atol=1e-6)
+    nobody = ~torch.stack(seen).any(0)
+    assert bool(nobody.any()) and bool((merged[0][:, nobody] == 0).all())
+    with torch.no_grad():
+        logits = model(batch)
+    assert tuple(logits.shape) == (1, 4, 32, 512) and bool(torch.isfinite(logits).all())
