@@ -3,6 +3,7 @@ on an OpenCalib frame (one distorted camera) through the command line; the senso
 
 from __future__ import annotations
 
+import json
 import warnings
 from pathlib import Path
 
@@ -115,6 +116,9 @@ def test_train_on_nuscenes_infos_then_infer(tmp_path: Path) -> None:
     assert main(["train", *sets, "--out-dir", str(run)]) == 0
     ckpt = load_checkpoint(run / "last.pt")
     assert ckpt["step"] == 2 and ckpt["config"]["data"]["sensor"] == "nuscenes"
+    assert main(["evaluate", "--checkpoint", str(run / "last.pt"), "--out", str(tmp_path / "eval")]) == 0
+    result = json.loads((tmp_path / "eval" / "eval.json").read_text())
+    assert result["rows"][0]["frames"] == 1 and set(result["rows"][0]["iou"]) >= {"car", "pedestrian", "cyclist"}
     # the checkpoint remembers the rig's data settings: infer needs no --set
     assert main(["infer", "--nuscenes-info", str(INFO), "--checkpoint", str(run / "last.pt"),
                  "--out", str(tmp_path / "pred"), "--no-pictures"]) == 0  # fmt: skip
