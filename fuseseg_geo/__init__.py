@@ -26,6 +26,7 @@ from fuseseg_geo.padding import pad_correspondences
 from fuseseg_geo.pointcloud import read_point_cloud
 from fuseseg_geo.range_image import RangeImage, RangeProjector
 from fuseseg_geo.rig import CameraRig, RigCorrespondences, read_mmdet3d_info
+from fuseseg_geo.rig_warp import RigField, RigWarp
 from fuseseg_geo.sampling import farthest_point_sampling
 from fuseseg_geo.sensors import SensorSpec
 from fuseseg_geo.spline import PolyharmonicSpline, polyharmonic_kernel
@@ -42,6 +43,8 @@ __all__ = [
     "RangeImage",
     "RangeProjector",
     "RigCorrespondences",
+    "RigField",
+    "RigWarp",
     "SensorSpec",
     "SplineWarp",
     "__version__",

@@ -91,11 +91,11 @@ def visibility_mask(
     x, y = target_xy.detach().unbind(-1)
     # NaN fails every comparison, so it is outside too.
     inside = valid & (x >= 0) & (x < width) & (y >= 0) & (y < height)
-    cells = torch.where(inside, y.floor() * width + x.floor(), 0.0).to(torch.int64)
-    hit = torch.zeros(batch, height * width, dtype=torch.uint8, device=target_xy.device)
-    # scatter_reduce "amax" over uint8 marks every hit pixel once, without an atomics-heavy add.
-    hit.scatter_reduce_(1, cells, inside.to(torch.uint8), reduce="amax")
-    hit = hit.view(batch, 1, height, width)
+    # Positions that are not used go to an extra bin past the frame, so one scatter of a constant marks the rest.
+    cells = torch.where(inside, y.floor() * width + x.floor(), float(height * width)).to(torch.int64)
+    hit = torch.zeros(batch, height * width + 1, dtype=torch.uint8, device=target_xy.device)
+    hit.scatter_(1, cells, 1)
+    hit = hit[:, :-1].view(batch, 1, height, width)
     if (rows, cols) == (height, width):
         return hit[:, 0].bool()
     if height % rows == 0 and width % cols == 0:

@@ -84,9 +84,11 @@ def _sample_at_positions(
     output_size: tuple[int, int],
     source_frame_size: tuple[int, int] | Tensor,
     valid: Tensor | None = None,
+    weight: Tensor | None = None,
 ) -> Tensor:
     """Bilinear samples ``(B, C, H', W')`` of ``image`` ``(B, C, h, w)`` at source-frame ``positions``
-    ``(B, H' W', 2)`` (row-major); zero outside the source frame and for samples with ``valid == False``.
+    ``(B, H' W', 2)`` (row-major); zero outside the source frame and for samples with ``valid == False``, and
+    scaled by ``weight`` ``(B, H' W')`` when given (in the same pass as the mask).
 
     ``source_frame_size`` is one ``(H, W)`` or a ``(B, 2)`` tensor of one per sample (cameras of several sizes). The
     grid is built in ``positions``' dtype, promoted with the image's (so never below float32 for a float32 field).
@@ -108,5 +110,7 @@ def _sample_at_positions(
     grid = frame_to_grid(positions, source_frame_size).reshape(batch, height, width, 2)
     # "border" keeps the half-pixel rim of the frame at full strength; outside the frame the mask gives zeros.
     sampled = F.grid_sample(image.to(work), grid, mode="bilinear", padding_mode="border", align_corners=False)
-    sampled = sampled * inside.reshape(batch, 1, height, width).to(work)
-    return sampled.to(image.dtype)
+    scale = inside.to(work) if weight is None else inside * weight.to(work)
+    # In place: grid_sample's backward does not need its output, and a fresh (B, C, H', W') product costs a full
+    # pass of memory traffic on CPU.
+    return sampled.mul_(scale.reshape(batch, 1, height, width)).to(image.dtype)
