@@ -45,9 +45,10 @@ from torch.utils.data import Dataset
 
 from fuseseg.data.boxes import Boxes3D, label_points
 from fuseseg.data.kitti_io import read_image
+from fuseseg.data.opencalib import read_ring_sweep
 from fuseseg.data.rig_sample import build_rig_sample, range_projector, resize_image, sensor_from_config
 from fuseseg.data.sample import Transform
-from fuseseg_geo import Camera, CameraRig, SensorSpec, read_mmdet3d_info, read_point_cloud
+from fuseseg_geo import Camera, CameraRig, SensorSpec, read_mmdet3d_info
 
 if TYPE_CHECKING:
     from fuseseg.config import DataConfig
@@ -292,22 +293,31 @@ class NuScenesInfoDataset(Dataset[dict[str, Any]]):
         """The files sample ``index`` is made of (the info file, the sweep, the images), for caches."""
         return [self.info.path, *self._paths(index).values()]
 
-    def rig(self, index: int) -> CameraRig:
-        """The cameras of sample ``index`` at the dataset's image scale (sizes from the images' files)."""
+    def rig(self, index: int, image_sizes: Sequence[tuple[int, int]] | None = None) -> CameraRig:
+        """The cameras of sample ``index`` at the dataset's image scale.
+
+        Args:
+            index: the sample.
+            image_sizes: ``(H, W)`` of each camera's full-size image; read from the image files when None (the
+                info does not state them).
+        """
         frame = self.info.frame(self.indices[index])
-        paths = self._paths(index)
+        names = self.camera_names(index)
+        if image_sizes is None:
+            paths = self._paths(index)
+            image_sizes = [tuple(read_image(paths[name]).shape[1:]) for name in names]  # type: ignore[misc]
         cameras = []
-        for name in self.camera_names(index):
+        for name, size in zip(names, image_sizes):
             entry = frame["images"][name]
             camera = Camera(
                 np.asarray(entry["cam2img"], dtype=np.float64)[:3, :3],
                 np.asarray(entry["lidar2cam"], dtype=np.float64),
-                _image_size(paths[name]),
+                (int(size[0]), int(size[1])),
             )
             cameras.append(
                 camera if self.image_scale == 1.0 else camera.resized(_scaled(camera.image_size, self.image_scale))
             )
-        return CameraRig(cameras, names=self.camera_names(index))
+        return CameraRig(cameras, names=names)
 
     def boxes(self, index: int) -> Boxes3D:
         """The 3D boxes of sample ``index`` in the LiDAR frame."""
@@ -318,14 +328,11 @@ class NuScenesInfoDataset(Dataset[dict[str, Any]]):
             raise IndexError(f"sample index {index} out of range for {len(self)} frames")
         index %= len(self)
         paths = self._paths(index)
-        cloud = read_point_cloud(paths["lidar"])
-        if "ring" not in cloud:
-            raise ValueError(f"{paths['lidar']}: no ring column; the nuScenes range image takes its rows from it")
-        points = torch.from_numpy(np.stack([cloud[k] for k in ("x", "y", "z", "intensity")], 1).astype(np.float32))
-        ring = torch.from_numpy(cloud["ring"].astype(np.int64))
+        points, ring = read_ring_sweep(paths["lidar"])
         point_labels = label_points(points, self.boxes(index), self.class_map, source=str(self.info.path))
-        rig = self.rig(index)
-        images = [resize_image(read_image(paths[name]), camera.image_size) for name, camera in zip(rig.names, rig)]
+        full = [read_image(paths[name]) for name in self.camera_names(index)]
+        rig = self.rig(index, [tuple(image.shape[1:]) for image in full])  # type: ignore[misc]
+        images = [resize_image(image, camera.image_size) for image, camera in zip(full, rig)]
         name = paths["lidar"].name.removesuffix(".pcd.bin")
         try:
             sample = build_rig_sample(points, point_labels, images, rig, projector=self.projector, name=name,
@@ -333,16 +340,6 @@ class NuScenesInfoDataset(Dataset[dict[str, Any]]):
         except ValueError as error:  # e.g. ring numbers outside the sensor's beams: say which file
             raise ValueError(f"{paths['lidar']}: {error}") from error
         return self.transform(sample) if self.transform is not None else sample
-
-
-def _image_size(path: Path) -> tuple[int, int]:
-    """(H, W) of an image file, read from its header."""
-    import cv2
-
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise ValueError(f"{path}: cannot be decoded as an image")
-    return int(image.shape[0]), int(image.shape[1])
 
 
 def _scaled(size: tuple[int, int], scale: float) -> tuple[int, int]:
@@ -401,8 +398,6 @@ class NuScenesFrame:
         """The frame's rig sample with the data settings of a configuration (``data.sensor``, ``range_width``,
         ``fov_deg``, ``image_scale``, ``cameras``, ``azimuth_origin_deg``)."""
         if data.sensor == "fit":
-            from fuseseg.data.opencalib import read_ring_sweep
-
             sensor = SensorSpec.fit(*read_ring_sweep(self.velodyne), name="fitted to the sweep")
         else:
             sensor = sensor_from_config(data.sensor)
