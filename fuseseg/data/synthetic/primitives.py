@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Box", "Cylinder", "Ellipsoid", "GroundPlane", "Shape", "linear"]
+__all__ = ["Box", "Cylinder", "Ellipsoid", "GroundPlane", "Shape", "dot", "linear"]
 
 # Rays parallel to a slab or axis would divide by zero; a tiny direction component keeps the arithmetic finite
 # and gives the same answer (the ray meets the slab at a huge t, i.e. not at all).
@@ -36,6 +36,12 @@ def linear(points: np.ndarray, matrix: np.ndarray) -> np.ndarray:
     slower.
     """
     return points[:, 0:1] * matrix[:, 0] + points[:, 1:2] * matrix[:, 1] + points[:, 2:3] * matrix[:, 2]
+
+
+def dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot products ``(R,)`` of ``(R, 3)`` arrays: ``(a * b).sum(axis=1)`` added in the same order (so the
+    same bits), without numpy's slow reduction over a length-3 axis."""
+    return (a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]) + a[:, 2] * b[:, 2]
 
 
 def _safe(d: np.ndarray) -> np.ndarray:
@@ -258,9 +264,9 @@ class Ellipsoid(Shape):
         # In coordinates scaled by the radii the ellipsoid is the unit sphere; t is unchanged by the scaling.
         o = _to_local(origins, self.center, self.yaw) / self.radii
         d = _to_local(directions, np.zeros(3), self.yaw) / self.radii
-        a = np.maximum((d * d).sum(axis=1), _TINY)
-        b = (o * d).sum(axis=1)
-        c = (o * o).sum(axis=1) - 1.0
+        a = np.maximum(dot(d, d), _TINY)
+        b = dot(o, d)
+        c = dot(o, o) - 1.0
         disc = b * b - a * c
         with np.errstate(invalid="ignore"):
             root = np.sqrt(disc)

@@ -19,6 +19,7 @@ import numpy as np
 
 from fuseseg.data.synthetic.materials import reflectance
 from fuseseg.data.synthetic.objects import Part
+from fuseseg.data.synthetic.primitives import dot
 from fuseseg.data.synthetic.scene import Scene
 
 __all__ = ["LidarConfig", "LidarSweep", "cast", "hits_by_part", "scan"]
@@ -178,7 +179,7 @@ def scan(
     for p, sel in hits_by_part(part):  # per part hit, not per ray
         material = scene.parts[p].material
         normal = scene.parts[p].shape.normal(surface[sel])
-        cosine[sel] = np.abs((normal * directions[hit[sel]]).sum(axis=1))
+        cosine[sel] = np.abs(dot(normal, directions[hit[sel]]))
         refl[sel] = reflectance(material, surface[sel])
         drop_p[sel] += material.dropout
     drop_p += np.where(cosine < 0.1, 0.4, 0.0) + 0.5 * np.clip((t - 60.0) / 40.0, 0.0, 1.0)  # grazing and far

@@ -21,7 +21,7 @@ import numpy as np
 
 from fuseseg.data.synthetic.materials import albedo
 from fuseseg.data.synthetic.objects import Part
-from fuseseg.data.synthetic.primitives import linear
+from fuseseg.data.synthetic.primitives import dot, linear
 from fuseseg.data.synthetic.raycast import cast, hits_by_part
 from fuseseg.data.synthetic.scene import Scene
 
@@ -178,7 +178,7 @@ def render(
     for p, sel in hits_by_part(part):
         points = origin + t[sel, None] * directions[sel]
         normal = scene.parts[p].shape.normal(points)
-        facing = np.sign(-(normal * unit[sel]).sum(axis=1, keepdims=True))  # light the side the camera sees
+        facing = np.sign(-dot(normal, unit[sel]))[:, None]  # light the side the camera sees
         normal = normal * np.where(facing == 0, 1.0, facing)
         diffuse = np.clip(linear(normal, scene.sun[None, :]), 0.0, None)
         ambient = 0.45 + 0.15 * normal[:, 2:3]  # the sky lights up-facing surfaces more
