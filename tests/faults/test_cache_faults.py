@@ -26,6 +26,14 @@ def kitti(tmp_path: Path) -> Path:
     return root
 
 
+@pytest.fixture
+def kitti_one(kitti: Path) -> Path:
+    """The copy with frame 000000 only (the cheaper setting for tests that do not compare frames)."""
+    for path in (kitti / "training").rglob("000001.*"):
+        path.unlink()
+    return kitti
+
+
 def _config(root: Path, cache: Path) -> object:
     sets = ["data.source=kitti-object", f"data.root={root}", "data.train_split=all", f"data.cache_dir={cache}",
             "data.range_width=64", "data.image_scale=0.25"]  # fmt: skip
@@ -71,9 +79,9 @@ def test_a_changed_frame_is_prepared_afresh_and_an_unchanged_one_is_not(
         build_dataset(cfg, "train", train=False)
 
 
-def test_a_damaged_cache_file_is_rebuilt(kitti: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_a_damaged_cache_file_is_rebuilt(kitti_one: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     cache = tmp_path / "cache"
-    cfg = _config(kitti, cache)
+    cfg = _config(kitti_one, cache)
     first = build_dataset(cfg, "train", train=False)
     path = _cache_file(cache)
     data = bytearray(path.read_bytes())
@@ -82,14 +90,15 @@ def test_a_damaged_cache_file_is_rebuilt(kitti: Path, tmp_path: Path, capsys: py
     capsys.readouterr()
     again = build_dataset(cfg, "train", train=False)
     assert f"cache {path} is not usable" in capsys.readouterr().err
-    assert torch.equal(again[1]["image"], first[1]["image"])
+    assert torch.equal(again[0]["image"], first[0]["image"])
     assert build_dataset(cfg, "train", train=False) is not None and "not usable" not in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("point", ["mid-write", "before-rename"])
 def test_kill_9_during_the_cache_write_leaves_no_cache_and_the_next_run_builds_it(
-    kitti: Path, tmp_path: Path, point: str
+    kitti_one: Path, tmp_path: Path, point: str
 ) -> None:
+    kitti = kitti_one
     cache = tmp_path / "cache"
     script = f"""
         from fuseseg.config import load_config
@@ -103,12 +112,12 @@ def test_kill_9_during_the_cache_write_leaves_no_cache_and_the_next_run_builds_i
     assert proc.returncode == -9 and "not reached" not in proc.stdout, proc.stderr
     assert [p.suffix for p in cache.iterdir()] == [".tmp"]  # no cache file, only the dead writer's temporary file
     data = build_dataset(_config(kitti, cache), "train", train=False)
-    assert len(data) == 2  # type: ignore[arg-type]
+    assert len(data) == 1  # type: ignore[arg-type]
     assert [p.suffix for p in cache.iterdir()] == [".pt"]  # built, and the leftover cleaned
 
 
-def test_a_cache_that_cannot_be_written_is_skipped(kitti: Path, tmp_path: Path) -> None:
-    cache = tmp_path / "cache"
+def test_a_cache_that_cannot_be_written_is_skipped(kitti_one: Path, tmp_path: Path) -> None:
+    kitti, cache = kitti_one, tmp_path / "cache"
     script = f"""
         from fuseseg.config import load_config
         from fuseseg.engine.data import build_dataset
@@ -119,6 +128,6 @@ def test_a_cache_that_cannot_be_written_is_skipped(kitti: Path, tmp_path: Path) 
         """
     proc = run_child(script, fsize=100_000)
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.split() == ["2", "(5,", "64,", "64)"]
+    assert proc.stdout.split() == ["1", "(5,", "64,", "64)"]
     assert "the file size limit" in proc.stderr and "continuing without the disk cache" in proc.stderr
     assert not list(cache.iterdir())

@@ -124,12 +124,13 @@ def test_allow_changed_applies_and_records_every_change(  # type: ignore[no-unty
     assert ckpt["changes"] == records
 
 
-def test_another_optimiser_starts_fresh_instead_of_crashing(  # type: ignore[no-untyped-def]
-    tiny_config: Path, stopped_run: Path, run_cli
+def test_another_optimiser_starts_fresh_instead_of_crashing(
+    tiny_config: Path, stopped_run: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    proc = run_cli(*_train(tiny_config, "--resume", "--allow-changed", "--set", "train.steps=4",
-                           "--set", "optim.name=adamw"), timeout=120)  # fmt: skip
-    assert "starts fresh: the run used sgd" in proc.stderr
+    capsys.readouterr()
+    args = _train(tiny_config, "--resume", "--allow-changed", "--set", "train.steps=4", "--set", "optim.name=adamw")
+    assert main(args) == 0
+    assert "starts fresh: the run used sgd" in capsys.readouterr().err
     ckpt = load_checkpoint(stopped_run / "last.pt")
     assert ckpt["step"] == 4 and "betas" in ckpt["optimizer"]["param_groups"][0]
     assert all("exp_avg" in s for s in ckpt["optimizer"]["state"].values())

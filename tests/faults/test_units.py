@@ -7,8 +7,6 @@ import json
 import math
 import os
 import random
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -109,14 +107,14 @@ def test_the_lock_keeps_a_second_owner_out_and_is_released(tmp_path: Path) -> No
     first = RunLock(tmp_path).acquire()
     info = json.loads((tmp_path / ".lock").read_text())
     assert info["pid"] == os.getpid()
-    # Another process cannot take it while this one holds it (flock is per open file).
-    code = f"from fuseseg.engine.run_folder import RunLock; RunLock({str(tmp_path)!r}).acquire()"
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert proc.returncode != 0 and f"is being written by process {os.getpid()}" in proc.stderr
+    # flock belongs to the open file: a second lock (another trainer, of this or any process) cannot take it.
+    with pytest.raises(RunFolderError, match=f"is being written by process {os.getpid()}"):
+        RunLock(tmp_path).acquire()
     first.release()
     assert not (tmp_path / ".lock").exists()
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 0, proc.stderr
+    with RunLock(tmp_path) as second:
+        assert second.held and second.took_over is None
+    assert not (tmp_path / ".lock").exists()
 
 
 def test_a_stale_lock_is_taken_over(tmp_path: Path) -> None:
