@@ -304,37 +304,48 @@ class RangeProjector:
             row = torch.floor((vhigh - elevation) / (vhigh - vlow) * height).to(torch.int64)
         inside &= (row >= 0) & (row < height)
 
-        sweep = torch.repeat_interleave(torch.arange(batch, device=device), counts)  # (T,)
         pixels = batch * height * width
         col_id = col.to(torch.int64)
-        linear = torch.where(inside, (sweep * height + row) * width + col_id, torch.full_like(col_id, pixels))
+        flat_pixel = row * width + col_id
+        if batch > 1:
+            sweep = torch.repeat_interleave(torch.arange(batch, device=device), counts)  # (T,)
+            flat_pixel = flat_pixel + sweep * (height * width)
+        linear = torch.where(inside, flat_pixel, torch.full_like(col_id, pixels))
         # "azimuth": the distance to the column's centre azimuth; "range": the return's range.
         key = (bins - col - 0.5).abs() if self.winner == "azimuth" else rng
         # The winner per pixel in two scatter passes (no sort): the smallest key, then the lowest index among the
         # points that reach it. A plain scatter with repeated indices would leave the winner to write order.
-        key = torch.where(inside, key, torch.full_like(key, math.inf))
         best = torch.full((pixels + 1,), math.inf, dtype=key.dtype, device=device)
         best.scatter_reduce_(0, linear, key, "amin")
         candidate = inside & (key == best[linear])
-        order = torch.arange(total, device=device)
         winner = torch.full((pixels + 1,), total, dtype=torch.int64, device=device)
-        winner.scatter_reduce_(0, torch.where(candidate, linear, torch.full_like(linear, pixels)), order, "amin")
-        winner = winner[:pixels]
+        winner.scatter_reduce_(
+            0, torch.where(candidate, linear, linear.new_full((), pixels)), torch.arange(total, device=device), "amin"
+        )
+        winner = winner[:pixels]  # point index per pixel, `total` where empty
         shown = winner < total
-        picked = winner.clamp_max(max(total - 1, 0))
 
-        if total:
-            intensity = pts[:, 3] if pts.shape[1] == 4 else torch.zeros_like(rng)
-            channels = torch.stack([pts[:, 0], pts[:, 1], pts[:, 2], rng.to(pts.dtype), intensity], 0)
-            data = channels.to(torch.float32)[:, picked]  # (5, B * H * W)
-            data = torch.where(shown, data, torch.zeros((), dtype=data.dtype, device=device))
+        # Gathers from tables with one extra "empty" entry at `total`: zeros for the data, -1 for the index.
+        channels = torch.zeros(5, total + 1, dtype=torch.float32, device=device)
+        channels[:3, :total] = pts[:, :3].T
+        channels[3, :total] = rng
+        if pts.shape[1] == 4:
+            channels[4, :total] = pts[:, 3]
+        if batch > 1:  # gathered sweep by sweep into (B, 5, H * W): no transposed copy of the whole batch
+            data = torch.empty(batch, 5, height * width, dtype=torch.float32, device=device)
+            for b, part in enumerate(winner.view(batch, height * width)):
+                for c in range(5):
+                    torch.index_select(channels[c], 0, part, out=data[b, c])
+            data = data.view(batch, 5, height, width)
         else:
-            data = torch.zeros(5, pixels, dtype=torch.float32, device=device)
-        data = data.reshape(5, batch, height, width).transpose(0, 1)
-        first = torch.repeat_interleave(starts, height * width)  # (B * H * W,) index of each sweep's first point
-        index = torch.where(shown, picked - first, torch.full_like(picked, -1)).reshape(batch, height, width)
+            data = channels[:, winner].view(1, 5, height, width)
+        local = torch.arange(total + 1, device=device)
+        local[total] = -1
+        if batch > 1:
+            local[:total] -= torch.repeat_interleave(starts, counts)  # index within its own sweep
+        index = local[winner].reshape(batch, height, width)
         rowcol = torch.stack([row, col_id], 1)
-        pixel = torch.where(inside[:, None], rowcol, torch.full_like(rowcol, -1))
+        pixel = rowcol.masked_fill_(~inside[:, None], -1)
         return RangeImage(data=data, mask=shown.reshape(batch, height, width), index=index, pixel=pixel)
 
     def _beam_rows(
@@ -504,7 +515,10 @@ def _check_ids(ids: Tensor, name: str, num: int) -> Tensor:
 
 def _pad_pixels(pixel: Tensor, counts: Tensor, num_max: int) -> Tensor:
     batch = int(counts.shape[0])
-    out = torch.full((batch, num_max, 2), -1, dtype=torch.int64, device=pixel.device)
-    keep = torch.arange(num_max, device=pixel.device)[None] < counts[:, None]
-    out[keep] = pixel
+    out = torch.empty((batch, num_max, 2), dtype=torch.int64, device=pixel.device)
+    start = 0
+    for b, n in enumerate(counts.tolist()):  # slice copies: a boolean-mask scatter costs more than the loop
+        out[b, :n] = pixel[start : start + n]
+        out[b, n:] = -1
+        start += n
     return out
