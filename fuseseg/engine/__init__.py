@@ -1,7 +1,8 @@
 """The application layer of fuseseg: training, evaluation, inference, benchmarks and the demo.
 
 Modules: :mod:`.trainer` (the training loop), :mod:`.evaluate` and :mod:`.metrics` (IoU), :mod:`.checkpoint`
-(atomic, validated checkpoints), :mod:`.distributed` (torchrun), :mod:`.data` (data sets from a configuration),
+(safe, verified checkpoints in the :mod:`.tensorfile` format), :mod:`.atomic` (every output written atomically,
+refused writes explained), :mod:`.run_folder` (run folders: guard and lock), :mod:`.distributed` (torchrun), :mod:`.data` (data sets from a configuration),
 :mod:`.infer`, :mod:`.bench`, :mod:`.rgb_lookup` and :mod:`.viz` (pictures). The command line is
 :mod:`fuseseg.cli`.
 """

@@ -162,7 +162,8 @@ def load_tensor_file(path: str | Path, kind: str | tuple[str, ...], map_location
         raise FileNotFoundError(f"not found: {path}")
     size = path.stat().st_size
     try:
-        record = torch.load(path, map_location=map_location, weights_only=True)
+        # Read onto the CPU: the checksum hashes the bytes there; the tensors move to map_location afterwards.
+        record = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as error:
         found = unsafe_globals(path)
         if found or "Weights only load failed" in str(error):
@@ -188,6 +189,8 @@ def load_tensor_file(path: str | Path, kind: str | tuple[str, ...], map_location
             f"{path} fails its sha256 checksum: the file was changed or damaged after it was written (e.g. a "
             "flipped bit on disk or in a copy); its content is not used"
         )
+    if str(map_location) != "cpu":
+        tensors = {name: t.to(map_location) for name, t in tensors.items()}
     try:
         return decode(json.loads(meta), tensors)
     except (ValueError, KeyError, TypeError) as error:  # only a file written by other code gets here

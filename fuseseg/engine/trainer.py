@@ -318,7 +318,8 @@ class Trainer:
         return torch.optim.AdamW(params, lr=o.lr, betas=tuple(o.betas), weight_decay=o.weight_decay)  # type: ignore[arg-type]
 
     def _resume(self, path: Path) -> None:
-        ckpt = load_checkpoint(path, map_location=self.device)
+        # On the CPU: the RNG states must stay there; load_state_dict moves weights and optimiser state to the model.
+        ckpt = load_checkpoint(path, map_location="cpu")
         check_compatible(ckpt, self.cfg, path)
         for key in ("optimizer", "scheduler", "step", "epoch", "batch_in_epoch", "rng"):
             if key not in ckpt:
