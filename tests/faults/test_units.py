@@ -173,3 +173,9 @@ def test_non_finite_predictions_are_an_error_not_a_score(tiny_config: Path) -> N
     data = build_dataset(load_config(tiny_config).data, "val", train=False)
     with pytest.raises(ValueError, match="NaN / infinite values on frames"):
         evaluate_model(Broken(), data, batch_size=2)
+
+
+def test_tensors_move_to_map_location_after_the_check(tmp_path: Path) -> None:
+    path = save_tensor_file(tmp_path / "a.pt", {"x": torch.arange(4.0)}, "k")
+    moved = load_tensor_file(path, "k", map_location="meta")  # any device: verified on the host first
+    assert moved["x"].device.type == "meta" and moved["x"].shape == (4,)
