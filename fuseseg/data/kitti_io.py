@@ -75,7 +75,8 @@ def read_image(path: str | Path) -> Tensor:
         shape = f"{bgr.shape} {bgr.dtype}"
         raise ValueError(f"{path}: expected an 8-bit 3-channel colour image, got an array of {shape}")
     rgb = np.ascontiguousarray(bgr[:, :, ::-1].transpose(2, 0, 1))  # OpenCV decodes BGR, H x W x 3
-    return torch.from_numpy(rgb).div(255.0)  # uint8 / float -> float32 in one pass (no float copy to divide)
+    # uint8 -> float32 / 255 in one numpy pass: torch's promoting division takes 3x as long, .to + div_ two passes.
+    return torch.from_numpy(np.divide(rgb, np.float32(255.0), dtype=np.float32))
 
 
 def check_image_size(
