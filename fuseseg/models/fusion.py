@@ -37,10 +37,10 @@ from torch import Tensor, nn
 
 from fuseseg.models.base import ModelInputs, RangeSegmenter, read_batch
 from fuseseg.models.export import SPLINE_TENSOR_NAMES, FusionGraph, spline_tensors
-from fuseseg_geo import OCCLUSION_REFERENCE_FOCAL_PX, PolyharmonicSpline, SplineWarp, visibility_mask
+from fuseseg_geo import OCCLUSION_REFERENCE_FOCAL_PX, PolyharmonicSpline, RigField, RigWarp, SplineWarp
 from fuseseg_geo.checks import check_shape
 
-__all__ = ["FusionInputs", "FusionSegmenter", "RigField", "fit_rig_warp", "fit_warp", "merge_cameras"]
+__all__ = ["FusionInputs", "FusionSegmenter", "fit_rig_warp", "fit_warp"]
 
 # Batch entry -> FusionInputs field.
 _BATCH_KEYS = {
@@ -166,25 +166,9 @@ def fit_warp(warp: SplineWarp, inputs: FusionInputs) -> PolyharmonicSpline:
     return warp.fit(range_xy, image_xy, mask, depth=depth, target_range=target_range, pixel_scale=pixel_scale)
 
 
-@dataclass(frozen=True)
-class RigField:
-    """One warp fit for every (sample, camera) pair of a ``(B, K, ...)`` camera-rig batch.
-
-    Attributes:
-        field: the fitted field of the ``B * K`` pairs, sample-major (pair ``b * K + k``).
-        cameras: ``K``.
-        target_xy: ``(B * K, M, 2)`` the range-frame positions of each pair's correspondences.
-        mask: ``(B * K, M)`` bool, false for padding.
-    """
-
-    field: PolyharmonicSpline
-    cameras: int
-    target_xy: Tensor
-    mask: Tensor
-
-
 def fit_rig_warp(warp: SplineWarp, batch: Mapping[str, Any]) -> RigField:
-    """Fit ``warp`` once on every (sample, camera) pair of a ``(B, K, M, 2)`` batch (:func:`fit_warp` on ``B * K``).
+    """Fit ``warp`` once on every (sample, camera) pair of a ``(B, K, M, 2)`` batch: :func:`fit_warp` on the
+    ``B * K`` pairs (sample-major), as :class:`fuseseg_geo.RigWarp` lays them out.
 
     Args:
         warp: the model's warp.
@@ -195,25 +179,10 @@ def fit_rig_warp(warp: SplineWarp, batch: Mapping[str, Any]) -> RigField:
     check_shape(xy, "corr_range_xy", ("B", "K", "M", 2))
     flat = {key: batch[key].flatten(0, 1) for key in _BATCH_KEYS if batch.get(key) is not None}
     inputs = FusionInputs.from_batch(flat)
-    mask = inputs.mask if inputs.mask is not None else torch.ones(xy.shape[:-1], dtype=torch.bool).flatten(0, 1)
-    return RigField(fit_warp(warp, inputs), int(xy.shape[1]), inputs.range_xy, mask.to(xy.device))
-
-
-def merge_cameras(warped: Tensor, visible: Tensor, cameras: int) -> Tensor:
-    """Merge per-camera feature maps: the mean over the cameras that see each pixel, zero where none does.
-
-    Args:
-        warped: ``(B * K, C, h, w)`` features of every (sample, camera) pair, sample-major.
-        visible: ``(B * K, h, w)`` bool, where each camera sees the pixel (:func:`fuseseg_geo.visibility_mask`).
-        cameras: ``K``.
-
-    Returns:
-        ``(B, C, h, w)``.
-    """
-    pairs, channels, height, width = warped.shape
-    weight = visible.view(pairs // cameras, cameras, 1, height, width).to(warped.dtype)
-    total = (warped.view(pairs // cameras, cameras, channels, height, width) * weight).sum(1)
-    return total / weight.sum(1).clamp_min(1.0)
+    mask = inputs.mask
+    if mask is None:
+        mask = torch.ones(inputs.range_xy.shape[:-1], dtype=torch.bool, device=xy.device)
+    return RigField(fit_warp(warp, inputs), int(xy.shape[1]), inputs.range_xy, mask)
 
 
 class FusionSegmenter(RangeSegmenter):
@@ -292,16 +261,16 @@ class FusionSegmenter(RangeSegmenter):
             field: the fit of this batch.
 
         Returns:
-            ``(B, C, *target_size)``. A rig's cameras are merged by :func:`merge_cameras` (the mean over the
-            cameras that see a pixel, zero where none does).
+            ``(B, C, *target_size)``. A rig's cameras are merged by :class:`fuseseg_geo.RigWarp` (the mean over
+            the cameras that see a pixel, zero where none does).
         """
         sizes = {"target_size": target_size, "target_frame_size": target_frame_size,
                  "source_frame_size": source_frame_size}  # fmt: skip
         if not isinstance(field, RigField):
             return self.warp(features, field, **sizes)
-        warped = self.warp(features, field.field, **sizes)
-        visible = visibility_mask(field.target_xy, target_size, target_frame_size, field.mask)
-        return merge_cameras(warped, visible, field.cameras)
+        per_camera = features.unflatten(0, (field.batch_size, field.num_cameras))  # (B, K, C, h, w)
+        merged, _ = RigWarp(self.warp)(per_camera, field, **sizes)
+        return merged
 
     def check_inputs(self, batch: Mapping[str, Any], *, correspondences: bool | None = None) -> ModelInputs:
         """The base's checks; a camera rig's batch (``image`` ``(B, K, 3, H, W)``, correspondences
