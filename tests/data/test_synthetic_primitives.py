@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fuseseg.data.synthetic.primitives import Box, Cylinder, Ellipsoid, GroundPlane, Shape
+from fuseseg.data.synthetic.primitives import Box, Cylinder, Ellipsoid, GroundPlane, Shape, dot
 
 
 def _one(shape: Shape, origin: tuple[float, ...], direction: tuple[float, ...]) -> float:
@@ -90,3 +90,11 @@ def test_random_rays_hit_the_surface_first(shape: Shape) -> None:
     assert not _inside(shape, before.reshape(-1, 3)).any()
     along = origins[~hit, None] + np.linspace(0.0, 3.0, 600)[None, :, None] * directions[~hit, None]
     assert not _inside(shape, along.reshape(-1, 3)).any()
+
+
+def test_dot_has_the_bits_of_the_reduction() -> None:
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(100_000, 3)) * rng.uniform(0.01, 100.0, size=(100_000, 3))
+    b = rng.normal(size=(100_000, 3))
+    np.testing.assert_array_equal(dot(a, b), (a * b).sum(axis=1))
+    np.testing.assert_array_equal(dot(a[::3], a[::3]), (a[::3] * a[::3]).sum(axis=1))  # strided rows too
