@@ -163,8 +163,8 @@ class RecurrentCRF(nn.Module):
         inv_r = self.inv_two_theta_r_sq.to(dtype)[None, None, :, None, None]  # (1, 1, C, 1, 1)
         exponent = ang_exp[None, :, :, None, None] - diff_sq * inv_r  # (B, K, C, H, W), once per call
         # The kernel is floored at exp(-60) ~ 9e-27 (instead of reaching 0): below about exp(-87) float32 exp
-        # yields denormal numbers, which made this one op 45x slower on the CPU here, and most neighbour pairs
-        # across a depth edge land there. The floor is far below float32's resolution of any non-zero message.
+        # yields denormal numbers, which CPUs compute many times slower than normal ones, and most neighbour
+        # pairs across a depth edge land there. The floor is far below float32's resolution of any non-zero message.
         k_bilateral = torch.exp(exponent.clamp_(min=_MIN_EXPONENT))
         # The angular kernel does not depend on the points: a fixed depthwise convolution (C, 1, kh, kw).
         k_angular = ang_exp.new_zeros(self.num_classes, 1, *self.kernel_size)

@@ -20,7 +20,7 @@ __all__ = ["Fire", "FireDeconv", "bilinear_upsampling_kernel"]
 
 
 def _init_conv(conv: nn.Conv2d) -> None:
-    # The release initialises the encoder from ImageNet SqueezeNet, which is not available here; He
+    # The release initialises the encoder from ImageNet SqueezeNet, which fuseseg does not ship; He
     # initialisation keeps the activations of this BN-free network at a stable scale from scratch instead.
     nn.init.kaiming_normal_(conv.weight, mode="fan_in", nonlinearity="relu")
     if conv.bias is not None:

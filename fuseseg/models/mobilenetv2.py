@@ -291,7 +291,7 @@ class MobileNetV2(nn.Module):
             ``[(B, LAYER_CHANNELS[i], H_i, W_i), ...]`` in the order of ``return_layers``.
         """
         self.check_image(image)
-        # NHWC lets oneDNN pick its faster (depthwise) kernels: 18% less time on the CPU here, same values.
+        # NHWC lets oneDNN pick its faster depthwise kernels (docs/models.md, "Latency"); same values.
         x = self.normalize(image).contiguous(memory_format=torch.channels_last)
         wanted = set(self.return_layers)
         found: dict[int, Tensor] = {}

@@ -180,7 +180,7 @@ class SqueezeSeg(RangeSegmenter):
         Returns:
             ``(B, num_classes, H, W)`` logits.
         """
-        # NHWC lets oneDNN pick its faster kernels (27% less time for this network on the CPU here); the layout
+        # NHWC lets oneDNN pick its faster CPU convolution kernels (docs/models.md, "Latency"); the layout
         # changes no value and no shape.
         x = x.contiguous(memory_format=torch.channels_last)
         c1 = F.relu(self.conv1(x))  # (B, 64, H, W/2)
