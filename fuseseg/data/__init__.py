@@ -27,11 +27,14 @@ __all__ = [
     "KITTI_CLASS_MAP",
     "MODEL_INPUT_KEYS",
     "NUM_CLASSES",
+    "NUSCENES_CLASS_MAP",
     "Batch",
     "Boxes3D",
     "ColorJitter",
     "KittiObjectDataset",
     "KittiRawDataset",
+    "NuScenesInfoDataset",
+    "OpenCalibFrame",
     "PairedAugmentation",
     "RandomHorizontalFlip",
     "Sample",
@@ -39,7 +42,9 @@ __all__ = [
     "SyntheticScenes",
     "build_sample",
     "collate",
+    "collate_rig",
     "hflip_sample",
+    "read_single_camera_sample",
     "split_names",
     "validate_sample",
 ]
@@ -58,6 +63,11 @@ _LAZY = {
     "KittiRawDataset": "fuseseg.data.kitti_raw",
     "SqueezeSegNpyDataset": "fuseseg.data.squeezeseg_npy",
     "SyntheticScenes": "fuseseg.data.synthetic",
+    "NUSCENES_CLASS_MAP": "fuseseg.data.nuscenes",
+    "NuScenesInfoDataset": "fuseseg.data.nuscenes",
+    "OpenCalibFrame": "fuseseg.data.opencalib",
+    "read_single_camera_sample": "fuseseg.data.opencalib",
+    "collate_rig": "fuseseg.data.rig_sample",
 }
 
 
