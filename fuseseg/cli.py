@@ -99,7 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
         const="last",
         default=None,
         metavar="CHECKPOINT",
-        help="continue a run: from CHECKPOINT, or from OUT_DIR/last.pt when no path is given",
+        help="continue a run: from CHECKPOINT, or from OUT_DIR/last.pt when no path is given; without --config, "
+        "with the checkpoint's configuration (--set on top)",
     )
     p.add_argument(
         "--overwrite", action="store_true", help="replace the run in OUT_DIR (its checkpoints and logs are deleted)"
@@ -274,6 +275,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     overrides = list(args.overrides) + ([f"train.out_dir={args.out_dir}"] if args.out_dir else [])
     cfg = load_config(args.config, overrides)
+    if args.resume and args.config is None:  # no --config: resume with the run's own configuration, --set on top
+        from fuseseg.engine.checkpoint import load_checkpoint
+
+        last = Path(cfg.train.out_dir) / "last.pt" if args.resume == "last" else Path(args.resume)
+        if last.is_file():
+            stored = load_checkpoint(last)["config"]
+            cfg = load_config(None, [f"train.out_dir={cfg.train.out_dir}", *overrides], base=stored)
     if args.print_config:
         print(dump_yaml(cfg), end="")
         return 0

@@ -34,6 +34,7 @@ __all__ = [
     "append_line",
     "atomic_write",
     "clean_stale_temporaries",
+    "describe",
     "pid_alive",
     "write_bytes",
     "write_text",
@@ -71,6 +72,13 @@ _ADVICE = {
     errno.EACCES: "fix the folder's permissions",
     errno.EPERM: "fix the folder's permissions",
 }
+
+
+def describe(error: OSError) -> str:
+    """What a refused file operation means, in words, with the errno name (e.g. "... read-only (EROFS)")."""
+    reason = _REASONS.get(error.errno or -1, error.strerror or str(error))
+    code = errno.errorcode.get(error.errno or -1, "")
+    return f"{reason} ({code})" if code else reason
 
 
 def _explain(path: Path, error: OSError, existed: bool) -> OutputError:

@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from fuseseg.engine.atomic import pid_alive
+from fuseseg.engine.atomic import describe, pid_alive
 
 try:
     import fcntl
@@ -118,9 +118,16 @@ class RunLock:
         """
         if self._fd is not None:
             return self
-        self.folder.mkdir(parents=True, exist_ok=True)
-        if fcntl is None:  # pragma: no cover
-            return self._acquire_exclusive()
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            if fcntl is None:  # pragma: no cover
+                return self._acquire_exclusive()
+            return self._acquire_flock()
+        except OSError as error:  # a read-only or foreign folder: nothing was written
+            raise RunFolderError(f"cannot lock {self.path}: {describe(error)}; train into a writable folder") from None
+
+    def _acquire_flock(self) -> RunLock:
+        assert fcntl is not None
         for _ in range(5):
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
             try:
@@ -141,7 +148,11 @@ class RunLock:
             previous = _read(self.path)
             if previous and previous.get("pid") != os.getpid():
                 self.took_over = previous
-            self._write(fd)
+            try:
+                self._write(fd)
+            except OSError:  # a full disk: give the lock up again
+                os.close(fd)
+                raise
             self._fd = fd
             return self
         raise RunFolderError(f"could not lock {self.path}: it keeps changing (another process takes it)")

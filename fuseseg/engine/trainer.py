@@ -335,7 +335,7 @@ class Trainer:
             listed = ", ".join(f"{k} ({a!r} -> {b!r})" for k, (a, b) in changed.items())
             raise CheckpointError(
                 f"cannot resume from {path}: the configuration differs from the run's in {listed}. Resume with the "
-                f"run's values (its configuration is in the checkpoint and in {self.out_dir / 'config.yaml'}), or "
+                "run's values (leave out --config and those --set: the checkpoint's configuration is used), or "
                 "pass --allow-changed to continue with the new ones (each change is recorded in changes.jsonl)"
             )
         _unwrap(self.model).load_state_dict(ckpt["model"])

@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
-from faultkit import tree
+from faultkit import remount_read_only, tree
 
 from fuseseg.cli import main
 from fuseseg.engine.checkpoint import load_checkpoint
@@ -179,3 +179,22 @@ def test_resume_edge_cases_say_what_they_do(
     assert f"--resume: no checkpoint {empty / 'last.pt'}" in capsys.readouterr().err
     assert main(["evaluate", "--checkpoint", str(stopped_run)]) == 2
     assert f"{stopped_run} is a folder; give a checkpoint file" in capsys.readouterr().err
+
+
+def test_resume_without_config_uses_the_runs_own(
+    tiny_config: Path, stopped_run: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    capsys.readouterr()
+    assert main(["train", "--out-dir", str(stopped_run), "--resume", "--set", "train.steps=4"]) == 0
+    assert "from step 3" in capsys.readouterr().out
+    assert load_checkpoint(stopped_run / "last.pt")["step"] == 4
+    assert main(["train", "--out-dir", str(stopped_run), "--resume", "--set", "optim.lr=0.5"]) == 2
+    assert "optim.lr (0.01 -> 0.5)" in capsys.readouterr().err  # a --set still counts as a change
+
+
+def test_a_read_only_run_folder_is_one_line(tiny_config: Path, tmpfs: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    remount_read_only(tmpfs)
+    capsys.readouterr()
+    assert main(_train(tiny_config, "--set", f"train.out_dir={tmpfs / 'run'}")) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"cannot lock {tmpfs / 'run' / '.lock'}: the file system is read-only" in err
