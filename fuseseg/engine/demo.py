@@ -125,6 +125,7 @@ def _loss_curve(out: Path, runs: dict[str, Path]) -> Path:
 def run_demo(out: str | Path = "demo_out", budget_min: float = 9.0, quick: bool = False) -> dict[str, Any]:
     """Run the demo; see the module docstring. Returns the evaluation rows and the wall time."""
     from fuseseg.config import load_config
+    from fuseseg.engine.atomic import write_text
     from fuseseg.engine.checkpoint import load_checkpoint
     from fuseseg.engine.data import build_dataset
     from fuseseg.engine.evaluate import evaluate_model
@@ -186,5 +187,5 @@ def run_demo(out: str | Path = "demo_out", budget_min: float = 9.0, quick: bool 
     wall = time.perf_counter() - started
     _say(f"fuseseg demo: done in {wall / 60:.1f} min")
     summary = {"rows": rows, "wall_s": wall, "geometry": geometry}
-    (out / "demo.json").write_text(json.dumps(summary, indent=2, default=str))
+    write_text(out / "demo.json", json.dumps(summary, indent=2, default=str))  # atomic, as every output
     return summary
