@@ -267,3 +267,12 @@ class TestDataset:
         (tmp_path / INFO.name).write_bytes(INFO.read_bytes())  # the info without its sweep and images
         with pytest.raises(FileNotFoundError, match="7 nuScenes file"):
             NuScenesInfoDataset(tmp_path / INFO.name)
+
+
+def test_a_table_with_many_more_beams_than_rings_is_refused() -> None:
+    """32 rings through an 80-beam table (rings numbered from the bottom): rows in order, but most stay empty."""
+    from fuseseg.data.nuscenes import NuScenesInfoDataset
+
+    table = SensorSpec("80 beams", tuple(np.linspace(15.0, -35.0, 80)), (0.0,) * 80, tuple(range(79, -1, -1)))
+    with pytest.raises(ValueError, match=r"LIDAR_TOP.*only 32 of '80 beams''s 80 rows hold points"):
+        NuScenesInfoDataset(INFO, sensor=table, image_scale=0.1)[0]
