@@ -349,6 +349,11 @@ class FusionSegmenter(RangeSegmenter):
         self._check_exportable()
         inputs = self.check_inputs(read_batch(range_image, *args, **extra))
         assert inputs.image is not None
+        if inputs.image.ndim == 5:
+            raise ValueError(
+                "the export graph takes one camera's image (B, 3, H, W), got a camera rig's "
+                f"{tuple(inputs.image.shape)}: export with a one-camera batch (the weights serve any number of cameras)"
+            )
         return (inputs.range_image, inputs.mask, inputs.image, *spline_tensors(self._fit_checked(inputs)))
 
     def inference_graph(self) -> nn.Module:

@@ -165,3 +165,19 @@ def test_fuseseg_with_six_cameras_merges_the_per_camera_warps() -> None:
     with torch.no_grad():
         logits = model(batch)
     assert tuple(logits.shape) == (1, 4, 32, 512) and bool(torch.isfinite(logits).all())
+
+
+def test_a_rig_batch_does_not_export_but_its_weights_do() -> None:
+    from fuseseg.data import collate
+    from fuseseg.data.nuscenes import NuScenesInfoDataset
+    from fuseseg.data.rig_sample import single_camera
+    from fuseseg.models import FuseSeg
+
+    sample = NuScenesInfoDataset(INFO, range_width=512, image_scale=0.2)[0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = FuseSeg(crf=False).eval()
+    with pytest.raises(ValueError, match="export graph takes one camera's image"):
+        model.graph_inputs(collate([sample]))
+    inputs = model.graph_inputs(collate([single_camera(sample, 0)]))  # the front camera alone: exportable
+    assert tuple(inputs[2].shape) == (1, 3, 180, 320)
