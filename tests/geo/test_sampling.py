@@ -125,9 +125,9 @@ class TestGridFarthestPointSampling:
         assert grid[1].tolist() == expected
 
     @pytest.mark.parametrize("dims", [1, 3])
-    @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+    @pytest.mark.parametrize("dtype", [torch.float16, torch.float32, torch.float64])
     def test_other_dimensions_and_dtypes(self, dims, dtype):
-        points = torch.rand(3, 3000, dims, generator=torch.Generator().manual_seed(4), dtype=dtype) * 100
+        points = (torch.rand(3, 3000, dims, generator=torch.Generator().manual_seed(4)) * 100).to(dtype)
         (dense, dense_state), (grid, grid_state) = self._both(points, 64)
         assert torch.equal(dense, grid) and torch.equal(dense_state, grid_state)
 
