@@ -1,7 +1,7 @@
 """Samples of a camera rig: one sweep and K cameras, the sample schema with a camera axis, and their batching.
 
 A rig sample holds the keys of :class:`~fuseseg.data.sample.Sample`; the camera entries gain a leading camera axis
-``K`` (the rig's order) and three keys are added:
+``K`` (the rig's order) and ``image_size`` is added:
 
 =================  =========  ===============  ==========================================================
 key                dtype      shape            meaning
@@ -92,10 +92,11 @@ def sensor_from_config(value: str | Mapping[str, Any], points: Any = None, ring:
         if points is None or ring is None:
             raise ValueError("data.sensor='fit' fits the beam table to the sweep's ring column: this sweep has none")
         return SensorSpec.fit(points, ring, name="fitted to the sweep")
-    preset = getattr(SensorSpec, str(value), None)
-    if value.startswith("_") or not callable(preset) or value in ("fit", "assign_beams"):
-        raise ValueError(f"data.sensor: {value!r} is not a SensorSpec preset")
-    return preset()
+    from fuseseg.config import SENSOR_PRESETS  # the preset names, kept equal to SensorSpec's constructors by a test
+
+    if value not in SENSOR_PRESETS:
+        raise ValueError(f"data.sensor: {value!r} is not one of the presets {', '.join(SENSOR_PRESETS)} (or fit)")
+    return getattr(SensorSpec, value)()
 
 
 def range_projector(

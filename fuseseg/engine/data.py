@@ -80,16 +80,13 @@ def scale_sample_image(sample: Sample, scale: float) -> Sample:
     """
     if scale == 1.0:
         return sample
-    import cv2  # only needed here; keeps ``import fuseseg.engine.data`` light
+    from fuseseg.data.rig_sample import resize_image  # OpenCV's resize; keeps ``import fuseseg.engine.data`` light
 
     image = sample["image"]
     h, w = int(image.shape[-2]), int(image.shape[-1])
     nh, nw = scaled_size((h, w), scale)
-    array = image.permute(1, 2, 0).contiguous().numpy()
-    interp = cv2.INTER_AREA if scale < 1.0 else cv2.INTER_LINEAR
-    resized = cv2.resize(array, (nw, nh), interpolation=interp)
     out = dict(sample)
-    out["image"] = torch.from_numpy(resized).permute(2, 0, 1).contiguous().clamp(0.0, 1.0)
+    out["image"] = resize_image(image, (nh, nw))
     ratio = torch.tensor([nw / w, nh / h], dtype=sample["corr_image_xy"].dtype)
     out["corr_image_xy"] = sample["corr_image_xy"] * ratio
     sx, sy = nw / w, nh / h
