@@ -137,10 +137,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "infer",
-        help="per-point labels for KITTI sweeps",
+        help="per-point labels for LiDAR sweeps (KITTI, nuScenes infos, OpenCalib frames)",
         formatter_class=_Formatter,
-        description="Writes OUT/<stem>.label.npy (int64, one class per point of the .bin, in its order; 0 outside "
-        "the range image's field of view), OUT/<stem>.range.png and OUT/<stem>.image.png.",
+        description="Writes OUT/<stem>.label.npy (int64, one class per point of the sweep, in its order; 0 outside "
+        "the range image's field of view), OUT/<stem>.range.png and OUT/<stem>.image.png (every camera).",
     )
     p.add_argument("--velodyne", type=Path, default=None, help="KITTI .bin sweep (float32 x, y, z, reflectance), "
                    "or a sweep with a ring column (.pcd, .pcd.bin) with an OpenCalib --calib")  # fmt: skip
