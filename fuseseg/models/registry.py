@@ -50,7 +50,10 @@ class ModelEntry:
     def arguments(self) -> tuple[str, ...]:
         """The keyword arguments :func:`build_model` may pass (the builder's parameters less the fixed ones)."""
         target = self.builder.__init__ if inspect.isclass(self.builder) else self.builder
-        params = inspect.signature(target).parameters.values()
+        try:
+            params = inspect.signature(target).parameters.values()
+        except (TypeError, ValueError):  # a builtin without a signature takes no keyword we could check
+            return ()
         return tuple(
             p.name
             for p in params

@@ -131,12 +131,12 @@ class TestRegistry:
 
     def test_import_path(self) -> None:
         assert type(build_model("fuseseg.models.squeezeseg:SqueezeSeg", crf=False)) is models.SqueezeSeg
-        with pytest.raises(ValueError, match="cannot import 'no_such_package'"):
+        with pytest.raises(ValueError, match="cannot import 'no_such_package.models'"):
             get_model("no_such_package.models:Net")
         with pytest.raises(ValueError, match="has no attribute 'Nope'"):
             get_model("fuseseg.models:Nope")
-        with pytest.raises(TypeError, match="built a Tensor, expected a torch.nn.Module"):
-            build_model("torch:zeros")
+        with pytest.raises(TypeError, match="built a dict, expected a torch.nn.Module"):
+            build_model("builtins:dict")
         with pytest.raises(ValueError, match="Unknown model 'squeezeseg'.* or an import path"):
             get_model("squeezeseg")
 
@@ -164,3 +164,65 @@ class TestRegistry:
         )
         assert out.returncode == 0, out.stderr
         assert "'twolevel'" in out.stdout and out.stdout.strip().endswith("TwoLevelFusion")
+
+
+class TestRangeSegmenterBase:
+    """What a subclass declares is what the application passes and what the base checks."""
+
+    @staticmethod
+    def _batch() -> dict[str, torch.Tensor]:
+        xy = torch.rand(1, 20, 2) * 32
+        return {
+            "range_image": torch.rand(1, 5, 64, 32),
+            "mask": torch.ones(1, 64, 32, dtype=torch.bool),
+            "image": torch.rand(1, 3, 40, 60),
+            "corr_range_xy": xy,
+            "corr_image_xy": xy,
+            "corr_mask": torch.ones(1, 20, dtype=torch.bool),
+            "calibration": torch.eye(3, 4, dtype=torch.float64)[None],
+            "labels": torch.zeros(1, 64, 32, dtype=torch.int64),
+        }
+
+    def test_needs_calibration_brings_the_batch_calibration(self) -> None:
+        from fuseseg.engine.modeling import model_inputs
+
+        seen = {}
+
+        class WithCamera(RangeSegmenter):
+            needs_calibration = True
+
+            def segment_inputs(self, inputs):
+                seen.update(inputs.extra)
+                return inputs.range_image[:, :4]
+
+        model = WithCamera()
+        inputs = model_inputs(self._batch(), torch.device("cpu"), model)
+        assert set(inputs) == {*MODEL_INPUT_KEYS, "calibration"}  # not the labels: only what the model reads
+        model(**inputs)
+        assert torch.equal(seen["calibration"], self._batch()["calibration"])
+        with pytest.raises(KeyError, match=r"the batch lacks \['calibration'\], which WithCamera reads"):
+            model_inputs({k: v for k, v in self._batch().items() if k != "calibration"}, torch.device("cpu"), model)
+
+    def test_checks_name_the_argument(self) -> None:
+        class NeedsImage(RangeSegmenter):
+            needs_image = True
+            min_image_size = 50
+
+            def segment_inputs(self, inputs):
+                return inputs.range_image[:, :4]
+
+        model, batch = NeedsImage(), self._batch()
+        with pytest.raises(
+            ValueError, match=r"image is too small for the RGB branch: expected .* >= 50. Got \(40, 60\)"
+        ):
+            model(batch)
+        with pytest.raises(ValueError, match="image is required by this model"):
+            model(batch["range_image"], batch["mask"])
+        with pytest.raises(TypeError, match=r"unexpected keyword arguments \['calibration'\]"):
+            model(batch["range_image"], calibration=batch["calibration"])
+        with pytest.raises(TypeError, match="Pass either a batch mapping or tensors, not both"):
+            model(batch, batch["mask"])
+        with pytest.raises(ValueError, match=r"Invalid shape for image, expected Bx3xHixWi. Got \(1, 4, 40, 60\)"):
+            model({**batch, "image": torch.rand(1, 4, 40, 60)})
+        with pytest.raises(ValueError, match="image has batch size 2, expected 1"):
+            model({**batch, "image": torch.rand(2, 3, 60, 60)})
