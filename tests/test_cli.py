@@ -9,7 +9,7 @@ import pytest
 
 from fuseseg.cli import build_parser, main
 
-SUBCOMMANDS = ("train", "evaluate", "infer", "bench", "rgb-lookup", "demo")
+SUBCOMMANDS = ("train", "evaluate", "infer", "export", "bench", "rgb-lookup", "demo")
 
 
 def _help(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
@@ -43,6 +43,15 @@ def test_infer_help_names_the_contract(capsys: pytest.CaptureFixture[str]) -> No
     out = _help(["infer", "--help"], capsys)
     for option in ("--velodyne", "--image", "--calib", "--out", "--checkpoint", "--variant", ".label.npy"):
         assert option in out
+
+
+def test_bench_defaults_to_the_papers_variants_and_takes_import_paths(capsys: pytest.CaptureFixture[str]) -> None:
+    from fuseseg.contract import PAPER_VARIANTS
+
+    out = " ".join(_help(["bench", "--help"], capsys).split())  # argparse wraps the help text
+    assert f"(default: {','.join(PAPER_VARIANTS)})" in out and "registered models or import paths" in out
+    args = build_parser().parse_args(["export", "--variant", "my_package.models:MyFusion", "--out", "m.onnx"])
+    assert (args.variant, args.format, args.opset) == ("my_package.models:MyFusion", "onnx", 18)
 
 
 def test_print_config_is_loadable_yaml(capsys: pytest.CaptureFixture[str]) -> None:
