@@ -179,3 +179,11 @@ def test_tensors_move_to_map_location_after_the_check(tmp_path: Path) -> None:
     path = save_tensor_file(tmp_path / "a.pt", {"x": torch.arange(4.0)}, "k")
     moved = load_tensor_file(path, "k", map_location="meta")  # any device: verified on the host first
     assert moved["x"].device.type == "meta" and moved["x"].shape == (4,)
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
+def test_a_refused_log_append_is_a_clear_error() -> None:
+    from fuseseg.engine.atomic import append_line
+
+    with pytest.raises(OutputError, match=r"cannot append to /dev/full: no space left on the device\. Its earlier"):
+        append_line("/dev/full", json.dumps({"step": 1}))
