@@ -173,15 +173,13 @@ def scan(
     t, part = t[hit], part[hit]
     surface = origins[hit] + t[:, None] * directions[hit]
 
-    cosine = np.empty(hit.size)
+    normal = np.empty_like(surface)
     refl = np.empty(hit.size)
-    drop_p = np.full(hit.size, cfg.dropout)
-    for p, sel in hits_by_part(part):  # per part hit, not per ray
-        material = scene.parts[p].material
-        normal = scene.parts[p].shape.normal(surface[sel])
-        cosine[sel] = np.abs(dot(normal, directions[hit[sel]]))
-        refl[sel] = reflectance(material, surface[sel])
-        drop_p[sel] += material.dropout
+    for p, sel in hits_by_part(part):  # per part hit, not per ray; the rest runs once over all hits
+        normal[sel] = scene.parts[p].shape.normal(surface[sel])
+        refl[sel] = reflectance(scene.parts[p].material, surface[sel])
+    cosine = np.abs(dot(normal, directions[hit]))
+    drop_p = cfg.dropout + np.array([p.material.dropout for p in scene.parts], dtype=np.float64)[part]
     drop_p += np.where(cosine < 0.1, 0.4, 0.0) + 0.5 * np.clip((t - 60.0) / 40.0, 0.0, 1.0)  # grazing and far
     keep = u_drop[hit] >= drop_p
 

@@ -175,17 +175,22 @@ def render(
     t, part = cast(scene.parts, origin, directions, _grid_candidates(camera, boxes, scale))
 
     color = sky.copy()
-    for p, sel in hits_by_part(part):
-        points = origin + t[sel, None] * directions[sel]
-        normal = scene.parts[p].shape.normal(points)
-        facing = np.sign(-dot(normal, unit[sel]))[:, None]  # light the side the camera sees
-        normal = normal * np.where(facing == 0, 1.0, facing)
-        diffuse = np.clip(linear(normal, scene.sun[None, :]), 0.0, None)
-        ambient = 0.45 + 0.15 * normal[:, 2:3]  # the sky lights up-facing surfaces more
-        lit = albedo(scene.parts[p].material, points) * (ambient + 0.7 * diffuse)
-        distance = t[sel, None] * length[sel]
-        haze = 1.0 - np.exp(-distance / 400.0)
-        color[sel] = lit * (1.0 - haze) + _SKY_HORIZON * haze
+    # Only the normal and the texture depend on the part; the shading runs once over every hit pixel.
+    hit = np.flatnonzero(part >= 0)
+    points = origin + t[hit, None] * directions[hit]
+    normal = np.empty_like(points)
+    colour = np.empty_like(points)
+    for p, sel in hits_by_part(part[hit]):
+        normal[sel] = scene.parts[p].shape.normal(points[sel])
+        colour[sel] = albedo(scene.parts[p].material, points[sel])
+    facing = np.sign(-dot(normal, unit[hit]))[:, None]  # light the side the camera sees
+    normal *= np.where(facing == 0, 1.0, facing)
+    diffuse = np.clip(linear(normal, scene.sun[None, :]), 0.0, None)
+    ambient = 0.45 + 0.15 * normal[:, 2:3]  # the sky lights up-facing surfaces more
+    lit = colour * (ambient + 0.7 * diffuse)
+    distance = t[hit, None] * length[hit]
+    haze = 1.0 - np.exp(-distance / 400.0)
+    color[hit] = lit * (1.0 - haze) + _SKY_HORIZON * haze
     image = color.reshape(h, w, 3).astype(np.float32)
     if (h, w) != tuple(camera.size):
         image = cv2.resize(image, (camera.size[1], camera.size[0]), interpolation=cv2.INTER_LINEAR)
