@@ -181,3 +181,18 @@ def test_a_rig_batch_does_not_export_but_its_weights_do() -> None:
         model.graph_inputs(collate([sample]))
     inputs = model.graph_inputs(collate([single_camera(sample, 0)]))  # the front camera alone: exportable
     assert tuple(inputs[2].shape) == (1, 3, 180, 320)
+
+
+def test_a_sensor_table_in_the_configuration_equals_its_preset() -> None:
+    """data.sensor as a table (what a user writes for a LiDAR without a preset) gives the preset's range image."""
+    from fuseseg.engine.data import source_dataset
+
+    spec = SensorSpec.nuscenes()
+    table = {"name": "mine", "inclinations_deg": list(spec.inclinations_deg), "heights_m": list(spec.heights_m),
+             "rings": list(spec.rings)}  # fmt: skip
+    sets = ["data.source=nuscenes_info", f"data.train_split={INFO}", "data.range_width=512", "data.image_scale=0.1",
+            "data.fov_deg=[-180, 180]"]  # fmt: skip
+    preset = source_dataset(load_config(overrides=[*sets, "data.sensor=nuscenes"]).data, "train")[0]
+    mine = source_dataset(load_config(overrides=sets, base={"data": {"sensor": table}}).data, "train")[0]
+    assert torch.equal(mine["range_image"], preset["range_image"]) and torch.equal(mine["index"], preset["index"])
+    assert tuple(mine["range_image"].shape) == (5, 32, 512)
