@@ -45,10 +45,14 @@ def model_kwargs(cfg: ModelConfig, accepted: tuple[str, ...]) -> dict[str, Any]:
     that a setting never goes silently unused.
 
     Raises:
-        ValueError: a changed key the model does not take, naming it.
+        ValueError: a changed key the model does not take, naming it; ``model.options`` repeating a key.
     """
     defaults = ModelConfig()
     kwargs: dict[str, Any] = {}
+    keys = {_ARGUMENT.get(f.name, f.name): f.name for f in dataclasses.fields(cfg) if f.name not in _NOT_ARGUMENTS}
+    clash = sorted(set(cfg.options) & set(keys))
+    if clash:
+        raise ValueError(f"model.options sets {clash}: use the keys {', '.join(f'model.{keys[k]}' for k in clash)}")
     for f in dataclasses.fields(cfg):
         if f.name in _NOT_ARGUMENTS:
             continue

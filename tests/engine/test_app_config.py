@@ -194,6 +194,8 @@ def test_fused_layers_and_options_reach_the_model() -> None:
     assert names.fused_layers == {"fire4": 13}
     squeeze = build_from_config(load_config(overrides=["model.options={squeeze_before_warp: false}"]).model)
     assert squeeze.squeeze_before_warp is False
+    with pytest.raises(ValueError, match=r"model.options sets \['order'\]: use the keys model.spline_order"):
+        build_from_config(load_config(overrides=["model.options={order: 2}"]).model)
     with pytest.raises(TypeError, match=r"model 'sqseg' got unexpected arguments \['width'\]"):
         build_from_config(load_config(overrides=["model.variant=sqseg", "model.options={width: 3}"]).model)
 
