@@ -229,6 +229,9 @@ class RangeProjector:
         self.azimuth_origin_deg = origin
         self.winner = winner
         self._ring_to_row = None if sensor is None else sensor.ring_to_row()
+        # A batch goes through one pass over all its sweeps on an accelerator, sweep by sweep on a CPU (the same
+        # results; see _project_each). Tests set this to check the one-pass path on the CPU.
+        self._one_pass = False
 
     def __repr__(self) -> str:
         sensor = None if self.sensor is None else self.sensor.name
@@ -265,6 +268,12 @@ class RangeProjector:
                 shuffled or ego-motion corrected points.
         """
         batched = isinstance(points, (list, tuple)) or getattr(points, "ndim", 0) == 3
+        if batched and not self._one_pass and _device_of(points).type == "cpu":
+            sweeps = _split_points(points, lengths)
+            id_parts = None
+            if beam_ids is not None and self.mode == "beam":
+                id_parts = _split_beam_ids(beam_ids, [s.shape[0] for s in sweeps])
+            return self._project_each(sweeps, id_parts)
         flat, starts, counts, num_max = _flatten_points(points, lengths, batched)
         ids = None
         if beam_ids is not None and self.mode == "beam":
@@ -275,9 +284,16 @@ class RangeProjector:
         return RangeImage(image.data, image.mask, image.index, _pad_pixels(image.pixel, counts, num_max), counts)
 
     # ------------------------------------------------------------------------------------------- core
-    def _project(self, pts: Tensor, starts: Tensor, counts: Tensor, beam_ids: Tensor | None) -> RangeImage:
+    def _project(
+        self,
+        pts: Tensor,
+        starts: Tensor,
+        counts: Tensor,
+        beam_ids: Tensor | None,
+        out: tuple[Tensor, Tensor, Tensor, Tensor] | None = None,
+    ) -> RangeImage:
         """One pass over ``B`` concatenated sweeps ``pts (T, 4)``: ``data`` / ``mask`` / ``index`` get a leading
-        ``B``, ``pixel`` stays ``(T, 2)``."""
+        ``B`` (written into ``out`` when given), ``pixel`` stays ``(T, 2)``."""
         batch, total = int(counts.shape[0]), int(pts.shape[0])
         height, width = self.height, self.width
         device = pts.device
@@ -307,9 +323,10 @@ class RangeProjector:
         pixels = batch * height * width
         col_id = col.to(torch.int64)
         flat_pixel = row * width + col_id
-        if batch > 1:
-            sweep = torch.repeat_interleave(torch.arange(batch, device=device), counts)  # (T,)
-            flat_pixel = flat_pixel + sweep * (height * width)
+        spans = _spans(starts, counts)
+        if batch > 1:  # offset each sweep into its own image, slice by slice (cheaper than a (T,) sweep-id pass)
+            for b, (start, stop) in enumerate(spans[1:], 1):
+                flat_pixel[start:stop] += b * height * width
         linear = torch.where(inside, flat_pixel, torch.full_like(col_id, pixels))
         # "azimuth": the distance to the column's centre azimuth; "range": the return's range.
         key = (bins - col - 0.5).abs() if self.winner == "azimuth" else rng
@@ -323,7 +340,6 @@ class RangeProjector:
             0, torch.where(candidate, linear, linear.new_full((), pixels)), torch.arange(total, device=device), "amin"
         )
         winner = winner[:pixels]  # point index per pixel, `total` where empty
-        shown = winner < total
 
         # Gathers from tables with one extra "empty" entry at `total`: zeros for the data, -1 for the index.
         channels = torch.zeros(5, total + 1, dtype=torch.float32, device=device)
@@ -331,22 +347,50 @@ class RangeProjector:
         channels[3, :total] = rng
         if pts.shape[1] == 4:
             channels[4, :total] = pts[:, 3]
-        if batch > 1:  # gathered sweep by sweep into (B, 5, H * W): no transposed copy of the whole batch
-            data = torch.empty(batch, 5, height * width, dtype=torch.float32, device=device)
-            for b, part in enumerate(winner.view(batch, height * width)):
-                for c in range(5):
-                    torch.index_select(channels[c], 0, part, out=data[b, c])
-            data = data.view(batch, 5, height, width)
-        else:
-            data = channels[:, winner].view(1, 5, height, width)
         local = torch.arange(total + 1, device=device)
         local[total] = -1
-        if batch > 1:
-            local[:total] -= torch.repeat_interleave(starts, counts)  # index within its own sweep
-        index = local[winner].reshape(batch, height, width)
-        rowcol = torch.stack([row, col_id], 1)
-        pixel = rowcol.masked_fill_(~inside[:, None], -1)
-        return RangeImage(data=data, mask=shown.reshape(batch, height, width), index=index, pixel=pixel)
+        for start, stop in spans[1:]:
+            local[start:stop] -= start  # index within its own sweep
+        if out is None:
+            out = (
+                torch.empty(batch, 5, height, width, dtype=torch.float32, device=device),
+                torch.empty(batch, height, width, dtype=torch.bool, device=device),
+                torch.empty(batch, height, width, dtype=torch.int64, device=device),
+                torch.empty(total, 2, dtype=torch.int64, device=device),
+            )
+        data, mask, index, pixel = out
+        # Gathered channel by channel straight into (B, 5, H, W): no transposed copy of the batch.
+        for b, part in enumerate(winner.view(batch, height * width)):
+            for c in range(5):
+                torch.index_select(channels[c], 0, part, out=data[b, c].view(-1))
+        torch.lt(winner, total, out=mask.view(-1))
+        torch.index_select(local, 0, winner, out=index.view(-1))
+        torch.stack([row, col_id], 1, out=pixel)
+        pixel.masked_fill_(~inside[:, None], -1)
+        return RangeImage(data=data, mask=mask, index=index, pixel=pixel)
+
+    def _project_each(self, sweeps: list[Tensor], beam_ids: list[Tensor] | None) -> RangeImage:
+        """A batch projected sweep by sweep into the batch's own buffers: on a CPU the per-sweep working set stays
+        in cache, which one pass over the whole batch loses (its buffers grow B-fold); results are identical."""
+        batch, height, width = len(sweeps), self.height, self.width
+        device = sweeps[0].device
+        lengths = [int(s.shape[0]) for s in sweeps]
+        num_max = max(lengths)
+        data = torch.empty(batch, 5, height, width, dtype=torch.float32, device=device)
+        mask = torch.empty(batch, height, width, dtype=torch.bool, device=device)
+        index = torch.empty(batch, height, width, dtype=torch.int64, device=device)
+        pixel = torch.empty((batch, num_max, 2), dtype=torch.int64, device=device)
+        zero = torch.zeros(1, dtype=torch.int64, device=device)
+        for b, (sweep, n) in enumerate(zip(sweeps, lengths)):
+            ids = None if beam_ids is None else beam_ids[b]
+            count = torch.tensor([n], dtype=torch.int64, device=device)
+            buffers = (data[b : b + 1], mask[b : b + 1], index[b : b + 1], pixel[b, :n])
+            try:
+                self._project(sweep, zero, count, ids, out=buffers)
+            except ValueError as error:
+                raise ValueError(f"sweep {b}: {error}") from None
+            pixel[b, n:] = -1
+        return RangeImage(data, mask, index, pixel, torch.tensor(lengths, dtype=torch.int64, device=device))
 
     def _beam_rows(
         self,
@@ -367,7 +411,7 @@ class RangeProjector:
             assert self.sensor is not None
             return self.sensor.assign_beams(xyz)  # type: ignore[return-value]
         ids = scan_order_beam_ids(azimuth, torch.isfinite(azimuth) & (rho > 0), starts)
-        self._check_scan_order(xyz, ids, rho, usable, starts, counts)
+        self._check_scan_order(xyz, ids, rho, usable, _spans(starts, counts))
         return ids
 
     def _rows_from_ids(self, ids: Tensor) -> Tensor:
@@ -385,15 +429,14 @@ class RangeProjector:
         return lookup[torch.where(ids < 0, torch.full_like(ids, self.height), ids)]
 
     def _check_scan_order(
-        self, xyz: Tensor, ids: Tensor, rho: Tensor, usable: Tensor, starts: Tensor, counts: Tensor
+        self, xyz: Tensor, ids: Tensor, rho: Tensor, usable: Tensor, spans: list[tuple[int, int]]
     ) -> None:
-        batch, height = int(counts.shape[0]), self.height
-        sweep = torch.repeat_interleave(torch.arange(batch, device=ids.device), counts)
-        found = torch.full((batch,), -1, dtype=torch.int64, device=ids.device)
-        found.scatter_reduce_(0, sweep, ids, "amax")
-        found = (found + 1).tolist()
-        for b, beams in enumerate(found):
-            if counts[b] and beams != height:
+        batch, height = len(spans), self.height
+        # Scan-order ids never decrease within a sweep: a sweep's beam count is its last id + 1.
+        last = ids[torch.tensor([max(stop - 1, 0) for _, stop in spans], device=ids.device)].tolist()
+        for b, ((start, stop), top) in enumerate(zip(spans, last)):
+            beams = top + 1
+            if stop > start and beams != height:
                 where = f"sweep {b}: " if batch > 1 else ""
                 raise ValueError(
                     f"{where}points do not look like a sweep in scan order: the scan order gives {beams} beams, "
@@ -405,7 +448,10 @@ class RangeProjector:
         keep = torch.nonzero(usable).squeeze(1)
         if keep.numel() == 0:
             return
-        group = sweep[keep] * height + ids[keep]
+        group_of = ids.clone()
+        for b, (start, stop) in enumerate(spans[1:], 1):
+            group_of[start:stop] += b * height
+        group = group_of[keep]
         elevation = torch.atan2(xyz[keep, 2], rho[keep])
         sizes = torch.bincount(group, minlength=batch * height)
         offsets = torch.cumsum(sizes, 0) - sizes
@@ -472,6 +518,50 @@ def _flatten_points(
     return flat, starts, counts, num_max
 
 
+def _device_of(points: PointsInput) -> torch.device:
+    first = points[0] if isinstance(points, (list, tuple)) and points else points
+    return first.device if isinstance(first, Tensor) else torch.device("cpu")
+
+
+def _split_points(points: PointsInput, lengths: Tensor | np.ndarray | Sequence[int] | None) -> list[Tensor]:
+    """The sweeps of a list or a padded batch as ``(N_b, C)`` tensors (views, no copy), checked."""
+    if isinstance(points, (list, tuple)):
+        if lengths is not None:
+            raise ValueError("lengths is for a padded (B, N, 4) batch; a list of sweeps gives its own lengths")
+        if not points:
+            raise ValueError("points must hold at least one sweep, got an empty list")
+        sweeps = [_check_points(as_tensor(p, f"points[{i}]"), f"points[{i}]") for i, p in enumerate(points)]
+        devices = {s.device for s in sweeps}
+        if len(devices) > 1:
+            raise ValueError(f"the sweeps of points must share one device, got {devices}")
+        return sweeps
+    pts = as_tensor(points, "points")
+    if pts.shape[-1] not in (3, 4):
+        raise ValueError(f"Invalid shape for points, expected BxNx4 (x, y, z, intensity). Got {tuple(pts.shape)}")
+    if pts.shape[0] == 0:
+        raise ValueError("points must hold at least one sweep, got a batch of 0")
+    _check_points(pts[0], "points")
+    batch, num = pts.shape[:2]
+    counts = [num] * batch if lengths is None else [int(n) for n in np.asarray(lengths).reshape(-1)]
+    if len(counts) != batch or any(n < 0 or n > num for n in counts):
+        raise ValueError(f"lengths must be ({batch},) counts in [0, {num}], got {counts}")
+    return [pts[b, :n] for b, n in enumerate(counts)]
+
+
+def _split_beam_ids(beam_ids: Tensor | np.ndarray | Sequence[Tensor | np.ndarray], lengths: list[int]) -> list[Tensor]:
+    if isinstance(beam_ids, (list, tuple)):
+        if len(beam_ids) != len(lengths):
+            raise ValueError(f"beam_ids must be a list of one (N_b,) array per sweep ({len(lengths)})")
+        return [_check_ids(as_tensor(v, f"beam_ids[{i}]"), f"beam_ids[{i}]", n) for i, (v, n) in
+                enumerate(zip(beam_ids, lengths))]  # fmt: skip
+    ids = as_tensor(beam_ids, "beam_ids")
+    if ids.ndim != 2 or ids.shape[0] != len(lengths) or ids.shape[1] < max(lengths, default=0):
+        raise ValueError(
+            f"Invalid shape for beam_ids, expected ({len(lengths)}, N) like points. Got {tuple(ids.shape)}"
+        )
+    return [_check_ids(ids[b, :n], "beam_ids", n) for b, n in enumerate(lengths)]
+
+
 def _check_points(pts: Tensor, name: str) -> Tensor:
     if pts.ndim != 2 or pts.shape[1] not in (3, 4):
         raise ValueError(f"Invalid shape for {name}, expected Nx4 (x, y, z, intensity). Got {tuple(pts.shape)}")
@@ -511,6 +601,11 @@ def _check_ids(ids: Tensor, name: str, num: int) -> Tensor:
     if ids.is_floating_point() or ids.is_complex() or ids.dtype == torch.bool:
         raise TypeError(f"{name} must be an integer tensor, got {ids.dtype}")
     return ids.to(torch.int64)
+
+
+def _spans(starts: Tensor, counts: Tensor) -> list[tuple[int, int]]:
+    """``[(start, stop)]`` of each sweep in the concatenation, as Python ints."""
+    return [(a, a + n) for a, n in zip(starts.tolist(), counts.tolist())]
 
 
 def _pad_pixels(pixel: Tensor, counts: Tensor, num_max: int) -> Tensor:

@@ -296,14 +296,21 @@ class TestAnyRig:
         np.testing.assert_array_equal(rng[shown[shown >= 0]], best[np.isfinite(best)])
 
 
+def _projector(one_pass: bool, *args, **kwargs) -> RangeProjector:
+    projector = RangeProjector(*args, **kwargs)
+    projector._one_pass = one_pass  # the accelerator's path (one pass over the batch), checked here on the CPU
+    return projector
+
+
+@pytest.mark.parametrize("one_pass", [False, True], ids=["per-sweep", "one-pass"])
 class TestBatched:
     @pytest.mark.parametrize(
         "kwargs",
         [{}, {"height": 64, "width": 2048, "fov_deg": (-180.0, 180.0), "mode": "spherical"}],
         ids=["beam", "spherical"],
     )
-    def test_list_equals_single_calls(self, frames, kwargs):
-        projector = RangeProjector(**kwargs)
+    def test_list_equals_single_calls(self, frames, kwargs, one_pass):
+        projector = _projector(one_pass, **kwargs)
         sweeps = [frames["000000"].points, frames["000001"].points, frames["000000"].points[:60000]]
         sweeps[2] = sweeps[2][beam_ids_from_scan_order(sweeps[2]) < 64] if kwargs else frames["000001"].points
         batch = projector(sweeps)
@@ -316,8 +323,10 @@ class TestBatched:
             assert torch.equal(part.mask, single.mask) and torch.equal(part.pixel, single.pixel)
             assert (batch.pixel[b, len(single_points) :] == -1).all()
 
-    def test_padded_batch_with_ring_ids(self, nuscenes):
-        projector = RangeProjector(32, 1024, (-180.0, 180.0), sensor=SensorSpec.nuscenes(), azimuth_origin_deg=90.0)
+    def test_padded_batch_with_ring_ids(self, nuscenes, one_pass):
+        projector = _projector(
+            one_pass, 32, 1024, (-180.0, 180.0), sensor=SensorSpec.nuscenes(), azimuth_origin_deg=90.0
+        )
         n = len(nuscenes.points)
         padded = np.zeros((2, n, 4), np.float32)
         padded[0] = nuscenes.points
@@ -331,23 +340,37 @@ class TestBatched:
         half = projector(nuscenes.points[::2][: n // 2], beam_ids=nuscenes.ring[::2][: n // 2])
         assert torch.equal(second.index, half.index) and torch.equal(second.pixel, half.pixel)
 
-    def test_empty_sweep_in_a_batch(self, frames):
+    def test_empty_sweep_in_a_batch(self, frames, one_pass):
         points = frames["000000"].points
-        batch = RangeProjector()([np.zeros((0, 4), np.float32), points])
+        batch = _projector(one_pass)([np.zeros((0, 4), np.float32), points])
         assert not batch.mask[0].any() and (batch.index[0] == -1).all()
         assert torch.equal(batch.index[1], frames["000000"].range_image.index)
 
-    def test_scan_order_error_names_the_sweep(self, frames):
+    def test_scan_order_error_names_the_sweep(self, frames, one_pass):
         points = frames["000000"].points
         shuffled = points[np.random.default_rng(5).permutation(len(points))]
         with pytest.raises(ValueError, match="sweep 1: points do not look like a sweep in scan order"):
-            RangeProjector()([points, shuffled])
+            _projector(one_pass)([points, shuffled])
 
-    def test_bad_batches(self, frames):
+    def test_bad_batches(self, frames, one_pass):
         points = frames["000000"].points
+        projector = _projector(one_pass)
         with pytest.raises(ValueError, match="lengths"):
-            RangeProjector()(torch.zeros(2, 10, 4), lengths=[11, 3])
+            projector(torch.zeros(2, 10, 4), lengths=[11, 3])
         with pytest.raises(ValueError, match="one \\(N_b,\\) array per sweep"):
-            RangeProjector()([points, points], beam_ids=[np.zeros(len(points), np.int64)])
+            projector([points, points], beam_ids=[np.zeros(len(points), np.int64)])
         with pytest.raises(ValueError, match="unbind"):
-            RangeProjector()([points, points]).pixels_to_points(torch.zeros(64, 512))
+            projector([points, points]).pixels_to_points(torch.zeros(64, 512))
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+class TestCuda:
+    @pytest.mark.parametrize("mode", ["beam", "spherical"])
+    def test_batch_on_the_device_equals_the_cpu(self, frames, mode):
+        projector = RangeProjector(64, 2048, (-180.0, 180.0), mode=mode)
+        sweeps = [torch.from_numpy(frames[name].points) for name in ("000000", "000001")]
+        cpu = projector(sweeps)
+        cuda = projector([s.cuda() for s in sweeps])
+        assert cuda.data.is_cuda and torch.equal(cuda.index.cpu(), cpu.index)
+        assert torch.equal(cuda.data.cpu(), cpu.data) and torch.equal(cuda.pixel.cpu(), cpu.pixel)

@@ -158,3 +158,16 @@ class TestRig:
         assert int(result.counts[0, 0]) == int(valid.sum())
         assert torch.equal(result.target_xy[0, 0], frame.correspondences.range_xy[valid])
         torch.testing.assert_close(result.source_xy[0, 0], frame.correspondences.image_xy[valid], rtol=0, atol=1e-4)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_rig_on_the_device(nuscenes):
+    with pytest.raises(ValueError, match="one device"):
+        CameraRig([nuscenes.rig[0], nuscenes.rig[1].to("cuda")])
+    rig = nuscenes.rig.to("cuda")
+    image = _nuscenes_range_image(nuscenes)
+    cpu = nuscenes.rig.correspondences(image)
+    cuda = rig.correspondences(image.to("cuda"))
+    assert torch.equal(cuda.counts.cpu(), cpu.counts) and torch.equal(cuda.mask.cpu(), cpu.mask)
+    torch.testing.assert_close(cuda.source_xy.cpu(), cpu.source_xy)
