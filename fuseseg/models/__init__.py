@@ -1,6 +1,9 @@
 """FuseSeg's networks: SqueezeSeg with its recurrent CRF, MobileNetV2, FuseSeg and the paper's baselines.
 
-Every architectural number follows ``docs/paper.md``; each module cites its section.
+Every architectural number follows ``docs/paper.md``; each module cites its section. Every model is a
+:class:`~fuseseg.models.base.RangeSegmenter` (the forward contract, its checks, the export graph), registered by
+name (:mod:`.registry`: :func:`register_model`, :func:`list_models`, :func:`build_model`); the fusion models are
+:class:`~fuseseg.models.fusion.FusionSegmenter` (one warp fit per batch from :class:`FusionInputs`).
 
 Example:
     >>> from fuseseg.models import build_model
