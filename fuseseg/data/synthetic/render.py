@@ -131,7 +131,8 @@ def _pixel_geometry(camera: Camera, scale: float) -> tuple[np.ndarray, np.ndarra
     ray directions ``(R, 3)``, unit directions ``(R, 3)``, direction lengths ``(R, 1)`` and the sky colour
     ``(R, 3)``."""
     key = (camera.projection.tobytes(), tuple(camera.size), float(scale))
-    if key not in _GEOMETRY_CACHE:
+    entry = _GEOMETRY_CACHE.get(key)
+    if entry is None:
         directions = camera.pixel_rays(scale)
         length = np.linalg.norm(directions, axis=1, keepdims=True)
         unit = directions / length
@@ -140,9 +141,9 @@ def _pixel_geometry(camera: Camera, scale: float) -> tuple[np.ndarray, np.ndarra
         for array in (directions, unit, length, sky):
             array.flags.writeable = False
         if len(_GEOMETRY_CACHE) >= 4:  # a few cameras / scales at most (10 MB each at half resolution)
-            _GEOMETRY_CACHE.pop(next(iter(_GEOMETRY_CACHE)))
-        _GEOMETRY_CACHE[key] = (directions, unit, length, sky)
-    directions, unit, length, sky = _GEOMETRY_CACHE[key]
+            _GEOMETRY_CACHE.pop(next(iter(_GEOMETRY_CACHE)), None)
+        entry = _GEOMETRY_CACHE[key] = (directions, unit, length, sky)
+    directions, unit, length, sky = entry
     return directions, unit, length, sky
 
 
