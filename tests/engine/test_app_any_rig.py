@@ -196,3 +196,30 @@ def test_a_sensor_table_in_the_configuration_equals_its_preset() -> None:
     mine = source_dataset(load_config(overrides=sets, base={"data": {"sensor": table}}).data, "train")[0]
     assert torch.equal(mine["range_image"], preset["range_image"]) and torch.equal(mine["index"], preset["index"])
     assert tuple(mine["range_image"].shape) == (5, 32, 512)
+
+
+def test_cameras_that_see_nothing_give_zero_features() -> None:
+    """A front field of view: the back cameras see no range pixel; their pairs fit no warp, contribute nothing,
+    and the model still segments the frame."""
+    from fuseseg.data import collate
+    from fuseseg.data.nuscenes import NuScenesInfoDataset
+    from fuseseg.models import FuseSeg
+    from fuseseg.models.fusion import fit_rig_warp
+
+    sample = NuScenesInfoDataset(INFO, range_width=128, fov_deg=(-20.0, 20.0), image_scale=0.2)[0]
+    counts = dict(zip(samples.NUSCENES_CAMERAS, sample["corr_mask"].sum(1).tolist()))
+    assert counts["CAM_FRONT"] > 0 and counts["CAM_BACK"] == counts["CAM_BACK_LEFT"] == 0
+    batch = collate([sample])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = FuseSeg(crf=False).eval()
+    field = fit_rig_warp(model.warp, batch)
+    back = samples.NUSCENES_CAMERAS.index("CAM_BACK")
+    assert not bool(field.valid[0, back]) and bool(field.valid[0, samples.NUSCENES_CAMERAS.index("CAM_FRONT")])
+    features = torch.zeros(6, 4, 6, 10)
+    features[back] = 1.0  # only the blind camera has features: nothing may reach the range view
+    sizes = {"target_size": (32, 32), "target_frame_size": (32, 128), "source_frame_size": (180, 320)}
+    assert bool((model.warp_features(features, field, **sizes) == 0).all())
+    with torch.no_grad():
+        logits = model(batch)
+    assert tuple(logits.shape) == (1, 4, 32, 128) and bool(torch.isfinite(logits).all())
