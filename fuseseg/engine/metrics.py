@@ -169,9 +169,10 @@ def format_table(rows: Sequence[Mapping[str, Any]], title: str | None = None, ru
 
 def write_results(out_dir: str | Path, stem: str, rows: Sequence[Mapping[str, Any]], title: str | None = None) -> str:
     """Write ``<stem>.md`` (the table) and ``<stem>.json`` (every number) to ``out_dir``; return the table."""
-    from fuseseg.engine.atomic import write_text  # each file complete or as it was, also when killed
+    from fuseseg.engine.atomic import clean_stale_temporaries, write_text  # complete or as it was, also when killed
 
     out = Path(out_dir)
+    clean_stale_temporaries(out)  # what a killed earlier run left
     table = format_table(rows, title, runtime=any(r.get("ms") is not None for r in rows))
     write_text(out / f"{stem}.md", table)
     write_text(out / f"{stem}.json", json.dumps({"title": title, "rows": list(rows)}, indent=2, default=float))

@@ -82,3 +82,17 @@ def test_table_and_files(tmp_path: Path) -> None:
     stored = json.loads((tmp_path / "t.json").read_text())
     assert stored["rows"][0]["iou"]["car"] == pytest.approx(0.5)
     assert "ms" not in format_table([row], runtime=False)
+
+
+def test_result_files_are_atomic_and_leftovers_of_dead_writers_go(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()  # its pid is now free: a writer that died
+    leftover = tmp_path / f".eval.json.{proc.pid}.0123abcd.tmp"
+    leftover.write_text('{"half": ')
+    rows = [{"method": "m", "iou": {"car": 0.5, "pedestrian": None, "cyclist": 0.25}, "mean_iou": 0.25}]
+    write_results(tmp_path, "eval", rows, "t")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["eval.json", "eval.md"]
+    assert json.loads((tmp_path / "eval.json").read_text())["rows"][0]["method"] == "m"
