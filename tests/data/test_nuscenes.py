@@ -276,3 +276,54 @@ def test_a_table_with_many_more_beams_than_rings_is_refused() -> None:
     table = SensorSpec("80 beams", tuple(np.linspace(15.0, -35.0, 80)), (0.0,) * 80, tuple(range(79, -1, -1)))
     with pytest.raises(ValueError, match=r"LIDAR_TOP.*only 32 of '80 beams''s 80 rows hold points"):
         NuScenesInfoDataset(INFO, sensor=table, image_scale=0.1)[0]
+
+
+@pytest.fixture(scope="module")
+def parts():
+    """The bundled frame's data set, rig and random images at a tenth of the size."""
+    from fuseseg.data.nuscenes import NuScenesInfoDataset
+
+    data = NuScenesInfoDataset(INFO, image_scale=0.1, range_width=256)
+    rig = data.rig(0, [(900, 1600)] * 6)
+    return data, rig, [torch.rand(3, *camera.image_size) for camera in rig]
+
+
+class TestRigSample:
+    """build_rig_sample's degenerate but legal input, and bad input."""
+
+    def test_an_empty_sweep(self, parts) -> None:
+        from fuseseg.data import collate
+        from fuseseg.data.rig_sample import build_rig_sample
+
+        data, rig, images = parts
+        none = torch.zeros(0, dtype=torch.int64)
+        projector = data.projector
+        empty = build_rig_sample(torch.zeros(0, 4), none, images, rig, projector=projector, name="e", beam_ids=none)
+        assert not empty["mask"].any() and tuple(empty["corr_mask"].shape) == (6, 0)
+        batch = collate([empty])
+        assert tuple(batch["corr_mask"].shape) == (1, 6, 1) and not batch["corr_mask"].any()
+
+    def test_non_finite_points_keep_their_place(self, parts, sweep) -> None:
+        from fuseseg.data.rig_sample import build_rig_sample
+
+        data, rig, images = parts
+        points = torch.from_numpy(sweep[:, :4].copy())
+        points[5] = float("nan")
+        labels = torch.ones(points.shape[0], dtype=torch.int64)
+        sample = build_rig_sample(points, labels, images, rig, projector=data.projector, name="nan",
+                                  beam_ids=torch.from_numpy(sweep[:, 4].astype(np.int64)))  # fmt: skip
+        assert sample["points"].shape[0] == points.shape[0] and sample["point_labels"][5] == -1
+        assert sample["point_pixel"][5].tolist() == [-1, -1] and bool((sample["index"] != 5).all())
+
+    def test_bad_input(self, parts) -> None:
+        from fuseseg.data.rig_sample import build_rig_sample
+
+        data, rig, images = parts
+        points, labels = torch.zeros(3, 4), torch.zeros(3, dtype=torch.int64)
+        with pytest.raises(ValueError, match="one image per camera"):
+            build_rig_sample(points, labels, images[:5], rig, projector=data.projector, name="f")
+        wrong = [torch.rand(3, 10, 10), *images[1:]]
+        with pytest.raises(ValueError, match="image 0 of f is 10 x 10"):
+            build_rig_sample(points, labels, wrong, rig, projector=data.projector, name="f")
+        with pytest.raises(ValueError, match="Invalid shape for point_labels"):
+            build_rig_sample(points, labels[:2], images, rig, projector=data.projector, name="f")
