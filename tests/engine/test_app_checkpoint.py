@@ -13,11 +13,11 @@ from fuseseg.config import Config, config_to_dict, load_config
 from fuseseg.engine.checkpoint import (
     CheckpointError,
     capture_rng,
+    check_compatible,
     load_checkpoint,
     restore_rng,
     save_checkpoint,
 )
-from fuseseg.engine.checkpoint import check_compatible
 
 
 def _payload(value: float = 1.0, variant: str = "sqseg") -> dict:

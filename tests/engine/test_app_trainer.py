@@ -143,8 +143,7 @@ def test_a_train_step_with_each_warp_option(tiny_config: Path, option: str) -> N
 
 
 def test_checkpoints_remember_the_warp_options(tiny_config: Path) -> None:
-    from fuseseg.engine.checkpoint import CheckpointError
-    from fuseseg.engine.checkpoint import check_compatible
+    from fuseseg.engine.checkpoint import CheckpointError, check_compatible
 
     model = {"variant": "fuseseg", "num_control_points": 48, "spline_order": 1, "crf": False, "crf_iterations": 3}
     old = {"variant": "fuseseg", "config": {"model": model}}  # written before the warp options existed
