@@ -2,8 +2,10 @@
 
 The data flow, one concept per module::
 
-    sweep (N, 4) --RangeProjector--> RangeImage (data, mask, index, pixel)
-    RangeImage + LidarCameraCalibration --> Correspondences (range_xy, image_xy, valid, depth)
+    read_point_cloud (KITTI .bin, nuScenes .pcd.bin, PCD) --> sweep (N, 4) [+ ring column]
+    sweep --RangeProjector (SensorSpec: rows from rings, table or scan order)--> RangeImage (data, mask, index, pixel)
+    RangeImage + Camera (distortion; LidarCameraCalibration.camera() for KITTI) --> Correspondences
+    RangeImage(s) + CameraRig (K cameras, one batched call) --> RigCorrespondences (B, K, M, ...)
     Correspondences --SplineWarp.fit--> PolyharmonicSpline (FPS control points, once per batch)
     features (B, C, h, w) --SplineWarp(features, field, sizes)--> features in the other frame
 
