@@ -144,8 +144,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--velodyne", type=Path, default=None, help="KITTI .bin sweep (float32 x, y, z, reflectance), "
                    "or a sweep with a ring column (.pcd, .pcd.bin) with an OpenCalib --calib")  # fmt: skip
-    p.add_argument("--image", type=Path, default=None, help="the left colour camera image (PNG)")
-    p.add_argument("--calib", type=Path, default=None, help="KITTI object calib .txt, or a raw calib_cam_to_cam.txt")
+    p.add_argument("--image", type=Path, default=None, help="the camera image (KITTI: the left colour PNG)")
+    p.add_argument("--calib", type=Path, default=None, help="KITTI object calib .txt, or a raw calib_cam_to_cam.txt; "
+                   "with a .pcd sweep: OpenCalib's calib.txt or <camera>-intrinsic.json")  # fmt: skip
     p.add_argument("--input", type=Path, default=None, help="instead: a folder in the KITTI object layout, or an "
                    "OpenCalib frame folder (calib.pcd, calib.jpg, calib.txt)")  # fmt: skip
     p.add_argument(
