@@ -180,6 +180,13 @@ def nuscenes_boxes(frame: Mapping[str, Any], categories: Mapping[str, int]) -> B
 
     Raises:
         ValueError: a box of another size than 7 values, or a label id that ``categories`` does not name.
+
+    Example:
+        >>> from fuseseg_geo import samples
+        >>> info = read_nuscenes_info(samples.nuscenes_info_path())
+        >>> boxes = nuscenes_boxes(info.frame(0), info.categories)
+        >>> len(boxes), boxes.types[:3]
+        (69, ('pedestrian', 'pedestrian', 'car'))
     """
     instances = frame["instances"]
     if not instances:

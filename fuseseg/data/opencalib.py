@@ -142,6 +142,12 @@ def read_single_camera_sample(
         FileNotFoundError: a file is missing.
         ValueError: no ring column, ring numbers outside the sensor's beams, an image of another size than its
             calibration's (each naming the file).
+
+    Example:
+        >>> from fuseseg_geo import samples
+        >>> sample = read_single_camera_sample(OpenCalibFrame.from_folder(samples.opencalib_frame_dir("1")))
+        >>> tuple(sample["range_image"].shape), tuple(sample["image"].shape), int(sample["corr_mask"].sum())
+        ((5, 64, 512), (3, 1200, 1920), 12663)
     """
     points, ring = read_ring_sweep(frame.cloud)
     image = read_image(frame.image)

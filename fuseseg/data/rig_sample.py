@@ -77,6 +77,12 @@ def sensor_from_config(value: str | Mapping[str, Any], points: Any = None, ring:
 
     Raises:
         ValueError: an unknown preset, ``"fit"`` without a ring column, a malformed table.
+
+    Example:
+        >>> sensor_from_config("nuscenes").num_beams, sensor_from_config("nuscenes").rings[:3]
+        (32, (31, 30, 29))
+        >>> sensor_from_config({"name": "two", "inclinations_deg": [2.0, -2.0], "heights_m": [0.0, 0.0]}).num_beams
+        2
     """
     from fuseseg_geo import SensorSpec
 
@@ -109,6 +115,12 @@ def range_projector(
         width: columns over ``fov_deg``.
         fov_deg: ``(min, max)`` azimuth in degrees around the forward direction.
         azimuth_origin_deg: the forward direction's azimuth in the LiDAR frame (0: x forward, 90: y forward).
+
+    Example:
+        >>> from fuseseg_geo import SensorSpec
+        >>> projector = range_projector(SensorSpec.nuscenes(), 1024, (-180.0, 180.0), azimuth_origin_deg=90.0)
+        >>> projector.height, projector.width
+        (32, 1024)
     """
     from fuseseg_geo import RangeProjector
 
