@@ -352,8 +352,12 @@ class Camera:
 
     # ------------------------------------------------------------------------------------- constructors
     @classmethod
-    def from_kitti_object(cls, path: str | Path, image_size: tuple[int, int] = (375, 1242), camera: int = 2) -> Camera:
-        """Camera ``camera`` of a KITTI object-benchmark ``calib/*.txt`` (see :class:`LidarCameraCalibration`)."""
+    def from_kitti_object(cls, path: str | Path, image_size: tuple[int, int], camera: int = 2) -> Camera:
+        """Camera ``camera`` of a KITTI object-benchmark ``calib/*.txt`` (see :class:`LidarCameraCalibration`).
+
+        ``image_size`` is required: KITTI's files state none, and the object benchmark's images differ in size
+        (1242 x 375, 1241 x 376, 1224 x 370, ...), so a default would be silently wrong for some frames.
+        """
         from fuseseg_geo.calibration import LidarCameraCalibration
 
         return LidarCameraCalibration.from_kitti_object(path, camera=camera).camera(image_size)
