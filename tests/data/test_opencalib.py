@@ -109,3 +109,12 @@ class TestBadInput:
             shutil.copy(source / name, tmp_path / name)
         with pytest.raises(ValueError, match="calib.pcd"):
             read_single_camera_sample(OpenCalibFrame.from_folder(tmp_path), sensor="vlp16")
+
+
+@pytest.mark.parametrize("module", ["fuseseg.data.nuscenes", "fuseseg.data.opencalib", "fuseseg.data.rig_sample"])
+def test_docstring_examples(module: str) -> None:
+    import doctest
+    import importlib
+
+    failed, attempted = doctest.testmod(importlib.import_module(module), optionflags=doctest.ELLIPSIS)
+    assert attempted > 0 and failed == 0
