@@ -73,6 +73,10 @@ batch feeds the models directly::
 ``corr_depth``, ``corr_range`` and ``focal_px`` (:data:`fuseseg.contract.FUSION_KEYS`) are what a fusion model's
 warp options read beyond the positions (:class:`fuseseg.models.FusionInputs`); they are computed here, where the
 projection has them, so that nothing downstream recomputes them.
+
+Several cameras (nuScenes' six): the samples of :mod:`fuseseg.data.rig_sample` carry a camera axis on the camera
+entries (``image (K, 3, H, W)``, ``corr_* (K, M, ...)``); ``collate`` batches them with
+:func:`~fuseseg.data.rig_sample.collate_rig` to ``(B, K, ...)``.
 """
 
 from __future__ import annotations
