@@ -119,6 +119,10 @@ def test_train_on_nuscenes_infos_then_infer(tmp_path: Path) -> None:
     assert main(["evaluate", "--checkpoint", str(run / "last.pt"), "--out", str(tmp_path / "eval")]) == 0
     result = json.loads((tmp_path / "eval" / "eval.json").read_text())
     assert result["rows"][0]["frames"] == 1 and set(result["rows"][0]["iou"]) >= {"car", "pedestrian", "cyclist"}
+    # only the pixels some camera sees
+    out = tmp_path / "eval_in_image"
+    assert main(["evaluate", "--checkpoint", str(run / "last.pt"), "--only-in-image", "--out", str(out)]) == 0
+    assert json.loads((out / "eval.json").read_text())["rows"][0]["frames"] == 1
     # the checkpoint remembers the rig's data settings: infer needs no --set
     assert main(["infer", "--nuscenes-info", str(INFO), "--checkpoint", str(run / "last.pt"),
                  "--out", str(tmp_path / "pred"), "--no-pictures"]) == 0  # fmt: skip
@@ -223,3 +227,19 @@ def test_cameras_that_see_nothing_give_zero_features() -> None:
     with torch.no_grad():
         logits = model(batch)
     assert tuple(logits.shape) == (1, 4, 32, 128) and bool(torch.isfinite(logits).all())
+
+
+def test_in_image_pixels_of_a_rig_are_those_any_camera_sees() -> None:
+    """evaluate --only-in-image on a rig batch counts the pixels that at least one camera sees."""
+    from fuseseg.data import collate
+    from fuseseg.data.nuscenes import NuScenesInfoDataset
+    from fuseseg.engine.metrics import in_image_mask
+
+    sample = NuScenesInfoDataset(INFO, range_width=512, image_scale=0.2)[0]
+    batch = collate([sample])
+    seen = torch.zeros(32, 512, dtype=torch.bool)
+    for k in range(6):
+        cols, rows = sample["corr_range_xy"][k][sample["corr_mask"][k]].floor().long().unbind(-1)
+        seen[rows, cols] = True
+    assert torch.equal(in_image_mask(batch["corr_range_xy"], batch["corr_mask"], (32, 512))[0], seen)
+    assert 0 < int(seen.sum()) < int(sample["mask"].sum())
