@@ -327,3 +327,14 @@ class TestRigSample:
             build_rig_sample(points, labels, wrong, rig, projector=data.projector, name="f")
         with pytest.raises(ValueError, match="Invalid shape for point_labels"):
             build_rig_sample(points, labels[:2], images, rig, projector=data.projector, name="f")
+
+
+def test_the_data_sets_rig_is_the_infos(dataset) -> None:
+    """The cameras the data set builds from the frame equal CameraRig.from_nuscenes_info's (another reader)."""
+    from fuseseg_geo import CameraRig
+
+    mine, reference = dataset.rig(0), CameraRig.from_nuscenes_info(INFO)
+    assert mine.names == reference.names
+    torch.testing.assert_close(mine.intrinsics, reference.intrinsics)
+    torch.testing.assert_close(mine.lidar_to_camera, reference.lidar_to_camera)
+    assert mine.image_sizes == reference.image_sizes == [(900, 1600)] * 6
