@@ -367,7 +367,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 def _cmd_infer(args: argparse.Namespace) -> int:
     from fuseseg.engine.distributed import resolve_device
-    from fuseseg.engine.infer import Frame, find_frames, infer_frame, infer_frames, load_model
+    from fuseseg.engine.infer import Frame, find_frames, infer_frames, load_model
 
     if sum(x is not None for x in (args.input, args.nuscenes_info, args.velodyne)) > 1:
         raise ValueError("give one of --input DIR, --nuscenes-info PKL or --velodyne/--image/--calib")
@@ -409,7 +409,9 @@ def _cmd_infer(args: argparse.Namespace) -> int:
         print(f"{frame.stem}: {info['points']} points ({counts}) -> {info['labels']}", flush=True)
 
     if args.input is None and len(frames) == 1:  # one frame: its error is the command's error
-        report(frames[0], infer_frame(model, cfg, frames[0], args.out, device, pictures=not args.no_pictures))
+        (failure,) = infer_frames(model, cfg, frames, args.out, device, not args.no_pictures, report) or (None,)
+        if failure is not None:
+            raise ValueError(failure.reason)
         return 0
     failures = infer_frames(model, cfg, frames, args.out, device, pictures=not args.no_pictures, report=report)
     for failure in failures:

@@ -153,8 +153,11 @@ def test_kill_9_during_a_label_write_keeps_the_previous_labels(
     assert proc.returncode == -9 and "not reached" not in proc.stdout, proc.stderr
     assert sha(label) == before  # the earlier labels, complete: never a 128-byte header
     assert len([p for p in out.iterdir() if p.name.endswith(".tmp")]) == 1
-    # The next run over the folder removes the dead writer's temporary file.
-    assert main(["infer", "--input", str(root.parent), "--out", str(out), *model]) == 1
+    # The next run (over the folder, or of one frame) removes the dead writer's temporary file.
+    if point == "mid-write":
+        assert main(["infer", "--input", str(root.parent), "--out", str(out), *model]) == 1
+    else:
+        assert main(["infer", *_single(root), "--out", str(out), *model]) == 0
     assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
     assert sha(label) != before and np.load(label).dtype == np.int64
 
