@@ -114,15 +114,19 @@ def check_shape(tensor: Tensor, name: str, shape: Sequence[int | str | None]) ->
     """
     if not isinstance(tensor, Tensor):
         raise TypeError(f"{name} must be a torch.Tensor, got {type(tensor).__name__}")
-    expected = "x".join(str(s) if s is not None else "*" for s in shape)
+
+    def fail() -> ValueError:  # the message is built only on failure: symbolic sizes of a traced graph have no str
+        expected = "x".join(str(s) if s is not None else "*" for s in shape)
+        return ValueError(f"Invalid shape for {name}, expected {expected}. Got {tuple(tensor.shape)}")
+
     if tensor.ndim != len(shape):
-        raise ValueError(f"Invalid shape for {name}, expected {expected}. Got {tuple(tensor.shape)}")
+        raise fail()
     bound: dict[str, int] = {}
     for dim, want in zip(tensor.shape, shape):
         if isinstance(want, int) and dim != want:
-            raise ValueError(f"Invalid shape for {name}, expected {expected}. Got {tuple(tensor.shape)}")
+            raise fail()
         if isinstance(want, str) and bound.setdefault(want, dim) != dim:
-            raise ValueError(f"Invalid shape for {name}, expected {expected}. Got {tuple(tensor.shape)}")
+            raise fail()
 
 
 def check_floating(tensor: Tensor, name: str) -> None:

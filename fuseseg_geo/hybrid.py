@@ -336,21 +336,23 @@ class HybridField(PolyharmonicSpline):
             cols, rows = cols.double(), rows.double()  # whole numbers are exact below 2^24 in float32
         linear = torch.add(cols, rows, alpha=width)
         # NaN, inf, negative and masked positions are outside (floor(x) < W iff x < W). Usually all are inside: two
-        # reductions (NaN fails them) cost half the elementwise test.
-        bounds = True
-        if x.numel():
+        # reductions (NaN fails them) cost half the elementwise test. A traced graph takes every step without the
+        # shortcuts (they read values on the host); a weight of exactly 1 changes no sum.
+        tracing = torch.compiler.is_compiling()
+        bounds = not tracing
+        if x.numel() and not tracing:
             (x_low, x_high), (y_low, y_high) = torch.aminmax(x), torch.aminmax(y)
             bounds = float(x_low) >= 0 and float(x_high) < width and float(y_low) >= 0 and float(y_high) < height
-        if not (bounds and (mask is None or bool(mask.all()))):
+        if tracing or not (bounds and (mask is None or bool(mask.all()))):
             inside = (x >= 0) & (x < width) & (y >= 0) & (y < height)
             linear = torch.where(inside if mask is None else inside & mask, linear, float(height * width))
         linear = linear.to(torch.int64)
         weight = None
         # Range-image correspondences come row-major, one per pixel: strictly increasing pixels prove it cheaply.
-        if not bool((linear[:, 1:] > linear[:, :-1]).all()):
+        if tracing or not bool((linear[:, 1:] > linear[:, :-1]).all()):
             counts = source_xy.new_zeros(linear.shape[0], height * width + 1)
             counts.scatter_add_(1, linear, torch.ones((), dtype=counts.dtype, device=counts.device).expand_as(linear))
-            if bool((counts[:, :-1] > 1).any()):
+            if tracing or bool((counts[:, :-1] > 1).any()):
                 weight = 1.0 / counts.gather(1, linear)
         self._bins[frame_size] = bins = _Bins(linear, weight)
         return bins

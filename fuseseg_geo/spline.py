@@ -35,8 +35,10 @@ spline stored in float32 (half precision cannot hold pixel positions: bfloat16 s
 
 Compilation: fit and evaluation trace with ``torch.compile(fullgraph=True, dynamic=True)`` (no host
 synchronisation; value checks are skipped while tracing, see :mod:`fuseseg_geo._checks`). ``torch.func.vmap`` over
-:meth:`PolyharmonicSpline.fit` is not supported: ``lu_factor`` has no batching rule for the per-sample path and the
-fit is batched already (pass ``(B, N, C)`` and a ``mask`` instead).
+:meth:`PolyharmonicSpline.fit` is not supported: its value checks read the data (vmap refuses data-dependent control
+flow), and without them the saddle-point system is assembled in place in one fresh buffer, which vmap cannot batch.
+The fit is batched already: pass ``(B, N, C)`` and a ``mask`` (:class:`~fuseseg_geo.RigWarp` flattens a camera
+dimension that way).
 
 Degenerate but legal input (documented behaviour, tested):
 

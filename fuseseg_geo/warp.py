@@ -154,7 +154,10 @@ class SplineWarp(nn.Module):
             sample = _edge_aware_sampling if checked else edge_aware_sampling
             index = sample(target_xy, k, target_range, valid, self.edge_fraction, self.jump_m)
         elif checked:
-            index = _checked_farthest_point_sampling(target_xy, k, valid)
+            # The grid-accelerated CPU form runs in numpy, which a compiled graph cannot trace; the dense loop
+            # takes the same picks.
+            method = "dense" if torch.compiler.is_compiling() else "auto"
+            index = _checked_farthest_point_sampling(target_xy, k, valid, method)
         else:
             index = farthest_point_sampling(target_xy, k, valid)
         slot = torch.arange(self.num_control_points, device=target_xy.device)

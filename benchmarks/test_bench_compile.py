@@ -1,0 +1,62 @@
+"""torch.compile (inductor, fullgraph, dynamic shapes) of fit + three-level warp against eager, on CPU, in one run.
+
+    OMP_NUM_THREADS=1 python -m pytest benchmarks/test_bench_compile.py --benchmark-enable --benchmark-only
+
+The real KITTI frame 000000 replicated to B = 8, N = 48, the paper's warp: fit (farthest point sampling + spline
+solve) and the three FuseSeg levels (64 x 128 / 64 / 32 from MobileNetV2 maps of 32 / 96 / 1280 channels).
+``eager`` runs it as is, ``compiled`` through ``torch.compile(fullgraph=True, dynamic=True)`` (the compilation,
+minutes on CPU, happens in the warm-up round and is not timed). The ratio compiled / eager is written to the
+compiled entry's ``extra_info["ratio_to_eager"]`` (eager runs first). Eager farthest point sampling takes the
+grid-accelerated numpy form on CPU, which a graph cannot trace: the compiled graph runs the dense loop.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from fuseseg_geo import LidarCameraCalibration, RangeProjector, SplineWarp, samples
+
+BATCH = 8
+LEVELS = ((64, 128), (64, 64), (64, 32))
+RGB_MAPS = ((32, (47, 156)), (96, (24, 78)), (1280, (12, 39)))
+_MEDIANS: dict[str, float] = {}
+
+
+def _inputs() -> tuple[torch.Tensor, ...]:
+    root = samples.kitti_object_root() / "training"
+    points = np.fromfile(root / "velodyne" / "000000.bin", dtype=np.float32).reshape(-1, 4)
+    calibration = LidarCameraCalibration.from_kitti_object(root / "calib" / "000000.txt")
+    corr = calibration.correspondences(RangeProjector()(points), (375, 1242))
+    target = corr.range_xy[corr.valid][None].expand(BATCH, -1, -1).contiguous()
+    source = corr.image_xy[corr.valid][None].expand(BATCH, -1, -1).contiguous()
+    mask = torch.ones(target.shape[:2], dtype=torch.bool)
+    gen = torch.Generator().manual_seed(0)
+    features = tuple(torch.rand(BATCH, c, *size, generator=gen) for c, size in RGB_MAPS)
+    return target, source, mask, *features
+
+
+INPUTS = _inputs()
+WARP = SplineWarp(48)
+
+
+def fit_and_warp(target, source, mask, *features):
+    field = WARP.fit(target, source, mask)
+    sizes = {"target_frame_size": (64, 512), "source_frame_size": (375, 1242)}
+    return [WARP(f, field, target_size=level, **sizes) for f, level in zip(features, LEVELS)]
+
+
+@pytest.mark.parametrize("entry", ["eager", "compiled"])
+def test_compiled_against_eager(benchmark, entry):
+    benchmark.group = "fit + 3-level warp, B = 8, N = 48, CPU"
+    run = fit_and_warp
+    if entry == "compiled":
+        torch._dynamo.reset()
+        run = torch.compile(fit_and_warp, fullgraph=True, dynamic=True)
+    with torch.no_grad():
+        out = benchmark.pedantic(run, args=INPUTS, rounds=10, warmup_rounds=1)
+    assert [o.shape[-2:] for o in out] == list(LEVELS)
+    _MEDIANS[entry] = benchmark.stats.stats.median
+    if entry == "compiled" and "eager" in _MEDIANS:
+        benchmark.extra_info["ratio_to_eager"] = round(_MEDIANS["compiled"] / _MEDIANS["eager"], 3)
