@@ -243,3 +243,30 @@ def test_in_image_pixels_of_a_rig_are_those_any_camera_sees() -> None:
         seen[rows, cols] = True
     assert torch.equal(in_image_mask(batch["corr_range_xy"], batch["corr_mask"], (32, 512))[0], seen)
     assert 0 < int(seen.sum()) < int(sample["mask"].sum())
+
+
+@pytest.mark.slow
+def test_infer_with_the_opencalib_json_pair(tmp_path: Path) -> None:
+    """The calibration as OpenCalib's intrinsic / extrinsic JSON pair gives the labels of calib.txt."""
+    folder = samples.opencalib_frame_dir("1")
+    values = {}
+    for line in (folder / "calib.txt").read_text().splitlines():
+        key, _, rest = line.partition(":")
+        values[key.strip()] = [float(v) for v in rest.split()]
+    extrinsic = np.vstack([np.reshape(values["T"], (3, 4)), [0.0, 0.0, 0.0, 1.0]])
+    intrinsic_json, extrinsic_json = tmp_path / "camera-intrinsic.json", tmp_path / "lidar-to-camera-extrinsic.json"
+    intrinsic_json.write_text(json.dumps({"camera": {"param": {
+        "cam_K": {"rows": 3, "cols": 3, "data": np.reshape(values["K"], (3, 3)).tolist()},
+        "cam_dist": {"rows": 1, "cols": len(values["D"]), "data": [values["D"]]},
+        "img_dist_w": 1920, "img_dist_h": 1200}}}))  # fmt: skip
+    calib = {"lidar-to-camera": {"param": {"sensor_calib": {"data": extrinsic.tolist()}}}}
+    extrinsic_json.write_text(json.dumps(calib))
+    common = ["--velodyne", str(folder / "calib.pcd"), "--image", str(folder / "calib.jpg"), "--variant", "fuseseg",
+              "--set", "data.sensor=fit", "--set", "data.image_scale=0.25", "--no-pictures"]  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert main(["infer", *common, "--calib", str(folder / "calib.txt"), "--out", str(tmp_path / "txt")]) == 0
+        assert main(["infer", *common, "--calib", str(intrinsic_json), "--extrinsic", str(extrinsic_json),
+                     "--out", str(tmp_path / "json")]) == 0  # fmt: skip
+    txt, pair = np.load(tmp_path / "txt" / "1.label.npy"), np.load(tmp_path / "json" / "1.label.npy")
+    assert txt.shape == (101340,) and np.array_equal(txt, pair)
