@@ -9,6 +9,8 @@ torch 2.13 (pytorch issues 142815 / 141358): the kornia side fits per sample the
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -51,15 +53,18 @@ def _control_points(batch: int, num: int) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def kornia_tps(centres: torch.Tensor, values: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
-    """kornia's TPS path; the fit goes per sample past 150 centres (batched linalg.solve hangs there), the
-    evaluation stays batched as kornia does it (its (B, Q, N, 2) difference tensor included)."""
-    if centres.shape[1] > 150 and centres.shape[0] > 1:
-        fits = [get_tps_transform(c[None], v[None]) for c, v in zip(centres, values)]
-        kernel_weights = torch.cat([f[0] for f in fits])
-        affine_weights = torch.cat([f[1] for f in fits])
-    else:
-        kernel_weights, affine_weights = get_tps_transform(centres, values)
-    return warp_points_tps(queries, values, kernel_weights, affine_weights)
+    """kornia's TPS path (0.9.2: kernels centred on get_tps_transform's first argument); the fit goes per sample
+    past 150 centres (batched linalg.solve hangs there), the evaluation stays batched as kornia does it (its
+    (B, Q, N, 2) product included)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)  # 0.9.2's notice on which centres to pass
+        if centres.shape[1] > 150 and centres.shape[0] > 1:
+            fits = [get_tps_transform(c[None], v[None]) for c, v in zip(centres, values)]
+            kernel_weights = torch.cat([f[0] for f in fits])
+            affine_weights = torch.cat([f[1] for f in fits])
+        else:
+            kernel_weights, affine_weights = get_tps_transform(centres, values)
+    return warp_points_tps(queries, centres, kernel_weights, affine_weights)
 
 
 @pytest.mark.benchmark(group="range-projection")
@@ -110,7 +115,8 @@ def test_spline_warp_end_to_end(benchmark, method, backward):
     def run():
         if method == "spline_warp":
             field = warp.fit(target, source)
-            outs = [warp(f, field, level, (64, 512), (375, 1242)) for f, (_, _, level) in zip(features, RGB_MAPS)]
+            sizes = {"target_frame_size": (64, 512), "source_frame_size": (375, 1242)}
+            outs = [warp(f, field, target_size=level, **sizes) for f, (_, _, level) in zip(features, RGB_MAPS)]
         else:
             centres, values = _control_points(batch, 48)
             outs = _kornia_warp(features, centres, values)

@@ -82,7 +82,8 @@ def test_end_to_end(benchmark, config):
 
     def run():
         field = warp.fit(**INPUTS)
-        return [warp(f, field, level, (64, 512), (375, 1242)) for f, level in zip(features, LEVELS)]
+        sizes = {"target_frame_size": (64, 512), "source_frame_size": (375, 1242)}
+        return [warp(f, field, target_size=level, **sizes) for f, level in zip(features, LEVELS)]
 
     out = benchmark.pedantic(run, rounds=12, warmup_rounds=2)
     assert [tuple(o.shape[-2:]) for o in out] == list(LEVELS)
