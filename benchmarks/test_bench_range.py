@@ -5,9 +5,9 @@
 The reference, :func:`do_range_projection`, is the rule of lidar-bonnetal's ``LaserScan.do_range_projection``
 written out here: ``arctan2`` / ``arcsin``, ``floor`` and clamp, one depth-descending ``argsort``, fancy
 assignment (the closest point lands last and wins). Each test times the reference and fuseseg_geo interleaved in
-the same run (best of ``REPEATS``) and stores ``ratio = fuseseg_geo / reference`` in ``extra_info``; the
-``benchmark`` fixture records the fuseseg_geo call. On CUDA (when one is present) the batched test also runs on
-the device, synchronised inside the timed call.
+the same run (best of ``3 * REPEATS`` alternating calls) and stores ``ratio = fuseseg_geo / reference`` in
+``extra_info``; the ``benchmark`` fixture records the fuseseg_geo call. On CUDA (when one is present) the batched
+test also runs on the device, synchronised inside the timed call.
 """
 
 from __future__ import annotations
@@ -59,26 +59,24 @@ def do_range_projection(points: np.ndarray, height: int = 64, width: int = 2048)
     return {"range": proj_range, "xyz": proj_xyz, "remission": proj_remission, "idx": proj_idx, "mask": proj_idx >= 0}
 
 
-def _best(fn: Callable[[], object], sync: bool = False) -> float:
-    fn()  # warm up
-    best = float("inf")
-    for _ in range(REPEATS):
-        start = time.perf_counter()
-        fn()
-        if sync:
-            torch.cuda.synchronize()
-        best = min(best, time.perf_counter() - start)
-    return best
+def _timed(fn: Callable[[], object], sync: bool) -> float:
+    start = time.perf_counter()
+    fn()
+    if sync:
+        torch.cuda.synchronize()
+    return time.perf_counter() - start
 
 
 def _interleaved(
     ours: Callable[[], object], reference: Callable[[], object], sync: bool = False
 ) -> tuple[float, float]:
-    """Best times of both, measured in alternating rounds so that machine load hits both alike."""
+    """Best times of both over ``3 * REPEATS`` alternating calls, so that the load of a shared machine hits both
+    alike."""
+    ours(), reference()  # warm up
     a, b = float("inf"), float("inf")
-    for _ in range(3):
-        a = min(a, _best(ours, sync))
-        b = min(b, _best(reference))
+    for _ in range(3 * REPEATS):
+        a = min(a, _timed(ours, sync))
+        b = min(b, _timed(reference, sync))
     return a, b
 
 
@@ -144,7 +142,7 @@ def test_batched_on_cuda(benchmark):
         projector(sweeps)
         torch.cuda.synchronize()
 
-    ours, ref = _interleaved(batched, lambda: [projector(s) for s in sweeps] and torch.cuda.synchronize(), sync=True)
+    ours, ref = _interleaved(batched, lambda: [projector(s) for s in sweeps], sync=True)
     benchmark.extra_info["device"] = torch.cuda.get_device_name()
     _record(benchmark, ours, ref, "eight_single_calls")
     benchmark(batched)
