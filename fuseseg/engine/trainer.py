@@ -386,13 +386,15 @@ class Trainer:
                 group["momentum"] = o.momentum
             if "betas" in group:
                 group["betas"] = tuple(o.betas)
-        # The schedule: the new base rate and decay, with the decays due by this step (StepLR's closed form).
-        self.scheduler.step_size, self.scheduler.gamma = o.lr_step, o.lr_gamma
-        self.scheduler.base_lrs = [o.lr for _ in self.optimizer.param_groups]
-        rate = o.lr * o.lr_gamma ** (self.scheduler.last_epoch // o.lr_step)
-        for group in self.optimizer.param_groups:
-            group["lr"] = rate
-        self.scheduler._last_lr = [rate for _ in self.optimizer.param_groups]  # what get_last_lr() reports
+        if fresh_optimizer or {"optim.lr", "optim.lr_step", "optim.lr_gamma"} & set(changed):
+            # The new base rate and decay, with the decays due by this step (StepLR's closed form); an unchanged
+            # schedule of a loaded optimiser keeps the stored rate, bit for bit.
+            self.scheduler.step_size, self.scheduler.gamma = o.lr_step, o.lr_gamma
+            self.scheduler.base_lrs = [o.lr for _ in self.optimizer.param_groups]
+            rate = o.lr * o.lr_gamma ** (self.scheduler.last_epoch // o.lr_step)
+            for group in self.optimizer.param_groups:
+                group["lr"] = rate
+            self.scheduler._last_lr = [rate for _ in self.optimizer.param_groups]  # what get_last_lr() reports
         old_batch = int(ckpt["config"]["train"]["batch_size"])
         if any(k.startswith(("data.", "train.batch_size", "processes")) for k in changed) or "seed" in changed:
             seen = self.batch_in_epoch * old_batch  # frames of this epoch already trained on, counted globally
