@@ -23,18 +23,22 @@ import fuseseg_geo
 
 #: fuseseg_geo's public names.
 GEO_NAMES = {
-    "OCCLUSION_REFERENCE_FOCAL_PX",
     "Correspondences",
     "HybridField",
     "LidarCameraCalibration",
+    "OCCLUSION_REFERENCE_FOCAL_PX",
     "PolyharmonicSpline",
     "RangeImage",
     "RangeProjector",
+    "RigCorrespondences",
+    "RigField",
+    "RigWarp",
     "SensorSpec",
     "SplineWarp",
     "__version__",
     "beam_ids_from_scan_order",
     "camera_occlusion_mask",
+    "checks_enabled",
     "depth_discontinuities",
     "edge_aware_sampling",
     "farthest_point_sampling",
@@ -43,6 +47,9 @@ GEO_NAMES = {
     "median_beam_elevations",
     "polyharmonic_kernel",
     "read_calibration_file",
+    "read_mmdet3d_info",
+    "set_checks_enabled",
+    "visibility_mask",
 }
 #: Names fixed by name for any rig and for kornia users: cameras, rigs, the point-cloud reader, the functional warp
 #: and the padding of ragged correspondences.
