@@ -149,6 +149,8 @@ def fit_warp(warp: SplineWarp, inputs: FusionInputs) -> PolyharmonicSpline:
         depth = _needs(inputs.depth, "corr_depth", "warp_occlusion='drop'", "the camera depth (B, M)")
         focal = _needs(inputs.focal_px, "focal_px", "warp_occlusion='drop'", "the focal length in pixels (B,)")
         depth = depth.to(range_xy.dtype)
+        if focal.numel() != batch:
+            raise ValueError(f"Invalid shape for focal_px, expected ({batch},). Got {tuple(focal.shape)}")
         focal = focal.to(range_xy.dtype).reshape(batch)
         # A sample without correspondences needs no camera (camera-less sources carry focal_px = 0).
         has_points = mask.any(1) if mask is not None else torch.full_like(focal, num > 0, dtype=torch.bool)
