@@ -35,9 +35,10 @@ from typing import Any
 
 import torch
 
+from fuseseg.contract import PAPER_VARIANTS as VARIANTS
+
 ROOT = Path(__file__).resolve().parent.parent
 WORK = ROOT / "experiments" / "work"
-VARIANTS = ("sqseg", "sqseg_rgb", "fuseseg_rrgb", "fuseseg")
 CONTROL_POINTS = (4, 24, 48, 96, 192, 384)
 PAPER_TABLE1 = {  # paper: KITTI IoU %, runtime on a GTX 1080 Ti
     "fuseseg": (71.1, 36.8, 36.0, 48.0, 20),
