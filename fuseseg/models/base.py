@@ -203,6 +203,8 @@ class RangeSegmenter(nn.Module):
         for key, value in extra.items():
             if not isinstance(value, Tensor):
                 raise TypeError(f"{key} must be a torch.Tensor, got {type(value).__name__}")
+            if value.ndim == 0:
+                raise ValueError(f"Invalid shape for {key}, expected a batch axis first ({B}, ...). Got ()")
             _check_like(value, key, range_image, B, floating=False)
         return ModelInputs(range_image, mask, image, corr_range_xy, corr_image_xy, corr_mask, extra)
 

@@ -493,5 +493,7 @@ class TestWarpOptions:
             drop(**inp, calibration=torch.zeros(1, 3, 4, dtype=torch.float64))
         with pytest.raises(ValueError, match=r"focal_px has batch size 2, expected 1"):
             drop(**inp, corr_depth=torch.ones(1, m), focal_px=torch.ones(2))
+        with pytest.raises(ValueError, match=r"Invalid shape for focal_px, expected a batch axis first \(1, ...\)"):
+            drop(**inp, corr_depth=torch.ones(1, m), focal_px=torch.tensor(707.0))
         with pytest.raises(ValueError, match=r"Invalid shape for focal_px, expected \(1,\). Got \(2,\)"):
             drop.fit(*corr, corr_depth=torch.ones(1, m), focal_px=torch.ones(2))
