@@ -68,13 +68,13 @@ def _timed(fn: Callable[[], object], sync: bool) -> float:
 
 
 def _interleaved(
-    ours: Callable[[], object], reference: Callable[[], object], sync: bool = False
+    benchmark, ours: Callable[[], object], reference: Callable[[], object], sync: bool = False
 ) -> tuple[float, float]:
     """Best times of both over ``3 * REPEATS`` alternating calls, so that the load of a shared machine hits both
-    alike."""
+    alike (one call each when benchmarks are disabled: the tests then only check results)."""
     ours(), reference()  # warm up
     a, b = float("inf"), float("inf")
-    for _ in range(3 * REPEATS):
+    for _ in range(1 if benchmark.disabled else 3 * REPEATS):
         a = min(a, _timed(ours, sync))
         b = min(b, _timed(reference, sync))
     return a, b
@@ -100,7 +100,7 @@ def test_spherical_vs_numpy_reference(benchmark, winner):
         agree = (image.index.numpy() == reference["idx"])[1:-1].mean()
         benchmark.extra_info["same_pixel_share"] = round(float(agree), 5)
         assert agree > 0.999
-    ours, ref = _interleaved(lambda: projector(points), lambda: do_range_projection(SWEEP))
+    ours, ref = _interleaved(benchmark, lambda: projector(points), lambda: do_range_projection(SWEEP))
     _record(benchmark, ours, ref, "numpy_reference")
     benchmark(projector, points)
 
@@ -109,7 +109,7 @@ def test_spherical_vs_numpy_reference(benchmark, winner):
 def test_beam_vs_numpy_reference(benchmark):
     projector = RangeProjector(64, 512)  # rows from the scan order, checked
     points = torch.from_numpy(SWEEP)
-    ours, ref = _interleaved(lambda: projector(points), lambda: do_range_projection(SWEEP))
+    ours, ref = _interleaved(benchmark, lambda: projector(points), lambda: do_range_projection(SWEEP))
     _record(benchmark, ours, ref, "numpy_spherical_64x2048")
     image = benchmark(projector, points)
     assert image.mask.float().mean() > 0.85
@@ -123,7 +123,7 @@ def test_batched_vs_single_calls(benchmark, mode):
     batch = projector(sweeps)
     for single, part in zip(sweeps[:2], batch.unbind()[:2]):
         assert torch.equal(projector(single).index, part.index)
-    ours, ref = _interleaved(lambda: projector(sweeps), lambda: [projector(s) for s in sweeps])
+    ours, ref = _interleaved(benchmark, lambda: projector(sweeps), lambda: [projector(s) for s in sweeps])
     _record(benchmark, ours, ref, "eight_single_calls")
     benchmark(projector, sweeps)
 
@@ -142,7 +142,7 @@ def test_batched_on_cuda(benchmark):
         projector(sweeps)
         torch.cuda.synchronize()
 
-    ours, ref = _interleaved(batched, lambda: [projector(s) for s in sweeps], sync=True)
+    ours, ref = _interleaved(benchmark, batched, lambda: [projector(s) for s in sweeps], sync=True)
     benchmark.extra_info["device"] = torch.cuda.get_device_name()
     _record(benchmark, ours, ref, "eight_single_calls")
     benchmark(batched)
