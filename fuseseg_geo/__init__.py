@@ -7,7 +7,9 @@ The data flow, one concept per module::
     RangeImage + Camera (distortion; LidarCameraCalibration.camera() for KITTI) --> Correspondences
     RangeImage(s) + CameraRig (K cameras, one batched call) --> RigCorrespondences (B, K, M, ...)
     Correspondences --SplineWarp.fit--> PolyharmonicSpline (FPS control points, once per batch)
-    features (B, C, h, w) --SplineWarp(features, field, sizes)--> features in the other frame
+    features (B, C, h, w) --SplineWarp(features, field, target_size=..., ...)--> features in the other frame
+    RigCorrespondences --RigWarp.fit--> RigField; features (B, K, C, h, w) --RigWarp--> merged (B, C, h', w'),
+        visibility (B, K, h', w')
 
 Beyond the paper: camera_occlusion_mask (occlusion.py), edge_aware_sampling (edge_sampling.py) and the
 exact-where-known HybridField (hybrid.py), each an option of SplineWarp whose default is the paper's behaviour.
