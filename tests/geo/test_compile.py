@@ -30,15 +30,23 @@ def batch(frame, num: int, size: int = 2):
 
 
 @pytest.mark.parametrize("mode", ["spline", "hybrid"])
-def test_one_graph_for_any_correspondence_count(frames, mode):
+@pytest.mark.parametrize("dynamic", ["all sizes", "M only"])
+def test_one_graph_for_any_correspondence_count(frames, mode, dynamic):
     frame = frames["000000"]
     warp = SplineWarp(48, mode=mode)
     counter = CompileCounter()
     torch._dynamo.reset()
-    compiled = torch.compile(fit_and_warp, backend=counter, fullgraph=True, dynamic=True)  # fullgraph: no break
+    # fullgraph: a graph break is an error. "M only": the feature maps keep static shapes (inductor's CPU
+    # grid_sample is much faster so), the correspondence count is marked dynamic.
+    compiled = torch.compile(
+        fit_and_warp, backend=counter, fullgraph=True, dynamic=True if dynamic == "all sizes" else None
+    )
     with torch.no_grad():
         for num in (16000, 17000, 18000, 19000):
             inputs = batch(frame, num)
+            if dynamic == "M only":
+                for tensor in inputs[:3]:
+                    torch._dynamo.mark_dynamic(tensor, 1)
             got = compiled(warp, *inputs)
             expected = fit_and_warp(warp, *inputs)
             for g, e in zip(got, expected):
