@@ -4,10 +4,14 @@
 
 The real KITTI frame 000000 replicated to B = 8, N = 48, the paper's warp: fit (farthest point sampling + spline
 solve) and the three FuseSeg levels (64 x 128 / 64 / 32 from MobileNetV2 maps of 32 / 96 / 1280 channels).
-``eager`` runs it as is, ``compiled`` through ``torch.compile(fullgraph=True, dynamic=True)`` (the compilation,
-minutes on CPU, happens in the warm-up round and is not timed). The ratio compiled / eager is written to the
-compiled entry's ``extra_info["ratio_to_eager"]`` (eager runs first). Eager farthest point sampling takes the
-grid-accelerated numpy form on CPU, which a graph cannot trace: the compiled graph runs the dense loop.
+``eager`` runs it as is, ``compiled`` through ``torch.compile(fullgraph=True)`` with the correspondence count
+marked dynamic (``torch._dynamo.mark_dynamic`` on ``M``: one graph for any ``M``, as ``dynamic=True`` gives, while the
+feature maps keep static shapes; with every size symbolic, as ``dynamic=True`` makes them, inductor's CPU
+``grid_sample`` was several times slower). The compilation, minutes on CPU, happens in the warm-up round and is not
+timed. The ratio compiled / eager is written to the compiled entry's ``extra_info["ratio_to_eager"]`` (eager runs
+first). Eager farthest point sampling takes the grid-accelerated numpy form on CPU, which a graph cannot trace: the
+compiled graph runs the dense loop, and inductor decomposes ``grid_sample`` on CPU into gathers, slower than
+ATen's kernel for the 1280-channel map: compiled is not faster than eager on CPU here.
 """
 
 from __future__ import annotations
@@ -53,7 +57,9 @@ def test_compiled_against_eager(benchmark, entry):
     run = fit_and_warp
     if entry == "compiled":
         torch._dynamo.reset()
-        run = torch.compile(fit_and_warp, fullgraph=True, dynamic=True)
+        for tensor in INPUTS[:3]:  # target_xy, source_xy, mask: (B, M, ...)
+            torch._dynamo.mark_dynamic(tensor, 1)
+        run = torch.compile(fit_and_warp, fullgraph=True)
     with torch.no_grad():
         out = benchmark.pedantic(run, args=INPUTS, rounds=10, warmup_rounds=1)
     assert [o.shape[-2:] for o in out] == list(LEVELS)
