@@ -6,12 +6,12 @@ The real KITTI frame 000000 replicated to B = 8, N = 48, the paper's warp: fit (
 solve) and the three FuseSeg levels (64 x 128 / 64 / 32 from MobileNetV2 maps of 32 / 96 / 1280 channels).
 ``eager`` runs it as is, ``compiled`` through ``torch.compile(fullgraph=True)`` with the correspondence count
 marked dynamic (``torch._dynamo.mark_dynamic`` on ``M``: one graph for any ``M``, as ``dynamic=True`` gives, while the
-feature maps keep static shapes; with every size symbolic, as ``dynamic=True`` makes them, inductor's CPU
-``grid_sample`` was several times slower). The compilation, minutes on CPU, happens in the warm-up round and is not
-timed. The ratio compiled / eager is written to the compiled entry's ``extra_info["ratio_to_eager"]`` (eager runs
-first). Eager farthest point sampling takes the grid-accelerated numpy form on CPU, which a graph cannot trace: the
-compiled graph runs the dense loop, and inductor decomposes ``grid_sample`` on CPU into gathers, slower than
-ATen's kernel for the 1280-channel map: compiled is not faster than eager on CPU here.
+feature maps keep static shapes). The compilation happens in the warm-up round and is not timed. The ratio
+compiled / eager is written to the compiled entry's ``extra_info["ratio_to_eager"]`` (eager runs first).
+``grid_sample`` (80 % of the time) and farthest point sampling run as opaque ops in the graph (ATen's kernel and
+the grid-accelerated numpy FPS): inductor's CPU decomposition of ``grid_sample`` and the traced dense FPS loop made
+the compiled function 2.2x slower than eager (8.7x with every size symbolic), so on CPU compiling buys nothing
+here but costs nothing either.
 """
 
 from __future__ import annotations

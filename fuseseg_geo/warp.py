@@ -55,6 +55,18 @@ Mode = Literal["spline", "hybrid"]
 __all__ = ["SplineWarp"]
 
 
+@torch.library.custom_op("fuseseg_geo::farthest_point_sampling", mutates_args=())
+def _fps_op(points: Tensor, k: int, valid: Tensor) -> Tensor:
+    """Farthest point sampling as an opaque op for ``torch.compile``: its grid-accelerated CPU form runs in numpy,
+    which a graph cannot trace, and the traced dense loop is slower; the picks carry no gradient."""
+    return _checked_farthest_point_sampling(points, k, valid)
+
+
+@_fps_op.register_fake
+def _(points: Tensor, k: int, valid: Tensor) -> Tensor:
+    return points.new_empty(points.shape[0], k, dtype=torch.int64)
+
+
 class SplineWarp(nn.Module):
     """Warp feature maps between two sensors' frames with a polyharmonic spline fitted to correspondences.
 
@@ -153,11 +165,10 @@ class SplineWarp(nn.Module):
                 )
             sample = _edge_aware_sampling if checked else edge_aware_sampling
             index = sample(target_xy, k, target_range, valid, self.edge_fraction, self.jump_m)
+        elif checked and torch.compiler.is_compiling() and not torch.compiler.is_exporting():
+            index = _fps_op(target_xy.detach(), k, valid)
         elif checked:
-            # The grid-accelerated CPU form runs in numpy, which a compiled graph cannot trace; the dense loop
-            # takes the same picks.
-            method = "dense" if torch.compiler.is_compiling() else "auto"
-            index = _checked_farthest_point_sampling(target_xy, k, valid, method)
+            index = _checked_farthest_point_sampling(target_xy, k, valid)
         else:
             index = farthest_point_sampling(target_xy, k, valid)
         slot = torch.arange(self.num_control_points, device=target_xy.device)

@@ -78,3 +78,19 @@ def test_vmap_over_the_fit_is_unsupported_as_documented():
         torch.func.vmap(fit_one)(centers, values)
     with set_checks_enabled(False), pytest.raises(RuntimeError, match="inplace"):
         torch.func.vmap(fit_one)(centers, values)
+
+
+def test_compiled_gradients_equal_eager(frames):
+    # the compiled graph calls grid_sample and farthest point sampling as opaque ops: the gradients with respect
+    # to the features and the image positions pass through them as in eager mode
+    frame = frames["000001"]
+    warp = SplineWarp(24)
+    target, source, mask, *features = batch(frame, 3000)
+    grads = []
+    for fn in (fit_and_warp, torch.compile(fit_and_warp, backend="aot_eager", fullgraph=True)):
+        src = source.clone().requires_grad_()
+        feats = [f.clone().requires_grad_() for f in features]
+        sum(o.square().sum() for o in fn(warp, target, src, mask, *feats)).backward()
+        grads.append([src.grad, *(f.grad for f in feats)])
+    for compiled, eager in zip(grads[1], grads[0]):
+        torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-4)
