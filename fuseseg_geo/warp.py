@@ -21,6 +21,12 @@ The warp's output is extrapolated where no correspondence exists (a range pixel 
 image still gets features from the spline at the edge of the field of view): :meth:`SplineWarp.visibility` says
 where the correspondences are, so that a model can zero the features elsewhere.
 
+``fit`` and ``forward`` compile with ``torch.compile(fullgraph=True)`` and a dynamic correspondence count (one graph
+for any ``M``; value checks are skipped while tracing, :mod:`fuseseg_geo._checks`). In a compiled graph farthest
+point sampling and ``grid_sample`` are opaque custom ops (``fuseseg_geo::farthest_point_sampling``,
+``fuseseg_geo::grid_sample_bilinear_border``) that call the eager kernels: the CPU FPS runs in numpy, and
+inductor's CPU decomposition of ``grid_sample`` is several times slower on wide feature maps.
+
 Measured on the bundled KITTI frames by cross-validation in ``experiments/warp_cross_validation.md``.
 """
 
