@@ -134,7 +134,7 @@ def _warp(net) -> Callable[[], object]:
     def warp() -> None:
         field = net.fit(*corr)
         for source, size in maps:
-            net.warp(source, field, size, range_frame, image_frame)
+            net.warp(source, field, target_size=size, target_frame_size=range_frame, source_frame_size=image_frame)
 
     return warp
 
