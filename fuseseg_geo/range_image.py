@@ -475,14 +475,7 @@ def _flatten_points(
 ) -> tuple[Tensor, Tensor, Tensor, int]:
     """``(T, 4)`` concatenated points, ``(B,)`` start offsets, ``(B,)`` counts and the longest sweep's length."""
     if isinstance(points, (list, tuple)):
-        if lengths is not None:
-            raise ValueError("lengths is for a padded (B, N, 4) batch; a list of sweeps gives its own lengths")
-        if not points:
-            raise ValueError("points must hold at least one sweep, got an empty list")
-        sweeps = [_check_points(as_tensor(p, f"points[{i}]"), f"points[{i}]") for i, p in enumerate(points)]
-        devices = {s.device for s in sweeps}
-        if len(devices) > 1:
-            raise ValueError(f"the sweeps of points must share one device, got {devices}")
+        sweeps = _split_points(points, lengths)  # the list's checks, in one place
         dtype = torch.promote_types(sweeps[0].dtype, torch.float32)
         for s in sweeps[1:]:
             dtype = torch.promote_types(dtype, s.dtype)
