@@ -5,7 +5,9 @@ fusion model's graph cannot contain the warp's fit. The deployment recipe splits
 
 1. outside the graph (data pipeline or caller, PyTorch + :mod:`fuseseg_geo`): ``field = model.fit(batch)``; its
    state is plain tensors, padded to N control points (:func:`spline_tensors`: ``centers (B, N, 2),
-   weights (B, N, 2), affine (B, 3, 2), offset (B, 1, 2), scale (B, 1, 1), valid (B,)``);
+   weights (B, N, 2), affine (B, 3, 2), offset (B, 1, 2), scale (B, 1, 1), valid (B,)``), and beside it the
+   range pixels that hold a correspondence, ``visible (B, H, W)`` bool (the warped features are zero elsewhere;
+   the graph max-pools it to each level, so it needs no correspondences);
 2. inside the graph (:class:`FusionGraph`): rebuild the spline from those tensors and run the model's
    ``forward_fitted`` (for FuseSeg: evaluate it at the range feature pixels, ``grid_sample`` the RGB features, run
    both branches and the CRF).
@@ -88,8 +90,9 @@ class FusionGraph(nn.Module):
     """A fusion model's inference with its warp fit done outside the graph.
 
     ``forward(range_image (B, 5, 64, W), mask (B, 64, W), image (B, 3, Hi, Wi), centers (B, N, 2),
-    weights (B, N, 2), affine (B, 3, 2), offset (B, 1, 2), scale (B, 1, 1), valid (B,)) -> logits``: the spline is
-    rebuilt from its tensors and passed to the model's ``forward_fitted``.
+    weights (B, N, 2), affine (B, 3, 2), offset (B, 1, 2), scale (B, 1, 1), valid (B,), visible (B, 64, W))
+    -> logits``: the spline is rebuilt from its tensors and passed to the model's ``forward_fitted`` with the
+    visibility in effect (:meth:`~fuseseg.models.FusionSegmenter.run_fitted`).
     """
 
     def __init__(self, model: FusionSegmenter) -> None:
@@ -107,11 +110,12 @@ class FusionGraph(nn.Module):
         offset: Tensor,
         scale: Tensor,
         valid: Tensor,
+        visible: Tensor,
     ) -> Tensor:
         field = PolyharmonicSpline.from_tensors(
             centers, weights, affine, offset, scale, valid, order=self.model.warp.order
         )
-        return self.model.forward_fitted(range_image, mask, image, field)
+        return self.model.run_fitted(range_image, mask, image, field, visible)
 
 
 def _segmenter(model: nn.Module) -> RangeSegmenter:
@@ -153,7 +157,7 @@ def graph_inputs(
 
     Returns:
         The tensors named by :func:`input_names`; for a fusion model ``(range_image, mask, image,
-        *spline_tensors(fit))``.
+        *spline_tensors(fit), visible)``.
     """
     return _segmenter(model).graph_inputs(range_image, mask, image, corr_range_xy, corr_image_xy, corr_mask, **extra)
 

@@ -34,6 +34,10 @@ MobileNetV2 (``features[0, 2, 4, 7, 14]``):
 Keeping all 64 rows in every stage would cost 6.1 GMAC in the RGB branch; this mapping costs 2.6 GMAC, close to
 FuseSeg's MobileNetV2 on the 375 x 1242 image (2.8 GMAC), as the paper's equal runtimes (20 ms each) suggest.
 
+Visibility (beyond the paper): the warped RGB features are zero at the range feature pixels that hold no
+correspondence (:meth:`FusionSegmenter.warp_features`); the spline would otherwise extrapolate image features
+into range pixels whose points project outside the image. R-RGB masks its warped range-view image the same way.
+
 Warp options beyond the paper (``warp_sampler``, ``warp_occlusion``, ``warp_mode``; defaults the paper's, see
 :class:`fuseseg_geo.SplineWarp`): what they need beyond the correspondences (``corr_range`` for ``edge_aware``,
 ``corr_depth`` and ``focal_px`` for ``drop``) comes with the batch, computed by the data source when it paired the
@@ -189,6 +193,9 @@ class FuseSeg(FusionSegmenter):
     def _rgb_features(self, image: Tensor, field: PolyharmonicSpline, range_size: tuple[int, int]) -> list[Tensor]:
         if self.rgb_input == "range_view":
             # R-RGB: the image itself is warped into the full-resolution range view, then the branch runs there.
+            # warp_features zeroes the range pixels no correspondence falls in (the camera does not see them), so
+            # the branch sees black there rather than colours the spline extrapolates; its features are not
+            # masked again: near the edge of the field of view they legitimately mix visible neighbours in.
             image = self.warp_features(
                 image,
                 field,

@@ -21,6 +21,13 @@ your own): it declares the batch entries the warp's options need, fits once in :
 splits its export graph at the fit (:class:`fuseseg.models.export.FusionGraph`). A subclass sets ``self.warp``
 and writes :meth:`FusionSegmenter.forward_fitted`.
 
+Visibility: the spline extrapolates beyond the camera's field of view, so a range pixel whose point the camera does
+not see would still receive image features. The base zeroes the output of :meth:`FusionSegmenter.warp_features`
+wherever no correspondence lies in a feature pixel's range-frame footprint (:func:`fuseseg_geo.visibility_mask`,
+computed once per batch at the range frame's resolution and max-pooled to each level by :func:`pool_visibility`);
+a camera rig's warp does the same per camera (:class:`fuseseg_geo.RigWarp`). The mask comes from the
+correspondences, which the export graph does not take: it is a graph input beside the spline's tensors.
+
 Cameras: the batch entries are those of one camera, ``(B, M, ...)``. A batch of several cameras stacks them as
 ``(B, K, M, ...)`` (``focal_px`` ``(B, K)``); :meth:`FusionInputs.from_batch` takes ``camera=k`` to read one of
 them, and :meth:`FusionInputs.per_camera` gives all ``K`` (one fit each, or one multi-camera warp).
@@ -33,14 +40,22 @@ from dataclasses import dataclass, fields, replace
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from fuseseg.models.base import ModelInputs, RangeSegmenter, read_batch
 from fuseseg.models.export import SPLINE_TENSOR_NAMES, FusionGraph, spline_tensors
-from fuseseg_geo import OCCLUSION_REFERENCE_FOCAL_PX, PolyharmonicSpline, RigField, RigWarp, SplineWarp
+from fuseseg_geo import (
+    OCCLUSION_REFERENCE_FOCAL_PX,
+    PolyharmonicSpline,
+    RigField,
+    RigWarp,
+    SplineWarp,
+    visibility_mask,
+)
 from fuseseg_geo.checks import check_shape
 
-__all__ = ["FusionInputs", "FusionSegmenter", "fit_rig_warp", "fit_warp"]
+__all__ = ["FusionInputs", "FusionSegmenter", "fit_rig_warp", "fit_warp", "pool_visibility"]
 
 # Batch entry -> FusionInputs field.
 _BATCH_KEYS = {
@@ -187,6 +202,32 @@ def fit_rig_warp(warp: SplineWarp, batch: Mapping[str, Any]) -> RigField:
     return RigField(fit_warp(warp, inputs), int(xy.shape[1]), inputs.range_xy, mask)
 
 
+def pool_visibility(visible: Tensor, level_size: tuple[int, int]) -> Tensor:
+    """The visibility of a feature level from the frame-resolution one: ``(B, H, W)`` bool -> ``(B, h, w)`` bool.
+
+    A feature pixel is visible if any frame pixel of its footprint is: the footprints of
+    :func:`fuseseg_geo.visibility_mask` (blocks when the level divides the frame, adaptive-pooling footprints
+    otherwise), so ``pool_visibility(visibility_mask(xy, (H, W), (H, W)), (h, w))`` equals
+    ``visibility_mask(xy, (h, w), (H, W))``. Max pooling, so that an export graph can compute it.
+
+    Example:
+        >>> visible = torch.zeros(1, 4, 8, dtype=torch.bool)
+        >>> visible[0, 2, 5] = True
+        >>> pool_visibility(visible, (2, 4)).int().tolist()
+        [[[0, 0, 0, 0], [0, 0, 1, 0]]]
+    """
+    check_shape(visible, "visible", ("B", "H", "W"))
+    height, width = int(visible.shape[1]), int(visible.shape[2])
+    rows, cols = int(level_size[0]), int(level_size[1])
+    if (rows, cols) == (height, width):
+        return visible.bool()
+    hit = visible[:, None].float()
+    if height % rows == 0 and width % cols == 0:
+        kernel = (height // rows, width // cols)
+        return F.max_pool2d(hit, kernel, kernel)[:, 0] > 0
+    return F.adaptive_max_pool2d(hit, (rows, cols))[:, 0] > 0
+
+
 class FusionSegmenter(RangeSegmenter):
     """Base of the models that fuse camera features into the range branch through one warp fit per batch.
 
@@ -198,6 +239,8 @@ class FusionSegmenter(RangeSegmenter):
     needs_image = True
     needs_correspondences = True
     warp: SplineWarp
+    # The batch's range-frame visibility (B, H, W) while forward_fitted runs (see run_fitted), else None.
+    _visible: Tensor | None = None
 
     @property
     def extra_input_keys(self) -> tuple[str, ...]:
@@ -241,6 +284,40 @@ class FusionSegmenter(RangeSegmenter):
             f"{type(self).__name__} must implement forward_fitted(range_image, mask, image, field)"
         )
 
+    @staticmethod
+    def visibility(corr_range_xy: Tensor, corr_mask: Tensor | None, range_size: tuple[int, int]) -> Tensor:
+        """``(B, H, W)`` bool: the range pixels that hold a correspondence, i.e. that the camera sees.
+
+        :func:`fuseseg_geo.visibility_mask` at the range frame's own resolution; :meth:`warp_features` pools it to
+        each level (:func:`pool_visibility`) and zeroes the warped features elsewhere.
+
+        Args:
+            corr_range_xy: ``(B, M, 2)`` range-frame positions of the correspondences.
+            corr_mask: ``(B, M)`` bool (false for padding), or ``None``.
+            range_size: ``(H, W)`` of the range image.
+        """
+        return visibility_mask(corr_range_xy, range_size, range_size, corr_mask)
+
+    def run_fitted(
+        self, range_image: Tensor, mask: Tensor, image: Tensor, field: PolyharmonicSpline, visible: Tensor | None
+    ) -> Tensor:
+        """:meth:`forward_fitted` with the batch's visibility ``(B, H, W)`` in effect for :meth:`warp_features`
+        (``None``: no masking). The base's forward and the export graph call this; a subclass keeps the
+        signature of :meth:`forward_fitted`."""
+        if visible is not None:
+            check_shape(visible, "visible", (range_image.shape[0], range_image.shape[-2], range_image.shape[-1]))
+        previous, self._visible = self._visible, visible
+        try:
+            return self.forward_fitted(range_image, mask, image, field)
+        finally:
+            self._visible = previous
+
+    def _visibility_of(self, inputs: ModelInputs) -> Tensor | None:
+        if inputs.corr_range_xy is None or (inputs.image is not None and inputs.image.ndim == 5):
+            return None  # no correspondences given (a field fitted beforehand), or a rig: RigWarp masks per camera
+        size = (int(inputs.range_image.shape[-2]), int(inputs.range_image.shape[-1]))
+        return self.visibility(inputs.corr_range_xy, inputs.corr_mask, size)
+
     def _fit_checked(self, inputs: ModelInputs) -> PolyharmonicSpline:
         corr = {"corr_range_xy": inputs.corr_range_xy, "corr_image_xy": inputs.corr_image_xy}
         if inputs.image is not None and inputs.image.ndim == 5:  # a camera rig: one fit for all pairs
@@ -263,13 +340,20 @@ class FusionSegmenter(RangeSegmenter):
             field: the fit of this batch.
 
         Returns:
-            ``(B, C, *target_size)``. A rig's cameras are merged by :class:`fuseseg_geo.RigWarp` (the mean over
-            the cameras that see a pixel, zero where none does).
+            ``(B, C, *target_size)``, zero at the feature pixels that no correspondence's range pixel falls in
+            (the batch's visibility, pooled to the level: the spline's extrapolation beyond the camera's field of
+            view never enters). A rig's cameras are merged by :class:`fuseseg_geo.RigWarp` (the mean over the
+            cameras that see a pixel, zero where none does).
         """
         sizes = {"target_size": target_size, "target_frame_size": target_frame_size,
                  "source_frame_size": source_frame_size}  # fmt: skip
         if not isinstance(field, RigField):
-            return self.warp(features, field, **sizes)
+            warped = self.warp(features, field, **sizes)
+            visible = self._visible
+            if visible is None or tuple(visible.shape[-2:]) != tuple(target_frame_size):
+                return warped  # no visibility known, or a target frame that is not the range view
+            seen = pool_visibility(visible, target_size)
+            return warped.masked_fill(~seen[:, None], 0.0)
         per_camera = features.unflatten(0, (field.batch_size, field.num_cameras))  # (B, K, C, h, w)
         merged, _ = RigWarp(self.warp)(per_camera, field, **sizes)
         return merged
@@ -303,7 +387,8 @@ class FusionSegmenter(RangeSegmenter):
 
     def segment_inputs(self, inputs: ModelInputs) -> Tensor:
         assert inputs.image is not None  # needs_image guarantees it
-        return self.forward_fitted(inputs.range_image, inputs.mask, inputs.image, self._fit_checked(inputs))
+        field = self._fit_checked(inputs)
+        return self.run_fitted(inputs.range_image, inputs.mask, inputs.image, field, self._visibility_of(inputs))
 
     def forward(
         self,
@@ -320,7 +405,8 @@ class FusionSegmenter(RangeSegmenter):
         """Segment a range image with the camera fused in (arguments as :meth:`RangeSegmenter.forward`).
 
         Args:
-            field: a field fitted beforehand by :meth:`fit` (then the correspondences are not needed).
+            field: a field fitted beforehand by :meth:`fit`. Then only ``corr_range_xy`` (and ``corr_mask``) are
+                read, for the visibility; without them the warped features are not masked.
         """
         if field is None:
             return super().forward(range_image, mask, image, corr_range_xy, corr_image_xy, corr_mask, **extra)
@@ -329,7 +415,14 @@ class FusionSegmenter(RangeSegmenter):
         batch = read_batch(range_image, mask, image, corr_range_xy, corr_image_xy, corr_mask)
         inputs = self.check_inputs(batch, correspondences=False)
         assert inputs.image is not None
-        return self.forward_fitted(inputs.range_image, inputs.mask, inputs.image, field)
+        visible = None
+        if corr_range_xy is not None and inputs.image.ndim == 4:
+            b, _, h, w = inputs.range_image.shape
+            check_shape(corr_range_xy, "corr_range_xy", (b, "M", 2))
+            if corr_mask is not None:
+                check_shape(corr_mask, "corr_mask", tuple(corr_range_xy.shape[:2]))
+            visible = self.visibility(corr_range_xy, corr_mask, (int(h), int(w)))
+        return self.run_fitted(inputs.range_image, inputs.mask, inputs.image, field, visible)
 
     # ---------------------------------------------------------------------------------------------- export
     def _check_exportable(self) -> None:
@@ -341,13 +434,14 @@ class FusionSegmenter(RangeSegmenter):
             )
 
     def graph_input_names(self) -> list[str]:
-        return ["range_image", "mask", "image", *SPLINE_TENSOR_NAMES]
+        return ["range_image", "mask", "image", *SPLINE_TENSOR_NAMES, "visible"]
 
     @torch.no_grad()
     def graph_inputs(
         self, range_image: Tensor | Mapping[str, Any], *args: Tensor | None, **extra: Any
     ) -> tuple[Tensor, ...]:
-        """``(range_image, mask, image, *spline_tensors(fit))`` for one batch: the fit runs here."""
+        """``(range_image, mask, image, *spline_tensors(fit), visible)`` for one batch: the fit and the visibility
+        ``(B, H, W)`` bool (:meth:`visibility`) are computed here, outside the graph."""
         self._check_exportable()
         inputs = self.check_inputs(read_batch(range_image, *args, **extra))
         assert inputs.image is not None
@@ -356,7 +450,10 @@ class FusionSegmenter(RangeSegmenter):
                 "the export graph takes one camera's image (B, 3, H, W), got a camera rig's "
                 f"{tuple(inputs.image.shape)}: export with a one-camera batch (the weights serve any number of cameras)"
             )
-        return (inputs.range_image, inputs.mask, inputs.image, *spline_tensors(self._fit_checked(inputs)))
+        visible = self._visibility_of(inputs)
+        assert visible is not None  # check_inputs requires the correspondences
+        field = self._fit_checked(inputs)
+        return (inputs.range_image, inputs.mask, inputs.image, *spline_tensors(field), visible)
 
     def inference_graph(self) -> nn.Module:
         self._check_exportable()

@@ -70,8 +70,9 @@ class TestExport:
 def test_fuseseg_graph_takes_the_fitted_spline(models: dict, graph_args: dict) -> None:
     model = models["fuseseg"]
     names = input_names(model)
-    assert names[3:] == list(SPLINE_TENSOR_NAMES)
+    assert names[3:-1] == list(SPLINE_TENSOR_NAMES) and names[-1] == "visible"
     shapes = {n: tuple(t.shape) for n, t in zip(names, graph_args["fuseseg"])}
+    assert shapes["visible"] == (1, 64, 512) and graph_args["fuseseg"][-1].dtype == torch.bool
     assert shapes["centers"] == (1, 48, 2) and shapes["weights"] == (1, 48, 2) and shapes["affine"] == (1, 3, 2)
     assert shapes["offset"] == (1, 1, 2) and shapes["scale"] == (1, 1, 1) and shapes["valid"] == (1,)
 

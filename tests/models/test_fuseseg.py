@@ -117,8 +117,12 @@ class TestFuseSeg:
         with torch.no_grad():
             field = fuseseg.fit(inp["corr_range_xy"], inp["corr_image_xy"], inp["corr_mask"])
             ref = fuseseg(**inp)
-            got = fuseseg(inp["range_image"], inp["mask"], inp["image"], field=field)
+            # The range positions of the correspondences give the visibility; the image positions are not read.
+            got = fuseseg(inp["range_image"], inp["mask"], inp["image"], inp["corr_range_xy"], None,
+                          inp["corr_mask"], field=field)  # fmt: skip
+            unmasked = fuseseg(inp["range_image"], inp["mask"], inp["image"], field=field)
         torch.testing.assert_close(got, ref, rtol=0, atol=0)
+        assert not torch.equal(unmasked, ref)  # without the correspondences nothing says where the camera looks
         assert spline_tensors(field)[0].shape == (1, 48, 2)
 
     def test_batch_mapping(self, fuseseg: FuseSeg, kitti_batch: dict) -> None:
@@ -339,7 +343,8 @@ class TestWarpOptions:
         paper = SplineWarp(num_control_points=48, order=1, regularization=0.0)
         with torch.no_grad():
             field = paper.fit(inp["corr_range_xy"], inp["corr_image_xy"], inp["corr_mask"])
-            expected = fuseseg(inp["range_image"], inp["mask"], inp["image"], field=field)
+            expected = fuseseg(inp["range_image"], inp["mask"], inp["image"], inp["corr_range_xy"], None,
+                               inp["corr_mask"], field=field)  # fmt: skip
             got = fuseseg(kitti_batch)  # the batch's fusion entries are there, and unused by the paper's warp
         torch.testing.assert_close(got, expected, rtol=0, atol=0)
         assert type(fuseseg.fit(kitti_batch)) is type(field)

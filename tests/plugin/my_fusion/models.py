@@ -4,8 +4,8 @@ The range branch is a three-stage encoder-decoder (strides 1, 2, 4 on the width,
 image branch two strided convolutions. One :class:`fuseseg_geo.SplineWarp` fit per batch brings the image
 features of both image stages into the range view, at the two encoder levels (64 x W/2 and 64 x W/4). What it
 writes beyond plain PyTorch: subclass :class:`fuseseg.models.FusionSegmenter`, set ``self.warp``, implement
-``forward_fitted``. The fit, the batch entries its warp options need, the input checks and the export graph come
-from the base.
+``forward_fitted``, warping through ``self.warp_features``. The fit, the batch entries its warp options need, the
+input checks, the zeroing of features where the camera does not look and the export graph come from the base.
 """
 
 from __future__ import annotations
@@ -75,9 +75,9 @@ class TwoLevelFusion(FusionSegmenter):
         level1 = self.down1(skip)  # (B, w, H, W/2)
         image1 = self.image1(image)
         image2 = self.image2(image1)
-        warped1 = self.warp(image1, field, target_size=tuple(level1.shape[-2:]), **frames)
+        warped1 = self.warp_features(image1, field, target_size=tuple(level1.shape[-2:]), **frames)
         level2 = self.down2(torch.cat([level1, warped1], 1))  # (B, 2w, H, W/4)
-        warped2 = self.warp(image2, field, target_size=tuple(level2.shape[-2:]), **frames)
+        warped2 = self.warp_features(image2, field, target_size=tuple(level2.shape[-2:]), **frames)
         up = self.up(torch.cat([level2, warped2], 1))
         up = F.interpolate(up, size=skip.shape[-2:], mode="bilinear", align_corners=False)
         return self.head(torch.cat([up, skip], 1))
