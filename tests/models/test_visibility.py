@@ -23,7 +23,7 @@ def _model(name: str = "fuseseg", **options: object) -> torch.nn.Module:
         return build_model(name, **options).eval()
 
 
-@pytest.mark.parametrize("level", LEVELS + [(48, 100), (7, 30)])
+@pytest.mark.parametrize("level", [*LEVELS, (48, 100), (7, 30)])
 def test_pooled_visibility_equals_visibility_mask(kitti_batch: dict, level: tuple[int, int]) -> None:
     xy, mask = kitti_batch["corr_range_xy"], kitti_batch["corr_mask"]
     full = visibility_mask(xy, RANGE, RANGE, mask)
