@@ -201,6 +201,11 @@ class ModelConfig:
             "MobileNetV2 features index, e.g. {fire2: 6, fire6: 13}."
         ),
     )
+    rgb_crop: bool = _field(
+        False,
+        "FuseSeg: run the RGB branch only on the image rows and columns the warp reads (plus a margin, aligned to "
+        "the stride 32; beyond the paper). Off by default: the segmentation tables have not been rerun with it.",
+    )
     crf: bool = _field(True, "Apply SqueezeSeg's recurrent CRF after conv14.")
     crf_iterations: int = _field(3, "Mean-field iterations of the CRF (paper: 3).")
     dropout: float = _field(0.5, "Drop probability before conv14 (paper: keep 0.5).")

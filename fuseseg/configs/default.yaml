@@ -88,6 +88,9 @@ model:
   # (fire2, fire4, fire7) or a mapping from a layer among fire2, fire4, fire6, fire7, fire8 to a MobileNetV2
   # features index, e.g. {fire2: 6, fire6: 13}.
   fused_layers: [fire2, fire4, fire7]
+  # FuseSeg: run the RGB branch only on the image rows and columns the warp reads (plus a margin, aligned to the
+  # stride 32; beyond the paper). Off by default: the segmentation tables have not been rerun with it.
+  rgb_crop: false
   # Apply SqueezeSeg's recurrent CRF after conv14.
   crf: true
   # Mean-field iterations of the CRF (paper: 3).

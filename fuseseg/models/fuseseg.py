@@ -38,6 +38,20 @@ Visibility (beyond the paper): the warped RGB features are zero at the range fea
 correspondence (:meth:`FusionSegmenter.warp_features`); the spline would otherwise extrapolate image features
 into range pixels whose points project outside the image. R-RGB masks its warped range-view image the same way.
 
+The RGB branch where it matters (``rgb_crop=True``, beyond the paper; off by default): LiDAR points reach only part
+of the image (on KITTI rows ~100-375 of 375: a quarter to a third of the image lies above every beam), and the
+features elsewhere are warped into no visible range pixel. With the crop, MobileNetV2 runs on one crop per batch:
+the bounding box of the image positions the warp samples at the visible range feature pixels of every fused level
+(the spline's level positions, cached for the warp itself), widened by :data:`RGB_CROP_MARGIN` pixels for the
+receptive field, its origin aligned to the branch's total stride (32) so that the crop's feature maps are sub-grids
+of the full image's. The cropped features are zero-padded back onto the full feature grid before the warp (after
+the squeeze, where the maps are small), so the warp and its frame conventions are exactly the uncropped ones; the
+only difference is MobileNetV2's zero padding at the crop border, which the margin keeps small
+(``tests/models/test_rgb_crop.py`` measures it). Reading the box needs one host sync (four numbers, at the model's
+edge). A batch with nothing visible, or whose positions reach the whole image, runs uncropped; so does an exported
+graph (its shapes are static). The switch is off by default: turning it on by default needs the segmentation
+tables rerun with it (seeds' paired differences), which has not been done.
+
 Warp options beyond the paper (``warp_sampler``, ``warp_occlusion``, ``warp_mode``; defaults the paper's, see
 :class:`fuseseg_geo.SplineWarp`): what they need beyond the correspondences (``corr_range`` for ``edge_aware``,
 ``corr_depth`` and ``focal_px`` for ``drop``) comes with the batch, computed by the data source when it paired the
@@ -47,6 +61,7 @@ sweep with the image; :func:`fuseseg.models.fusion.fit_warp` passes it to the wa
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from os import PathLike
 from typing import Literal
@@ -57,16 +72,20 @@ from torch import Tensor
 
 from fuseseg.contract import NUM_CLASSES, PAPER_FUSED_LAYERS, WARP_OPTIONS
 from fuseseg.models.fire import Fire
-from fuseseg.models.fusion import FusionSegmenter
-from fuseseg.models.mobilenetv2 import LAYER_CHANNELS, MobileNetV2
+from fuseseg.models.fusion import FusionSegmenter, pool_visibility
+from fuseseg.models.mobilenetv2 import _STRIDED_LAYERS, LAYER_CHANNELS, MobileNetV2
 from fuseseg.models.registry import register_model
 from fuseseg.models.squeezeseg import FUSABLE_LAYERS, SqueezeSeg
 from fuseseg_geo import PolyharmonicSpline, SplineWarp
 
-__all__ = ["PAPER_FUSED_LAYERS", "RANGE_VIEW_STRIDES", "FuseSeg"]  # the first: fuseseg.contract's
+__all__ = ["PAPER_FUSED_LAYERS", "RANGE_VIEW_STRIDES", "RGB_CROP_MARGIN", "FuseSeg"]  # the first: fuseseg.contract's
 
 #: MobileNetV2 strides of FuseSeg R-RGB (see the module docstring).
 RANGE_VIEW_STRIDES: tuple[tuple[int, int], ...] = ((1, 1), (1, 2), (1, 2), (2, 2), (2, 2))
+
+#: Image pixels kept around the warp's sampled positions by ``rgb_crop=True`` (see the module docstring): two
+#: feature pixels of ``features[18]``, enough that the crop's zero padding hardly reaches the sampled features.
+RGB_CROP_MARGIN = 64
 
 
 @register_model("fuseseg")
@@ -95,6 +114,8 @@ class FuseSeg(FusionSegmenter):
             in the fit; the batch's ``corr_depth`` and ``focal_px`` say which).
         warp_mode: ``"spline"`` (the paper) or ``"hybrid"`` (the correspondences' exact positions where they are
             dense, the spline elsewhere; not exportable, see :mod:`fuseseg.models.export`).
+        rgb_crop: run the RGB branch only on the image crop the warp reads (module docstring; off by default, the
+            paper runs it on the whole image). Only for ``rgb_input="image"``.
 
     Shape:
         - range_image: ``(B, 5, 64, W)`` raw x, y, z, range, intensity, ``W`` a multiple of 16
@@ -132,6 +153,7 @@ class FuseSeg(FusionSegmenter):
         warp_sampler: Literal["fps", "edge_aware"] = "fps",
         warp_occlusion: Literal["keep", "drop"] = "keep",
         warp_mode: Literal["spline", "hybrid"] = "spline",
+        rgb_crop: bool = False,
     ) -> None:
         super().__init__()
         given = {"warp_sampler": warp_sampler, "warp_occlusion": warp_occlusion, "warp_mode": warp_mode}
@@ -158,6 +180,11 @@ class FuseSeg(FusionSegmenter):
             raise ValueError(f"MobileNetV2 features indices must lie in 0..{len(LAYER_CHANNELS) - 1}. Got {fusion}")
         if rgb_input not in ("image", "range_view"):
             raise ValueError(f"rgb_input must be 'image' or 'range_view'. Got {rgb_input!r}")
+        if not isinstance(rgb_crop, bool):
+            raise TypeError(f"rgb_crop must be a bool, got {rgb_crop!r}")
+        if rgb_crop and rgb_input != "image":
+            raise ValueError("rgb_crop=True crops the camera image: it needs rgb_input='image' (R-RGB has no crop)")
+        self.rgb_crop = rgb_crop
         self.num_classes = num_classes
         self.fused_layers = fusion
         self.rgb_input = rgb_input
@@ -190,6 +217,58 @@ class FuseSeg(FusionSegmenter):
         """The smallest image side the RGB branch takes (it halves the image five times; R-RGB: the range view)."""
         return max(self.rgb_branch.total_stride) if self.rgb_input == "image" else 1
 
+    def rgb_crop_box(
+        self, field: PolyharmonicSpline, range_size: tuple[int, int], image_size: tuple[int, int]
+    ) -> tuple[int, int, int, int] | None:
+        """``(top, left, bottom, right)`` of the image crop the RGB branch runs on, or ``None`` for the whole image.
+
+        The box spans the image positions the warp samples at the visible range feature pixels of every fused level
+        (the batch's visibility, see :meth:`run_fitted`), widened by :data:`RGB_CROP_MARGIN`, with its origin and
+        size multiples of the branch's total stride (clipped to the image). ``None`` when ``rgb_crop`` is off, no
+        visibility is known, nothing is visible, the box is the whole image, or while exporting / compiling.
+        """
+        visible = self._visible
+        if not self.rgb_crop or visible is None or torch.compiler.is_compiling():
+            return None
+        lows, highs = [], []
+        for layer in self.fused_layers:
+            level = (range_size[0], range_size[1] // FUSABLE_LAYERS[layer][1])
+            positions = field.level_positions(level, range_size).detach()  # (B, h w, 2), the warp's own (cached)
+            seen = pool_visibility(visible, level).flatten(1)[..., None] & torch.isfinite(positions)
+            lows.append(torch.where(seen, positions, torch.inf).amin((0, 1)))
+            highs.append(torch.where(seen, positions, -torch.inf).amax((0, 1)))
+        x0, y0 = torch.stack(lows).amin(0).tolist()  # the one host read: slicing needs integers
+        x1, y1 = torch.stack(highs).amax(0).tolist()
+        if not all(math.isfinite(v) for v in (x0, y0, x1, y1)):
+            return None  # nothing visible: the warped features are zero anyway
+        stride = max(self.rgb_branch.total_stride)
+        height, width = image_size
+
+        def span(low: float, high: float, size: int) -> tuple[int, int]:
+            start = max(0, math.floor((low - RGB_CROP_MARGIN) / stride) * stride)
+            start = min(start, max(0, (size - stride) // stride * stride))
+            stop = start + math.ceil(max(high + RGB_CROP_MARGIN - start, stride) / stride) * stride
+            return start, min(size, stop)
+
+        (top, bottom), (left, right) = span(y0, y1, height), span(x0, x1, width)
+        if (top, left, bottom, right) == (0, 0, height, width):
+            return None
+        return top, left, bottom, right
+
+    def _uncrop(
+        self, features: Tensor, layer: int, box: tuple[int, int, int, int] | None, image_size: tuple[int, int]
+    ) -> Tensor:
+        """``features`` of the crop ``box`` zero-padded onto the grid of the whole image's ``features[layer]``."""
+        if box is None:
+            return features
+        strides = [s for i, s in zip(_STRIDED_LAYERS, self.rgb_branch.strides) if i <= layer]
+        full, offset = list(image_size), [box[0], box[1]]
+        for sh, sw in strides:  # each stride-2 layer maps a size n to ceil(n / 2); the origin is stride-aligned
+            full = [-(-full[0] // sh), -(-full[1] // sw)]
+            offset = [offset[0] // sh, offset[1] // sw]
+        h, w = int(features.shape[-2]), int(features.shape[-1])
+        return F.pad(features, (offset[1], full[1] - w - offset[1], offset[0], full[0] - h - offset[0]))
+
     def _rgb_features(self, image: Tensor, field: PolyharmonicSpline, range_size: tuple[int, int]) -> list[Tensor]:
         if self.rgb_input == "range_view":
             # R-RGB: the image itself is warped into the full-resolution range view, then the branch runs there.
@@ -219,12 +298,18 @@ class FuseSeg(FusionSegmenter):
         """
         range_size = (int(range_image.shape[-2]), int(range_image.shape[-1]))
         image_size = (int(image.shape[-2]), int(image.shape[-1]))
+        box = None
         if image.ndim == 5:  # a camera rig (B, K, 3, H, W): the RGB branch sees every camera, warp_features merges
             image = image.flatten(0, 1)
+        elif self.rgb_input == "image":
+            box = self.rgb_crop_box(field, range_size, image_size)
+        if box is not None:
+            image = image[..., box[0] : box[2], box[1] : box[3]]
         feats = dict(zip(self._rgb_layers, self._rgb_features(image, field, range_size)))
 
         def fuse(layer: str, x: Tensor, fire: Fire) -> Tensor:
-            rgb = feats[self.fused_layers[layer]]  # (B, C_rgb, h, w)
+            index = self.fused_layers[layer]
+            rgb = feats[index]  # (B, C_rgb, h, w), of the crop when there is one
             size = (int(x.shape[-2]), int(x.shape[-1]))
             c_range = x.shape[1]
             sizes = {"target_size": size, "target_frame_size": range_size, "source_frame_size": image_size}
@@ -235,9 +320,10 @@ class FuseSeg(FusionSegmenter):
             if self.squeeze_before_warp:
                 weight = fire.squeeze.weight  # (S, c_range + C_rgb, 1, 1)
                 small = F.conv2d(rgb, weight[:, c_range:])  # no bias: it is added once, after the warp
+                small = self._uncrop(small, index, box, image_size)  # padded after the squeeze: fewer channels
                 warped = self.warp_features(small, field, **sizes)  # (B, S, 64, W')
                 return F.conv2d(x, weight[:, :c_range], fire.squeeze.bias) + warped
-            warped = self.warp_features(rgb, field, **sizes)  # (B, C_rgb, 64, W')
+            warped = self.warp_features(self._uncrop(rgb, index, box, image_size), field, **sizes)
             return fire.squeeze(torch.cat([x, warped], dim=1))
 
         return self.range_branch.segment(self.range_branch.normalize(range_image), mask, fuse)
