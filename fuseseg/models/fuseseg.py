@@ -237,8 +237,8 @@ class FuseSeg(FusionSegmenter):
             seen = pool_visibility(visible, level).flatten(1)[..., None] & torch.isfinite(positions)
             lows.append(torch.where(seen, positions, torch.inf).amin((0, 1)))
             highs.append(torch.where(seen, positions, -torch.inf).amax((0, 1)))
-        x0, y0 = torch.stack(lows).amin(0).tolist()  # the one host read: slicing needs integers
-        x1, y1 = torch.stack(highs).amax(0).tolist()
+        # The one host read (four numbers): slicing the image needs integers.
+        x0, y0, x1, y1 = torch.cat([torch.stack(lows).amin(0), torch.stack(highs).amax(0)]).tolist()
         if not all(math.isfinite(v) for v in (x0, y0, x1, y1)):
             return None  # nothing visible: the warped features are zero anyway
         stride = max(self.rgb_branch.total_stride)
