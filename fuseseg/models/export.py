@@ -115,7 +115,7 @@ class FusionGraph(nn.Module):
         field = PolyharmonicSpline.from_tensors(
             centers, weights, affine, offset, scale, valid, order=self.model.warp.order
         )
-        return self.model.run_fitted(range_image, mask, image, field, visible)
+        return self.model.run_fitted(range_image, mask, image, field, visible, static_shapes=True)
 
 
 def _segmenter(model: nn.Module) -> RangeSegmenter:

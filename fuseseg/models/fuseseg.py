@@ -46,11 +46,14 @@ the bounding box of the image positions the warp samples at the visible range fe
 receptive field, its origin aligned to the branch's total stride (32) so that the crop's feature maps are sub-grids
 of the full image's. The cropped features are zero-padded back onto the full feature grid before the warp (after
 the squeeze, where the maps are small), so the warp and its frame conventions are exactly the uncropped ones; the
-only difference is MobileNetV2's zero padding at the crop border, which the margin keeps small
-(``tests/models/test_rgb_crop.py`` measures it). Reading the box needs one host sync (four numbers, at the model's
-edge). A batch with nothing visible, or whose positions reach the whole image, runs uncropped; so does an exported
-graph (its shapes are static). The switch is off by default: turning it on by default needs the segmentation
-tables rerun with it (seeds' paired differences), which has not been done.
+only difference is MobileNetV2's zero padding at the crop border. On KITTI frame 000001 (margin 64, crop rows
+32-375) it leaves ``features[6]`` unchanged, changes ``features[13]`` by 0.2 % (mean at visible pixels) but
+``features[18]``, whose receptive field exceeds the image, by about 7 % (``tests/models/test_rgb_crop.py``).
+Reading the box needs one host sync (four numbers, at the model's
+edge). A batch with nothing visible, or whose positions reach the whole image, runs uncropped; so does the export
+graph (its shapes are static: an exported ``rgb_crop=True`` model computes what the uncropped one does). The
+switch is off by default: turning it on by default needs the segmentation tables rerun with it (seeds' paired
+differences), which has not been done.
 
 Warp options beyond the paper (``warp_sampler``, ``warp_occlusion``, ``warp_mode``; defaults the paper's, see
 :class:`fuseseg_geo.SplineWarp`): what they need beyond the correspondences (``corr_range`` for ``edge_aware``,
@@ -225,10 +228,11 @@ class FuseSeg(FusionSegmenter):
         The box spans the image positions the warp samples at the visible range feature pixels of every fused level
         (the batch's visibility, see :meth:`run_fitted`), widened by :data:`RGB_CROP_MARGIN`, with its origin and
         size multiples of the branch's total stride (clipped to the image). ``None`` when ``rgb_crop`` is off, no
-        visibility is known, nothing is visible, the box is the whole image, or while exporting / compiling.
+        visibility is known, nothing is visible, the box is the whole image, in an export graph (static shapes:
+        :class:`~fuseseg.models.export.FusionGraph`) or while compiling.
         """
         visible = self._visible
-        if not self.rgb_crop or visible is None or torch.compiler.is_compiling():
+        if not self.rgb_crop or visible is None or self._static_shapes or torch.compiler.is_compiling():
             return None
         lows, highs = [], []
         for layer in self.fused_layers:

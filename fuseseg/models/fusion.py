@@ -241,6 +241,8 @@ class FusionSegmenter(RangeSegmenter):
     warp: SplineWarp
     # The batch's range-frame visibility (B, H, W) while forward_fitted runs (see run_fitted), else None.
     _visible: Tensor | None = None
+    # True while an export graph runs the model (see run_fitted): no data-dependent shapes then.
+    _static_shapes: bool = False
 
     @property
     def extra_input_keys(self) -> tuple[str, ...]:
@@ -299,18 +301,27 @@ class FusionSegmenter(RangeSegmenter):
         return visibility_mask(corr_range_xy, range_size, range_size, corr_mask)
 
     def run_fitted(
-        self, range_image: Tensor, mask: Tensor, image: Tensor, field: PolyharmonicSpline, visible: Tensor | None
+        self,
+        range_image: Tensor,
+        mask: Tensor,
+        image: Tensor,
+        field: PolyharmonicSpline,
+        visible: Tensor | None,
+        *,
+        static_shapes: bool = False,
     ) -> Tensor:
         """:meth:`forward_fitted` with the batch's visibility ``(B, H, W)`` in effect for :meth:`warp_features`
         (``None``: no masking). The base's forward and the export graph call this; a subclass keeps the
-        signature of :meth:`forward_fitted`."""
+        signature of :meth:`forward_fitted`. ``static_shapes``: the export graph's run, in which a model takes
+        no data-dependent shapes (FuseSeg's ``rgb_crop`` runs uncropped)."""
         if visible is not None:
             check_shape(visible, "visible", (range_image.shape[0], range_image.shape[-2], range_image.shape[-1]))
-        previous, self._visible = self._visible, visible
+        previous = self._visible, self._static_shapes
+        self._visible, self._static_shapes = visible, static_shapes
         try:
             return self.forward_fitted(range_image, mask, image, field)
         finally:
-            self._visible = previous
+            self._visible, self._static_shapes = previous
 
     def _visibility_of(self, inputs: ModelInputs) -> Tensor | None:
         if inputs.corr_range_xy is None or (inputs.image is not None and inputs.image.ndim == 5):

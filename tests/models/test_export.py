@@ -110,3 +110,26 @@ def test_warp_options_export(kitti_batch: dict, calibrate) -> None:
         graph_inputs(hybrid, *inputs.values())
     with pytest.raises(ValueError, match="warp_mode='hybrid' does not export"):
         inference_graph(hybrid)
+
+
+def test_fuseseg_graph_masks_with_its_visibility_input(models: dict, graph_args: dict) -> None:
+    """The graph's ``visible`` input is what zeroes the RGB features: all true, the logits change."""
+    args = list(graph_args["fuseseg"])
+    with torch.no_grad():
+        masked = inference_graph(models["fuseseg"])(*args)
+        args[-1] = torch.ones_like(args[-1])
+        unmasked = inference_graph(models["fuseseg"])(*args)
+    assert not torch.equal(masked, unmasked)
+
+
+def test_rgb_crop_exports_uncropped(kitti_batch: dict, calibrate) -> None:
+    """An ``rgb_crop=True`` model's graph has static shapes: it computes what the same model without the crop does."""
+    inputs = [kitti_batch[k] for k in INPUTS]
+    model = calibrate(build_model("fuseseg", rgb_crop=True), *inputs)
+    args = graph_inputs(model, *inputs)
+    program = export_program(model, args)
+    with torch.no_grad():
+        got = program.module()(*args)
+        model.rgb_crop = False
+        uncropped = model(*inputs)
+    torch.testing.assert_close(got, uncropped, rtol=1e-5, atol=1e-5)
