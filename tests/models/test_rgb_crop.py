@@ -99,3 +99,14 @@ def test_cropped_features_match_the_uncropped_at_visible_pixels(kitti_batch: dic
         relative = float((a - b).abs().mean() / a.abs().mean())
         assert relative <= bound, (channels, relative)
         assert torch.equal(warped[channels][0][:, ~seen], torch.zeros_like(warped[channels][0][:, ~seen]))
+
+
+def test_config_switch_reaches_the_model() -> None:
+    from fuseseg.config import ModelConfig
+    from fuseseg.engine.modeling import build_from_config
+
+    assert ModelConfig().rgb_crop is False
+    assert build_from_config(ModelConfig(variant="fuseseg", rgb_crop=True)).rgb_crop is True
+    assert build_from_config(ModelConfig(variant="fuseseg")).rgb_crop is False
+    with pytest.raises(ValueError, match="model.rgb_crop"):  # a model without the crop never ignores the switch
+        build_from_config(ModelConfig(variant="sqseg", rgb_crop=True))
