@@ -97,7 +97,9 @@ def check_size(value: Sequence[int], name: str) -> tuple[int, int]:
 def numpy_xyz(points: Tensor | np.ndarray, name: str = "points") -> np.ndarray:
     """The x, y, z columns of an ``(N, C >= 3)`` tensor or array as a float64 numpy array (for numpy-side fits)."""
     if isinstance(points, Tensor):
-        array = points.detach().cpu().numpy()
+        # numpy has no bfloat16: half-precision tensors go through float32 (the fits run in float64 anyway)
+        tensor = points.detach().cpu()
+        array = (tensor.float() if tensor.dtype in (torch.float16, torch.bfloat16) else tensor).numpy()
     elif isinstance(points, np.ndarray):
         array = points
     else:

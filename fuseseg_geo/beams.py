@@ -116,6 +116,8 @@ def median_beam_elevations(points: Tensor | np.ndarray, beam_ids: Tensor | np.nd
     ids = beam_ids.detach().cpu().numpy() if isinstance(beam_ids, Tensor) else np.asarray(beam_ids)
     if ids.shape != (xyz.shape[0],):
         raise ValueError(f"Invalid shape for beam_ids, expected ({xyz.shape[0]},). Got {ids.shape}")
+    if ids.size and int(ids.min()) < 0:
+        raise ValueError(f"beam_ids must be >= 0 (a beam per point), got a minimum of {int(ids.min())}")
     num_beams = int(ids.max()) + 1 if ids.size else 0
     elevation = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
     out = np.full(num_beams, np.nan)

@@ -50,6 +50,8 @@ def frame_to_grid(positions: Tensor, frame_size: tuple[int, int] | Tensor) -> Te
         >>> frame_to_grid(torch.tensor([[0.0, 0.0], [5.0, 2.0]]), (4, 10)).tolist()
         [[-1.0, -1.0], [0.0, 0.0]]
     """
+    if positions.ndim < 1 or positions.shape[-1] != 2:
+        raise ValueError(f"Invalid shape for positions, expected (..., 2) as (x, y). Got {tuple(positions.shape)}")
     if isinstance(frame_size, Tensor):
         check_shape(frame_size, "frame_size", (positions.shape[0], 2))
         sizes = frame_size.to(positions.dtype).flip(-1)  # (B, 2) as (W, H)

@@ -81,7 +81,14 @@ def polyharmonic_kernel(squared_distance: Tensor, order: int) -> Tensor:
     Args:
         squared_distance: :math:`(*)` squared distances.
         order: the order :math:`k \ge 1`.
+
+    Half-precision input is evaluated in float32 and cast back: the clamp below would leave
+    ``sqrt(finfo(float16).tiny) = 0.0078`` at :math:`r = 0` instead of zero.
     """
+    if isinstance(order, bool) or not isinstance(order, int) or order < 1:
+        raise ValueError(f"order must be an int >= 1, got {order!r}")
+    if squared_distance.dtype in (torch.float16, torch.bfloat16):
+        return polyharmonic_kernel(squared_distance.float(), order).to(squared_distance.dtype)
     # The clamp keeps sqrt / log finite at r = 0, and its zero gradient there is the right subgradient.
     tiny = torch.finfo(squared_distance.dtype).tiny
     clamped = squared_distance.clamp_min(tiny)

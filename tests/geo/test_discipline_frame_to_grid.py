@@ -41,7 +41,6 @@ class TestFrameToGrid:
         with pytest.raises(ValueError, match="frame_size"):
             frame_to_grid(torch.zeros(2, 5, 2), torch.tensor([4, 10]))
 
-    @pytest.mark.xfail(strict=True, reason="frame_to_grid does not check that positions end in (x, y)")
     def test_exception_positions(self) -> None:
         with pytest.raises(ValueError, match="positions"):
             frame_to_grid(torch.zeros(5, 3), (4, 10))

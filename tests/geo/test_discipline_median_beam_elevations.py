@@ -64,7 +64,6 @@ class TestMedianBeamElevations:
         with pytest.raises(ValueError, match="points"):
             median_beam_elevations(np.zeros((10, 2)), np.zeros(10, dtype=np.int64))
 
-    @pytest.mark.xfail(strict=True, reason="median_beam_elevations drops points with negative beam ids silently")
     def test_exception_negative_beam_ids(self) -> None:
         with pytest.raises(ValueError, match="beam_ids"):
             median_beam_elevations(np.ones((3, 3)), np.array([0, -1, 1]))

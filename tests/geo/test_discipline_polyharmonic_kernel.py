@@ -31,7 +31,6 @@ class TestPolyharmonicKernel:
         assert out.tolist() == pytest.approx([0.0, 1.0, 2.0], abs=1e-3)
 
     @pytest.mark.parametrize("order", [0, -1])
-    @pytest.mark.xfail(strict=True, reason="polyharmonic_kernel does not check `order` (order 0 returns 0.5 log r^2)")
     def test_exception_order(self, order: int) -> None:
         with pytest.raises(ValueError, match="order"):
             polyharmonic_kernel(torch.ones(3), order)
