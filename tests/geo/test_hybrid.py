@@ -322,7 +322,7 @@ class TestModels:
     @pytest.mark.filterwarnings("ignore::UserWarning")
     def test_fuseseg_with_a_hybrid_warp(self):
         from fuseseg.models import build_model
-        from fuseseg.models.export import inference_graph, spline_tensors
+        from fuseseg.models.export import graph_inputs, inference_graph, spline_tensors
 
         model = build_model("fuseseg", num_control_points=24, dropout=0.0, crf=False).eval()
         model.warp = SplineWarp(24, mode="hybrid")
@@ -341,8 +341,10 @@ class TestModels:
         # ... and the same weights with the paper's warp export and run the spline part exactly
         model.warp = SplineWarp(24)
         with torch.no_grad():
-            graph = inference_graph(model)(*plain, *spline_tensors(field.spline))
-        torch.testing.assert_close(graph, spline)
+            visible = graph_inputs(model, **inputs)[-1]  # where the batch's correspondences fall
+            graph = inference_graph(model)(*plain, *spline_tensors(field.spline), visible)
+            masked_spline = model(**inputs, field=field.spline)  # the same masking in eager mode
+        torch.testing.assert_close(graph, masked_spline)
 
     @pytest.mark.filterwarnings("ignore::UserWarning")
     def test_fuseseg_rrgb_with_a_hybrid_warp(self):
