@@ -64,6 +64,8 @@ def _entry(entries: dict[str, np.ndarray], key: str, size: int, path: Path) -> n
     values = entries[key]
     if values.size != size:
         raise ValueError(f"{path}: entry {key!r} must hold {size} numbers, got {values.size}")
+    if not np.isfinite(values).all():
+        raise ValueError(f"{path}: entry {key!r} holds non-finite values ({values.tolist()})")
     return values
 
 

@@ -159,3 +159,15 @@ def test_the_calibration_makes_a_camera(frame):
         rtol=1e-10,
         atol=1e-8,
     )
+
+
+def test_a_non_finite_calibration_entry_names_the_file_and_key(tmp_path) -> None:
+    from pathlib import Path
+
+    source = Path(samples.kitti_object_root()) / "training" / "calib" / "000000.txt"
+    lines = source.read_text().splitlines()
+    lines = [("P2: nan" + line[line.index(" ", 4) :]) if line.startswith("P2:") else line for line in lines]
+    broken = tmp_path / "nan_p2.txt"
+    broken.write_text("\n".join(lines) + "\n")
+    with pytest.raises(ValueError, match=r"nan_p2\.txt: entry 'P2' holds non-finite values"):
+        LidarCameraCalibration.from_kitti_object(broken)
