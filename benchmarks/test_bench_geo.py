@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from conftest import peak_memory_mib
 from kornia.geometry.transform import get_tps_transform, warp_points_tps
 
+from conftest import peak_memory_mib
 from fuseseg_geo import (
     LidarCameraCalibration,
     PolyharmonicSpline,
