@@ -28,6 +28,15 @@ def peak_memory_mib(fn: Callable[[], object]) -> float:
     return (_status_kib("VmHWM") - before) / 1024
 
 
+@pytest.fixture(scope="module")
+def one_thread():
+    """One torch thread for a whole suite (``pytestmark = pytest.mark.usefixtures("one_thread")``), then restored."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(autouse=True)
 def _machine_info(benchmark) -> None:
     benchmark.extra_info["cpu"] = cpu_name()

@@ -36,12 +36,7 @@ FRAMES = tuple(samples.KITTI_OBJECT_FRAMES)
 FLOORS: dict[str, float] = {}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # see conftest.py
 
 
 def _median(benchmark) -> float | None:

@@ -43,12 +43,7 @@ def _inputs() -> tuple[torch.Tensor, torch.Tensor]:
 TARGET, SOURCE = _inputs()
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # see conftest.py
 
 
 def _record(benchmark, key: tuple[str, int], baseline: tuple[str, int], name: str) -> None:
