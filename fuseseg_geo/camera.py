@@ -294,12 +294,7 @@ class Camera:
         """
         if image_size is not None and check_size(image_size, "image_size") != self.image_size:
             raise ValueError(f"image_size {tuple(image_size)} differs from the camera's {self.image_size}")
-
-        def project(xyz: Tensor) -> tuple[Tensor, Tensor]:
-            return self.project(xyz.to(self.device))
-
-        corr = range_image_correspondences(range_image.to(self.device), project, self.image_size)
-        return corr
+        return range_image_correspondences(range_image.to(self.device), self.project, self.image_size)
 
     def check_image(self, image: Tensor | np.ndarray, name: str = "image", channels_last: bool = False) -> None:
         """Raise unless ``image`` has this camera's size.

@@ -146,7 +146,8 @@ class RigWarp(nn.Module):
         check_shape(source_xy, "source_xy", tuple(target_xy.shape))
         batch, cameras, num, _ = target_xy.shape
         pairs = batch * cameras
-        if mask is None:
+        given_mask = mask
+        if mask is None:  # the field's visibility needs one; the fit takes None (its all-valid fast path)
             mask = torch.ones(batch, cameras, num, dtype=torch.bool, device=target_xy.device)
         check_shape(mask, "mask", (batch, cameras, num))
         extras: dict[str, Tensor | None] = {"depth": depth, "target_range": target_range}
@@ -162,7 +163,7 @@ class RigWarp(nn.Module):
         field = self.warp.fit(
             flat_target,
             source_xy.reshape(pairs, num, 2),
-            flat_mask,
+            None if given_mask is None else flat_mask,
             depth=extras["depth"],
             target_range=extras["target_range"],
             pixel_scale=pixel_scale,
