@@ -126,11 +126,10 @@ def run_demo(out: str | Path = "demo_out", budget_min: float = 9.0, quick: bool 
     """Run the demo; see the module docstring. Returns the evaluation rows and the wall time."""
     from fuseseg.config import load_config
     from fuseseg.engine.atomic import write_text
-    from fuseseg.engine.checkpoint import load_checkpoint
+    from fuseseg.engine.checkpoint import load_checkpoint, model_from_checkpoint
     from fuseseg.engine.data import build_dataset
     from fuseseg.engine.evaluate import evaluate_model
     from fuseseg.engine.metrics import write_results
-    from fuseseg.engine.modeling import build_from_config
     from fuseseg.engine.trainer import Trainer
 
     started = time.perf_counter()
@@ -164,9 +163,9 @@ def run_demo(out: str | Path = "demo_out", budget_min: float = 9.0, quick: bool 
         result = Trainer(cfg).fit()
         if result.status != "finished":
             _say(f"      stopped at step {result.step} ({result.status}): the machine is slower than budgeted")
-        model = build_from_config(cfg.model)
-        model.load_state_dict(load_checkpoint(run_dir / "last.pt")["model"])  # verified, runs no code
-        models[variant], runs[variant] = model.eval(), run_dir
+        last = run_dir / "last.pt"
+        model, _ = model_from_checkpoint(load_checkpoint(last), cfg, last)  # verified, runs no code
+        models[variant], runs[variant] = model, run_dir
         ev = evaluate_model(model, val, batch_size=cfg.eval.batch_size)
         s = ev["all"].summary()
         rows.append({"method": variant, "iou": s["iou"], "mean_iou": s["mean_iou"], "steps": result.step,
