@@ -46,7 +46,7 @@ from torch.utils.data import Dataset
 from fuseseg.data.boxes import Boxes3D, label_points
 from fuseseg.data.kitti_io import read_image
 from fuseseg.data.opencalib import read_ring_sweep
-from fuseseg.data.rig_sample import build_rig_sample, range_projector, resize_image, sensor_from_config
+from fuseseg.data.rig_sample import build_rig_sample, range_projector, resize_image, scaled_size, sensor_from_config
 from fuseseg.data.sample import Transform
 from fuseseg_geo import Camera, CameraRig, SensorSpec, read_mmdet3d_info
 
@@ -322,7 +322,7 @@ class NuScenesInfoDataset(Dataset[dict[str, Any]]):
                 (int(size[0]), int(size[1])),
             )
             cameras.append(
-                camera if self.image_scale == 1.0 else camera.resized(_scaled(camera.image_size, self.image_scale))
+                camera if self.image_scale == 1.0 else camera.resized(scaled_size(camera.image_size, self.image_scale))
             )
         return CameraRig(cameras, names=names)
 
@@ -347,10 +347,6 @@ class NuScenesInfoDataset(Dataset[dict[str, Any]]):
         except ValueError as error:  # e.g. ring numbers outside the sensor's beams: say which file
             raise ValueError(f"{paths['lidar']}: {error}") from error
         return self.transform(sample) if self.transform is not None else sample
-
-
-def _scaled(size: tuple[int, int], scale: float) -> tuple[int, int]:
-    return max(1, round(size[0] * scale)), max(1, round(size[1] * scale))
 
 
 def find_file(root: Path, name: str, folder: str) -> Path:

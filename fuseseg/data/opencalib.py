@@ -27,6 +27,7 @@ from fuseseg.data.rig_sample import (
     build_rig_sample,
     range_projector,
     resize_image,
+    scaled_size,
     sensor_from_config,
     single_camera,
 )
@@ -155,7 +156,7 @@ def read_single_camera_sample(
     camera = camera or frame.camera(size)
     camera.check_image(image, name=str(frame.image))
     if image_scale != 1.0:
-        scaled = (max(1, round(size[0] * image_scale)), max(1, round(size[1] * image_scale)))
+        scaled = scaled_size(size, image_scale)
         image = resize_image(image, scaled)
         camera = camera.resized(scaled)
     spec = sensor if isinstance(sensor, SensorSpec) else sensor_from_config(sensor, points, ring)

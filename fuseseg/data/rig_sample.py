@@ -134,6 +134,11 @@ def range_projector(
     )
 
 
+def scaled_size(size: tuple[int, int], scale: float) -> tuple[int, int]:
+    """Image size after resizing by ``scale`` (at least 1 x 1)."""
+    return max(1, round(size[0] * scale)), max(1, round(size[1] * scale))
+
+
 def resize_image(image: Tensor, size: tuple[int, int]) -> Tensor:
     """``(3, H, W)`` image resized to ``size`` ``(H', W')``: area averaging when shrinking (no aliasing of thin
     structures), bilinear when growing, as the engine's image scaling; the camera follows with

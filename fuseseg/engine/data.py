@@ -66,11 +66,6 @@ def scale_calibration(calib: LidarCameraCalibration, scale: float) -> LidarCamer
     return LidarCameraCalibration(scale_matrix(scale) @ calib.p_rect, calib.r_rect, calib.velo_to_cam)
 
 
-def scaled_size(size: tuple[int, int], scale: float) -> tuple[int, int]:
-    """Image size after resizing by ``scale`` (at least 1 x 1)."""
-    return max(1, round(size[0] * scale)), max(1, round(size[1] * scale))
-
-
 def scale_sample_image(sample: Sample, scale: float) -> Sample:
     """Resize a sample's image by ``scale``; the correspondences and the projection follow exactly.
 
@@ -80,7 +75,7 @@ def scale_sample_image(sample: Sample, scale: float) -> Sample:
     """
     if scale == 1.0:
         return sample
-    from fuseseg.data.rig_sample import resize_image  # OpenCV's resize; keeps ``import fuseseg.engine.data`` light
+    from fuseseg.data.rig_sample import resize_image, scaled_size  # OpenCV's resize; keeps the import light
 
     image = sample["image"]
     h, w = int(image.shape[-2]), int(image.shape[-1])
@@ -351,6 +346,8 @@ def source_dataset(cfg: DataConfig, split: str) -> Dataset:
             # supersampling of the generator (render at half the full KITTI resolution) where it still applies.
             options.setdefault("render_scale", min(1.0, 0.5 / cfg.image_scale))
             options["calibration"] = scale_calibration(kitti_calibration(), cfg.image_scale)
+            from fuseseg.data.rig_sample import scaled_size
+
             options["image_size"] = scaled_size(KITTI_IMAGE_SIZE, cfg.image_scale)
         count = cfg.synthetic_train_samples if split == "train" else cfg.synthetic_val_samples
         seed = cfg.synthetic_seed + (0 if split == "train" else 1)
