@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from fuseseg.data.sample import IGNORE_INDEX
+from fuseseg.data.sample import _PADDED, IGNORE_INDEX, _pad
 
 if TYPE_CHECKING:
     from fuseseg_geo import Camera, CameraRig, RangeProjector, SensorSpec
@@ -54,14 +54,9 @@ __all__ = [
 ]
 
 _FIXED_KEYS = ("range_image", "mask", "labels", "index", "calibration", "focal_px", "image_size")
-_CAMERA_PADDED: dict[str, float | bool] = {
-    "corr_range_xy": 0.0,
-    "corr_image_xy": 0.0,
-    "corr_mask": False,
-    "corr_depth": 0.0,
-    "corr_range": 0.0,
-}
-_POINT_PADDED: dict[str, float | int] = {"points": 0.0, "point_labels": IGNORE_INDEX, "point_pixel": -1}
+# The padding values are collate's (one table in fuseseg.data.sample), so both collates pad alike.
+_CAMERA_PADDED = {key: fill for key, (group, fill) in _PADDED.items() if group == "corr"}
+_POINT_PADDED = {key: fill for key, (group, fill) in _PADDED.items() if group == "points"}
 
 
 def sensor_from_config(value: str | Mapping[str, Any], points: Any = None, ring: Any = None) -> SensorSpec:
@@ -353,14 +348,7 @@ def collate_rig(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
         batch[key] = out
     n = max(int(s["points"].shape[0]) for s in samples)
     for key, fill in _POINT_PADDED.items():
-        first = samples[0][key]
-        out = first.new_full((len(samples), n, *first.shape[1:]), fill)
-        for i, s in enumerate(samples):
-            out[i, : s[key].shape[0]] = s[key]
-        batch[key] = out
-    points_mask = torch.zeros(len(samples), n, dtype=torch.bool)
-    for i, s in enumerate(samples):
-        points_mask[i, : s["points"].shape[0]] = True
-    batch["points_mask"] = points_mask
+        batch[key] = _pad([s[key] for s in samples], n, fill)
+    batch["points_mask"] = _pad([torch.ones(s["points"].shape[0], dtype=torch.bool) for s in samples], n, False)
     batch["name"] = [s["name"] for s in samples]
     return batch
