@@ -25,13 +25,14 @@ import secrets
 import signal
 import threading
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import IO, Any
 
 __all__ = [
     "OutputError",
     "append_line",
+    "atomic_path",
     "atomic_write",
     "clean_stale_temporaries",
     "describe",
@@ -161,28 +162,47 @@ def atomic_write(path: str | Path, mode: str = "wb", **open_kwargs: Any) -> Iter
     """
     if mode not in ("wb", "w"):
         raise ValueError(f"mode must be 'wb' or 'w', got {mode!r}")
+    if mode == "w":
+        open_kwargs.setdefault("encoding", "utf-8")
     path = Path(path)
-    _ignore_file_size_signal()
-    existed = path.exists()
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        if mode == "w":
-            open_kwargs.setdefault("encoding", "utf-8")
-        f = open(tmp, mode, **open_kwargs)  # noqa: SIM115  # closed below, before the rename
-    except OSError as error:
-        raise _explain(path, error, existed) from error
-    try:
+    with atomic_path(path) as tmp:
+        try:
+            f = open(tmp, mode, **open_kwargs)  # noqa: SIM115  # closed below, before the rename
+        except OSError as error:
+            raise _explain(path, error, path.exists()) from error  # nothing was renamed yet
         try:
             yield f
             f.flush()
             os.fsync(f.fileno())
         finally:
             f.close()
+
+
+@contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """A temporary file name beside ``path`` for writers that take a name (exporters); on a clean exit the file
+    written there replaces ``path`` in one rename, as :func:`atomic_write` does (same errors, same clean-up: the
+    name is one :func:`clean_stale_temporaries` recognises).
+
+    Raises:
+        OutputError: the operating system refused the write (nothing was changed, no temporary file is left).
+    """
+    path = Path(path)
+    _ignore_file_size_signal()
+    existed = path.exists()
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise _explain(path, error, existed) from error
+    try:
+        yield tmp
         os.replace(tmp, path)
     except BaseException as error:
         # Whatever stopped the write (KeyboardInterrupt included), the target is untouched; drop the partial file.
-        tmp.unlink(missing_ok=True)
+        # (A file that could not be created cannot be removed either: on a read-only folder unlink fails too.)
+        with suppress(OSError):
+            tmp.unlink(missing_ok=True)
         if isinstance(error, OSError) and not isinstance(error, OutputError) and error.errno in _REASONS:
             raise _explain(path, error, existed) from error
         raise

@@ -10,8 +10,6 @@ onnxruntime when installed) and run on the frame; the largest difference to the 
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +17,7 @@ import torch
 from torch import nn
 
 from fuseseg.config import Config
+from fuseseg.engine.atomic import atomic_path
 
 __all__ = ["EXPORT_FORMATS", "export_model"]
 
@@ -56,11 +55,7 @@ def export_model(model: nn.Module, cfg: Config, path: str | Path, fmt: str = "on
     with torch.no_grad():
         expected = inference_graph(model)(*args)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{path.suffix}", dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
+    with atomic_path(path) as tmp:  # a killed export leaves the old file, and a name the next run cleans up
         if fmt == "onnx":
             export_onnx(model, tmp, args, opset=opset)
             got = _run_onnx(tmp, args)
@@ -69,9 +64,6 @@ def export_model(model: nn.Module, cfg: Config, path: str | Path, fmt: str = "on
             torch.export.save(program, tmp)
             with torch.no_grad():
                 got = torch.export.load(tmp).module()(*args)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
     diff = None if got is None else float((got.to(expected.dtype) - expected).abs().max())
     return {"path": path, "format": fmt, "inputs": input_names(model), "max_abs_diff": diff}
 
