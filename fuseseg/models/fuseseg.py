@@ -119,6 +119,8 @@ class FuseSeg(FusionSegmenter):
             dense, the spline elsewhere; not exportable, see :mod:`fuseseg.models.export`).
         rgb_crop: run the RGB branch only on the image crop the warp reads (module docstring; off by default, the
             paper runs it on the whole image). Only for ``rgb_input="image"``.
+        rgb_crop_margin: image pixels kept around the sampled positions by ``rgb_crop`` (default
+            :data:`RGB_CROP_MARGIN`).
 
     Shape:
         - range_image: ``(B, 5, 64, W)`` raw x, y, z, range, intensity, ``W`` a multiple of 16
@@ -157,6 +159,7 @@ class FuseSeg(FusionSegmenter):
         warp_occlusion: Literal["keep", "drop"] = "keep",
         warp_mode: Literal["spline", "hybrid"] = "spline",
         rgb_crop: bool = False,
+        rgb_crop_margin: int = RGB_CROP_MARGIN,
     ) -> None:
         super().__init__()
         given = {"warp_sampler": warp_sampler, "warp_occlusion": warp_occlusion, "warp_mode": warp_mode}
@@ -187,7 +190,10 @@ class FuseSeg(FusionSegmenter):
             raise TypeError(f"rgb_crop must be a bool, got {rgb_crop!r}")
         if rgb_crop and rgb_input != "image":
             raise ValueError("rgb_crop=True crops the camera image: it needs rgb_input='image' (R-RGB has no crop)")
+        if isinstance(rgb_crop_margin, bool) or not isinstance(rgb_crop_margin, int) or rgb_crop_margin < 0:
+            raise ValueError(f"rgb_crop_margin must be an int >= 0 (image pixels), got {rgb_crop_margin!r}")
         self.rgb_crop = rgb_crop
+        self.rgb_crop_margin = rgb_crop_margin
         self.num_classes = num_classes
         self.fused_layers = fusion
         self.rgb_input = rgb_input
@@ -226,7 +232,7 @@ class FuseSeg(FusionSegmenter):
         """``(top, left, bottom, right)`` of the image crop the RGB branch runs on, or ``None`` for the whole image.
 
         The box spans the image positions the warp samples at the visible range feature pixels of every fused level
-        (the batch's visibility, see :meth:`run_fitted`), widened by :data:`RGB_CROP_MARGIN`, with its origin and
+        (the batch's visibility, see :meth:`run_fitted`), widened by ``rgb_crop_margin``, with its origin and
         size multiples of the branch's total stride (clipped to the image). ``None`` when ``rgb_crop`` is off, no
         visibility is known, nothing is visible, the box is the whole image, in an export graph (static shapes:
         :class:`~fuseseg.models.export.FusionGraph`) or while compiling.
@@ -245,13 +251,13 @@ class FuseSeg(FusionSegmenter):
         x0, y0, x1, y1 = torch.cat([torch.stack(lows).amin(0), torch.stack(highs).amax(0)]).tolist()
         if not all(math.isfinite(v) for v in (x0, y0, x1, y1)):
             return None  # nothing visible: the warped features are zero anyway
-        stride = max(self.rgb_branch.total_stride)
+        stride, margin = max(self.rgb_branch.total_stride), self.rgb_crop_margin
         height, width = image_size
 
         def span(low: float, high: float, size: int) -> tuple[int, int]:
-            start = max(0, math.floor((low - RGB_CROP_MARGIN) / stride) * stride)
+            start = max(0, math.floor((low - margin) / stride) * stride)
             start = min(start, max(0, (size - stride) // stride * stride))
-            stop = start + math.ceil(max(high + RGB_CROP_MARGIN - start, stride) / stride) * stride
+            stop = start + math.ceil(max(high + margin - start, stride) / stride) * stride
             return start, min(size, stop)
 
         (top, bottom), (left, right) = span(y0, y1, height), span(x0, x1, width)
