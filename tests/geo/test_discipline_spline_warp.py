@@ -189,7 +189,6 @@ class TestSplineWarp:
             (3, 12, 48, 1, (32, 40), (16, 24)),  # more control points than correspondences: masked slots
             (2, 40, 12, 0, (5, 7), (3, 5)),  # no channels
             (2, 30, 3, 2, (1, 1), (1, 1)),
-            (0, 10, 6, 2, (8, 10), (4, 6)),  # empty batch
         ],
     )
     def test_cardinality(
@@ -214,6 +213,12 @@ class TestSplineWarp:
             2,
         )
         assert warp.positions(field, target).shape == (batch, num, 2)
+
+    def test_cardinality_empty_batch(self, device: torch.device) -> None:
+        target, source = (t.float().to(device) for t in _correspondences(batch=0, num=10))
+        warp = SplineWarp(6)
+        out = warp(torch.rand(0, 2, 8, 10, device=device), warp.fit(target, source), target_size=(4, 6), **SIZES)
+        assert out.shape == (0, 2, 4, 6)
 
     @pytest.mark.parametrize(
         "points",
