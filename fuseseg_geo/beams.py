@@ -20,7 +20,7 @@ from torch import Tensor
 
 from fuseseg_geo._checks import numpy_xyz
 
-__all__ = ["beam_ids_from_scan_order", "median_beam_elevations", "scan_order_beam_ids"]
+__all__ = ["beam_ids_from_scan_order", "median_beam_elevations", "scan_order_beam_ids", "scan_order_ids_from_xy"]
 
 
 def beam_ids_from_scan_order(points: Tensor | np.ndarray) -> Tensor | np.ndarray:
@@ -44,18 +44,16 @@ def beam_ids_from_scan_order(points: Tensor | np.ndarray) -> Tensor | np.ndarray
         >>> beam_ids_from_scan_order(xyz).tolist()
         [0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1]
     """
-    xyz = numpy_xyz(points)
-    azimuth = torch.from_numpy(np.arctan2(xyz[:, 1], xyz[:, 0]))
-    has_azimuth = torch.from_numpy(np.isfinite(azimuth.numpy()) & (np.hypot(xyz[:, 0], xyz[:, 1]) > 0))
-    ids = scan_order_beam_ids(azimuth, has_azimuth)
+    xyz = torch.from_numpy(numpy_xyz(points))
+    ids = scan_order_ids_from_xy(xyz[:, 0], xyz[:, 1])
     if isinstance(points, Tensor):
         return ids.to(points.device)
     return ids.numpy()
 
 
 def scan_order_beam_ids(azimuth: Tensor, has_azimuth: Tensor, sweep_starts: Tensor | None = None) -> Tensor:
-    """Beam ids of one or several concatenated sweeps from their azimuths (the core of
-    :func:`beam_ids_from_scan_order`, on the azimuths a range projection computes anyway).
+    """Beam ids of one or several concatenated sweeps from their azimuths (:func:`beam_ids_from_scan_order` on
+    azimuths computed elsewhere).
 
     Args:
         azimuth: ``(N,)`` float azimuth ``atan2(y, x)`` of every point, sweeps one after the other.
@@ -66,22 +64,48 @@ def scan_order_beam_ids(azimuth: Tensor, has_azimuth: Tensor, sweep_starts: Tens
     Returns:
         ``(N,)`` int64 beam ids, counted from 0 in each sweep, on ``azimuth``'s device.
     """
-    num = azimuth.shape[0]
-    device = azimuth.device
+    return _scan_order_ids(azimuth < 0, azimuth.abs() > math.pi / 2, has_azimuth, sweep_starts)
+
+
+def scan_order_ids_from_xy(x: Tensor, y: Tensor, sweep_starts: Tensor | None = None) -> Tensor:
+    """:func:`scan_order_beam_ids` from the coordinates, without computing an azimuth: the rule only asks which
+    side of the x axis a point is on (``atan2(y, x) < 0``: ``y < 0``, or ``y = -0.0`` with ``x < 0``) and whether
+    it is behind the sensor (``|atan2(y, x)| > 90 deg``: ``x < 0``).
+
+    Args:
+        x, y: ``(N,)`` float coordinates, sweeps one after the other.
+        sweep_starts: as for :func:`scan_order_beam_ids`.
+
+    Returns:
+        ``(N,)`` int64 beam ids, counted from 0 in each sweep, on ``x``'s device.
+    """
+    has_azimuth = ~(torch.isnan(x) | torch.isnan(y)) & ((x != 0) | (y != 0))
+    negative = (y < 0) | (torch.signbit(y) & (x < 0))
+    return _scan_order_ids(negative, x < 0, has_azimuth, sweep_starts)
+
+
+def _scan_order_ids(negative: Tensor, behind: Tensor, has_azimuth: Tensor, sweep_starts: Tensor | None) -> Tensor:
+    """The rule of the module docstring on ``(N,)`` bools: azimuth negative, azimuth in the back half, azimuth
+    defined."""
+    num = negative.shape[0]
+    device = negative.device
     if num == 0:
         return torch.zeros(0, dtype=torch.int64, device=device)
     if sweep_starts is None:
         sweep_starts = torch.zeros(1, dtype=torch.int64, device=device)
     starts_host = sweep_starts.tolist()
-    az = torch.where(has_azimuth, azimuth, torch.zeros((), dtype=azimuth.dtype, device=device))
     # A crossing is a step from a negative to a non-negative azimuth between two consecutive points that have an
     # azimuth (points without one in between are skipped: they neither open nor hide a crossing).
-    with_azimuth = torch.nonzero(has_azimuth).squeeze(1)
-    valid_az = az[with_azimuth]
-    step_at = torch.nonzero((valid_az[:-1] < 0) & (valid_az[1:] >= 0)).squeeze(1)
-    crossing, previous = with_azimuth[step_at + 1], with_azimuth[step_at]
-    in_back = has_azimuth & (az.abs() > math.pi / 2)
-    back_seen = torch.cat([in_back.new_zeros(1, dtype=torch.int64), in_back.cumsum(0)])  # back-half points before i
+    if bool(has_azimuth.all()):  # the usual sweep: no subset to gather
+        step_at = torch.nonzero(negative[:-1] & ~negative[1:]).squeeze(1)
+        crossing, previous = step_at + 1, step_at
+    else:
+        with_azimuth = torch.nonzero(has_azimuth).squeeze(1)
+        valid_negative = negative[with_azimuth]
+        step_at = torch.nonzero(valid_negative[:-1] & ~valid_negative[1:]).squeeze(1)
+        crossing, previous = with_azimuth[step_at + 1], with_azimuth[step_at]
+    in_back = has_azimuth & behind
+    back_seen = torch.cat([in_back.new_zeros(1, dtype=torch.int32), in_back.cumsum(0, dtype=torch.int32)])
     # The rule is sequential over the few crossings (tens to hundreds per sweep): decide them on the host.
     sweep_of = (torch.searchsorted(sweep_starts, crossing, right=True) - 1).tolist()
     # a step from the last point of one sweep to the first of the next is no crossing

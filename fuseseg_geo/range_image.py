@@ -34,7 +34,7 @@ import torch
 from torch import Tensor
 
 from fuseseg_geo._checks import as_tensor
-from fuseseg_geo.beams import scan_order_beam_ids
+from fuseseg_geo.beams import scan_order_ids_from_xy
 from fuseseg_geo.sensors import SensorSpec
 
 __all__ = ["RangeImage", "RangeProjector"]
@@ -297,7 +297,21 @@ class RangeProjector:
         batch, total = int(counts.shape[0]), int(pts.shape[0])
         height, width = self.height, self.width
         device = pts.device
-        xyz = pts[:, :3].to(torch.float64)
+        spans = _spans(starts, counts)
+        # Rows from the scan order need the whole sweep (a beam is a run of it), and so does their check; all
+        # the rest is computed on the points that can fall into the field of view: a quarter of a sweep for
+        # KITTI's front 90 deg.
+        all_rows = self._all_rows(pts, starts, spans, beam_ids) if self.mode == "beam" else None
+        candidates = self._fov_candidates(pts)  # (K,) indices into pts, None for all
+        sub = pts if candidates is None else pts.index_select(0, candidates)
+        num = int(sub.shape[0])
+        if candidates is None:
+            sub_spans = spans
+        else:
+            sub_starts = torch.searchsorted(candidates, starts)
+            sub_spans = _spans(sub_starts, torch.diff(sub_starts, append=sub_starts.new_tensor([num])))
+
+        xyz = sub[:, :3].to(torch.float64)
         x, y, z = xyz.unbind(1)
         rho = torch.hypot(x, y)
         rng = xyz.norm(dim=1)
@@ -313,7 +327,11 @@ class RangeProjector:
         inside = usable & (col >= 0) & (col < width)
 
         if self.mode == "beam":
-            row = self._beam_rows(pts, xyz, azimuth, rho, usable, starts, counts, beam_ids)
+            if all_rows is None:  # the sensor's table, for the field of view's points only
+                assert self.sensor is not None
+                row = self.sensor.assign_beams(xyz)  # type: ignore[assignment]
+            else:
+                row = all_rows if candidates is None else all_rows.index_select(0, candidates)
         else:
             elevation = torch.atan2(z, rho)
             vlow, vhigh = (math.radians(v) for v in self.vertical_fov_deg)
@@ -323,34 +341,38 @@ class RangeProjector:
         pixels = batch * height * width
         col_id = col.to(torch.int64)
         flat_pixel = row * width + col_id
-        spans = _spans(starts, counts)
         if batch > 1:  # offset each sweep into its own image, slice by slice (cheaper than a (T,) sweep-id pass)
-            for b, (start, stop) in enumerate(spans[1:], 1):
+            for b, (start, stop) in enumerate(sub_spans[1:], 1):
                 flat_pixel[start:stop] += b * height * width
         linear = torch.where(inside, flat_pixel, torch.full_like(col_id, pixels))
         # "azimuth": the distance to the column's centre azimuth; "range": the return's range.
         key = (bins - col - 0.5).abs() if self.winner == "azimuth" else rng
         # The winner per pixel in two scatter passes (no sort): the smallest key, then the lowest index among the
-        # points that reach it. A plain scatter with repeated indices would leave the winner to write order.
+        # points that reach it (candidates keep the sweep's order, so that is the lowest index of the sweep). A
+        # plain scatter with repeated indices would leave the winner to write order.
         best = torch.full((pixels + 1,), math.inf, dtype=key.dtype, device=device)
         best.scatter_reduce_(0, linear, key, "amin")
         candidate = inside & (key == best[linear])
-        winner = torch.full((pixels + 1,), total, dtype=torch.int64, device=device)
+        winner = torch.full((pixels + 1,), num, dtype=torch.int64, device=device)
         winner.scatter_reduce_(
-            0, torch.where(candidate, linear, linear.new_full((), pixels)), torch.arange(total, device=device), "amin"
+            0, torch.where(candidate, linear, linear.new_full((), pixels)), torch.arange(num, device=device), "amin"
         )
-        winner = winner[:pixels]  # point index per pixel, `total` where empty
+        winner = winner[:pixels]  # candidate index per pixel, `num` where empty
 
-        # Gathers from tables with one extra "empty" entry at `total`: zeros for the data, -1 for the index.
-        channels = torch.zeros(5, total + 1, dtype=torch.float32, device=device)
-        channels[:3, :total] = pts[:, :3].T
-        channels[3, :total] = rng
-        if pts.shape[1] == 4:
-            channels[4, :total] = pts[:, 3]
-        local = torch.arange(total + 1, device=device)
-        local[total] = -1
-        for start, stop in spans[1:]:
-            local[start:stop] -= start  # index within its own sweep
+        # Gathers from tables with one extra "empty" entry at `num`: zeros for the data, -1 for the index.
+        channels = torch.zeros(5, num + 1, dtype=torch.float32, device=device)
+        channels[:3, :num] = sub[:, :3].T
+        channels[3, :num] = rng
+        if sub.shape[1] == 4:
+            channels[4, :num] = sub[:, 3]
+        local = torch.empty(num + 1, dtype=torch.int64, device=device)
+        if candidates is None:
+            torch.arange(num, out=local[:num])
+        else:
+            local[:num] = candidates
+        local[num] = -1
+        for (start, _), (sub_start, sub_stop) in zip(spans[1:], sub_spans[1:]):
+            local[sub_start:sub_stop] -= start  # index within its own sweep
         if out is None:
             out = (
                 torch.empty(batch, 5, height, width, dtype=torch.float32, device=device),
@@ -363,11 +385,32 @@ class RangeProjector:
         for b, part in enumerate(winner.view(batch, height * width)):
             for c in range(5):
                 torch.index_select(channels[c], 0, part, out=data[b, c].view(-1))
-        torch.lt(winner, total, out=mask.view(-1))
+        torch.lt(winner, num, out=mask.view(-1))
         torch.index_select(local, 0, winner, out=index.view(-1))
-        torch.stack([row, col_id], 1, out=pixel)
-        pixel.masked_fill_(~inside[:, None], -1)
+        found = torch.stack([row, col_id], 1).masked_fill_(~inside[:, None], -1)
+        if candidates is None:
+            pixel.copy_(found)
+        else:
+            pixel.fill_(-1).index_copy_(0, candidates, found)
         return RangeImage(data=data, mask=mask, index=index, pixel=pixel)
+
+    def _fov_candidates(self, pts: Tensor) -> Tensor | None:
+        """Indices of the points that can fall into a field of view narrower than a half turn, in order: a
+        cheap, conservative test in the points' own precision (a margin of 1e-3 rad around the field of view,
+        far beyond float32 rounding), before the float64 projection decides. ``None`` for wider fields of view.
+        Non-finite and zero points are left out here; they get no pixel anyway."""
+        low, high = (math.radians(v) for v in self.fov_deg)
+        half = (high - low) / 2 + 1e-3
+        if half >= math.pi / 2 - 1e-2:
+            return None
+        xy = pts[:, :2] if pts.dtype in (torch.float32, torch.float64) else pts[:, :2].float()
+        mid = (low + high) / 2 + math.radians(self.azimuth_origin_deg)
+        cos_mid, sin_mid = math.cos(mid), math.sin(mid)
+        x, y = xy.unbind(1)
+        forward = x * cos_mid + y * sin_mid if sin_mid else x * cos_mid
+        across = y * cos_mid - x * sin_mid if sin_mid else y * cos_mid
+        keep = (forward > 0) & (across.abs() <= forward * math.tan(half))
+        return torch.nonzero(keep).squeeze(1)
 
     def _project_each(self, sweeps: list[Tensor], beam_ids: list[Tensor] | None) -> RangeImage:
         """A batch projected sweep by sweep into the batch's own buffers: on a CPU the per-sweep working set stays
@@ -392,26 +435,19 @@ class RangeProjector:
             pixel[b, n:] = -1
         return RangeImage(data, mask, index, pixel, torch.tensor(lengths, dtype=torch.int64, device=device))
 
-    def _beam_rows(
-        self,
-        pts: Tensor,
-        xyz: Tensor,
-        azimuth: Tensor,
-        rho: Tensor,
-        usable: Tensor,
-        starts: Tensor,
-        counts: Tensor,
-        beam_ids: Tensor | None,
-    ) -> Tensor:
+    def _all_rows(
+        self, pts: Tensor, starts: Tensor, spans: list[tuple[int, int]], beam_ids: Tensor | None
+    ) -> Tensor | None:
+        """``(T,)`` beam rows of every point from ``beam_ids`` or the scan order; ``None`` for the sensor's table
+        (assigned later, to the field of view's points only)."""
         if beam_ids is not None:
             return self._rows_from_ids(beam_ids)
         if pts.shape[0] == 0:
             return torch.zeros(0, dtype=torch.int64, device=pts.device)
         if self.beam_source == "table":
-            assert self.sensor is not None
-            return self.sensor.assign_beams(xyz)  # type: ignore[return-value]
-        ids = scan_order_beam_ids(azimuth, torch.isfinite(azimuth) & (rho > 0), starts)
-        self._check_scan_order(xyz, ids, rho, usable, _spans(starts, counts))
+            return None
+        ids = scan_order_ids_from_xy(pts[:, 0], pts[:, 1], starts)
+        self._check_scan_order(pts, ids, spans)
         return ids
 
     def _rows_from_ids(self, ids: Tensor) -> Tensor:
@@ -428,9 +464,7 @@ class RangeProjector:
         lookup = torch.cat([self._ring_to_row, self._ring_to_row.new_full((1,), -1)]).to(ids.device)
         return lookup[torch.where(ids < 0, torch.full_like(ids, self.height), ids)]
 
-    def _check_scan_order(
-        self, xyz: Tensor, ids: Tensor, rho: Tensor, usable: Tensor, spans: list[tuple[int, int]]
-    ) -> None:
+    def _check_scan_order(self, pts: Tensor, ids: Tensor, spans: list[tuple[int, int]]) -> None:
         batch, height = len(spans), self.height
         # Scan-order ids never decrease within a sweep: a sweep's beam count is its last id + 1.
         last = ids[torch.tensor([max(stop - 1, 0) for _, stop in spans], device=ids.device)].tolist()
@@ -443,21 +477,20 @@ class RangeProjector:
                     f"expected {height}. For shuffled or ego-motion corrected points pass beam_ids, or use "
                     "RangeProjector(..., sensor=..., beam_source='table')."
                 )
-        # Median elevation per (sweep, beam). Scan-order ids never decrease within a sweep, so the groups are
-        # contiguous runs: a padded (groups, longest run) table and one nanmedian, no sort of the sweep.
-        keep = torch.nonzero(usable).squeeze(1)
-        if keep.numel() == 0:
-            return
-        group_of = ids.clone()
+        # Median elevation per (sweep, beam), compared through z |z| / (x^2 + y^2) = tan(elevation) |tan(elevation)|:
+        # a monotone map, so the medians keep their order (torch's median is an element, the lower middle one),
+        # without an atan2 or a square root per point. Points without a return (0 / 0) and NaN points give NaN,
+        # which nanmedian skips; a point at infinity gives what it gives, one value among a beam's thousands.
+        # Scan-order ids never decrease within a sweep, so the groups are contiguous runs: a padded
+        # (groups, longest run) table and one nanmedian, no sort of the sweep.
+        xyz = pts[:, :3] if pts.dtype in (torch.float32, torch.float64) else pts[:, :3].float()
+        x, y, z = xyz.unbind(1)
+        slope = z * z.abs() / (x * x + y * y)
+        group = ids.clone() if batch > 1 else ids
         for b, (start, stop) in enumerate(spans[1:], 1):
-            group_of[start:stop] += b * height
-        group = group_of[keep]
-        elevation = torch.atan2(xyz[keep, 2], rho[keep])
-        sizes = torch.bincount(group, minlength=batch * height)
-        offsets = torch.cumsum(sizes, 0) - sizes
-        slot = torch.arange(keep.numel(), device=ids.device) - offsets[group]
-        table = torch.full((batch * height, int(sizes.max())), math.nan, dtype=elevation.dtype, device=ids.device)
-        table[group, slot] = elevation
+            group[start:stop] += b * height
+        sizes = torch.bincount(group, minlength=batch * height).tolist()
+        table = torch.nn.utils.rnn.pad_sequence(list(slope.split(sizes)), batch_first=True, padding_value=math.nan)
         medians = table.nanmedian(dim=1).values.reshape(batch, height)
         step = medians[:, 1:] < medians[:, :-1]
         bad = ~(step | torch.isnan(medians[:, 1:]) | torch.isnan(medians[:, :-1])).all(1)
