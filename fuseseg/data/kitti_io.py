@@ -74,9 +74,12 @@ def read_image(path: str | Path) -> Tensor:
     if bgr.dtype != np.uint8 or bgr.ndim != 3 or bgr.shape[2] != 3:
         shape = f"{bgr.shape} {bgr.dtype}"
         raise ValueError(f"{path}: expected an 8-bit 3-channel colour image, got an array of {shape}")
-    rgb = np.ascontiguousarray(bgr[:, :, ::-1].transpose(2, 0, 1))  # OpenCV decodes BGR, H x W x 3
-    # uint8 -> float32 / 255 in one numpy pass: torch's promoting division takes 3x as long, .to + div_ two passes.
-    return torch.from_numpy(np.divide(rgb, np.float32(255.0), dtype=np.float32))
+    # OpenCV decodes BGR, H x W x 3. cv2.split de-interleaves the planes in one fast pass; each plane is then
+    # divided straight into its place of the (3, H, W) float32 result (torch's promoting division takes 3x as long).
+    rgb = np.empty((3, *bgr.shape[:2]), dtype=np.float32)
+    for plane, channel in zip(rgb, reversed(cv2.split(bgr))):
+        np.divide(channel, np.float32(255.0), out=plane, dtype=np.float32)
+    return torch.from_numpy(rgb)
 
 
 def check_image_size(

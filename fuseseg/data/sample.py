@@ -373,12 +373,19 @@ def build_sample(
     points = points.to(torch.float32)
     n = points.shape[0]
     height, width = projector.height, projector.width
-    finite = torch.isfinite(points).all(dim=1)
-    every = n > 0 and bool(finite.all())  # the usual sweep: projected as it is, no subset to copy and map back
+    # The usual sweep is all finite: projected as it is, no subset to copy and map back. A finite sum proves it in
+    # one pass (any inf or NaN makes the sum non-finite); only a non-finite sum (or an overflowing one) needs the
+    # per-point test.
+    finite = None
+    every = n > 0 and bool(torch.isfinite(points.sum()))
+    if not every:
+        finite = torch.isfinite(points).all(dim=1)
+        every = n > 0 and bool(finite.all())
     kept = torch.arange(n) if every else torch.nonzero(finite).squeeze(1)  # (K,) indices into the sweep
 
     labels_out = point_labels.to(torch.int64).clone()
     if not every:
+        assert finite is not None
         labels_out[~finite] = IGNORE_INDEX
     point_pixel = torch.full((n, 2), -1, dtype=torch.int64)
     if kept.numel() == 0:
@@ -408,8 +415,10 @@ def build_sample(
             "focal_px": calibration.p_rect[0, 0].to(torch.float32),
         }
 
-    labels = torch.full((height, width), IGNORE_INDEX, dtype=torch.int64)
-    labels[mask] = labels_out[index[mask]]
+    # A gather of every pixel and one select: cheaper than boolean-mask indexing, which finds the pixels first.
+    labels = (
+        torch.where(mask, labels_out[index.clamp(min=0)], IGNORE_INDEX) if n else torch.full_like(index, IGNORE_INDEX)
+    )
     return Sample(
         range_image=data,
         mask=mask,
