@@ -263,11 +263,11 @@ class TestPolyharmonicSpline:
         assert moved is not spline and moved.device.type == device.type
         assert moved.weights.dtype == moved.affine.dtype == moved.offset.dtype == moved.scale.dtype == dtype
         assert moved.valid.dtype == torch.bool and moved.order == 2
-        rtol, atol = tolerance(dtype)
+        rtol, _ = tolerance(dtype)
         expected = spline(query).detach()
-        scale = float(expected.abs().max())
         got = moved(query.to(device=device, dtype=dtype)).cpu().double()
-        torch.testing.assert_close(got, expected, rtol=rtol, atol=atol * scale)
+        # relative to the field's magnitude (~1e3 px): a few roundings of dtype there
+        torch.testing.assert_close(got, expected, rtol=rtol, atol=rtol * float(expected.abs().max()))
         detached = spline.detach()
         assert spline(query).requires_grad and not detached(query).requires_grad
         assert all(a.data_ptr() == b.data_ptr() for a, b in zip(detached.to_tensors(), spline.to_tensors()))

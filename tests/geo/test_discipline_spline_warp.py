@@ -267,7 +267,8 @@ class TestSplineWarp:
         shift = torch.tensor([-3.0, 2.5])
         target, _ = _correspondences(batch=2, num=25, seed=1)
         warp = SplineWarp(12, order=order)
-        field = warp.fit(target.to(device=device, dtype=dtype), _affine(target, matrix, shift).to(device, dtype))
+        work = torch.promote_types(dtype, torch.float32)  # half precision: half features, float32 positions
+        field = warp.fit(target.to(device, work), _affine(target, matrix, shift).to(device, work))
         image = torch.rand(2, 3, 20, 16, dtype=torch.float64)
         out = warp(image.to(device=device, dtype=dtype), field, target_size=target_size, **SIZES)
         expected = _affine_reference(image, matrix, shift, target_size)
