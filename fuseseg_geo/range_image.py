@@ -277,7 +277,7 @@ class RangeProjector:
         flat, starts, counts, num_max = _flatten_points(points, lengths, batched)
         ids = None
         if beam_ids is not None and self.mode == "beam":
-            ids = _flatten_beam_ids(beam_ids, counts, num_max, batched, flat.device)
+            ids = _flatten_beam_ids(beam_ids, counts, batched, flat.device)
         image = self._project(flat, starts, counts, ids)
         if not batched:
             return RangeImage(image.data[0], image.mask[0], image.index[0], image.pixel)
@@ -301,8 +301,9 @@ class RangeProjector:
         # Rows from the scan order need the whole sweep (a beam is a run of it), and so does their check; all
         # the rest is computed on the points that can fall into the field of view: a quarter of a sweep for
         # KITTI's front 90 deg.
-        all_rows = self._all_rows(pts, starts, spans, beam_ids) if self.mode == "beam" else None
-        candidates = self._fov_candidates(pts)  # (K,) indices into pts, None for all
+        with torch.no_grad():  # rows and candidates are integer-valued: no graph for a sweep that requires grad
+            all_rows = self._all_rows(pts, starts, spans, beam_ids) if self.mode == "beam" else None
+            candidates = self._fov_candidates(pts)  # (K,) indices into pts, None for all
         sub = pts if candidates is None else pts.index_select(0, candidates)
         num = int(sub.shape[0])
         if candidates is None:
@@ -381,10 +382,12 @@ class RangeProjector:
                 torch.empty(total, 2, dtype=torch.int64, device=device),
             )
         data, mask, index, pixel = out
-        # Gathered channel by channel straight into (B, 5, H, W): no transposed copy of the batch.
-        for b, part in enumerate(winner.view(batch, height * width)):
-            for c in range(5):
-                torch.index_select(channels[c], 0, part, out=data[b, c].view(-1))
+        if torch.is_grad_enabled() and channels.requires_grad:  # out= refuses autograd: one gather out of place
+            data.copy_(channels.index_select(1, winner).view(5, batch, height, width).transpose(0, 1))
+        else:  # channel by channel straight into (B, 5, H, W): no transposed copy of the batch
+            for b, part in enumerate(winner.view(batch, height * width)):
+                for c in range(5):
+                    torch.index_select(channels[c], 0, part, out=data[b, c].view(-1))
         torch.lt(winner, num, out=mask.view(-1))
         torch.index_select(local, 0, winner, out=index.view(-1))
         found = torch.stack([row, col_id], 1).masked_fill_(~inside[:, None], -1)
@@ -507,41 +510,20 @@ def _flatten_points(
     points: PointsInput, lengths: Tensor | np.ndarray | Sequence[int] | None, batched: bool
 ) -> tuple[Tensor, Tensor, Tensor, int]:
     """``(T, 4)`` concatenated points, ``(B,)`` start offsets, ``(B,)`` counts and the longest sweep's length."""
-    if isinstance(points, (list, tuple)):
-        sweeps = _split_points(points, lengths)  # the list's checks, in one place
+    if batched:
+        sweeps = _split_points(points, lengths)  # a list's or a padded batch's checks, in one place
         dtype = torch.promote_types(sweeps[0].dtype, torch.float32)
         for s in sweeps[1:]:
             dtype = torch.promote_types(dtype, s.dtype)
         flat = torch.cat([s.to(dtype) for s in sweeps], 0) if len(sweeps) > 1 else sweeps[0]
         counts = torch.tensor([s.shape[0] for s in sweeps], dtype=torch.int64, device=flat.device)
     else:
-        pts = as_tensor(points, "points")
-        if not batched:
-            flat = _check_points(pts, "points")
-            counts = torch.tensor([flat.shape[0]], dtype=torch.int64, device=flat.device)
-        else:
-            if pts.shape[-1] not in (3, 4):
-                raise ValueError(
-                    f"Invalid shape for points, expected BxNx4 (x, y, z, intensity). Got {tuple(pts.shape)}"
-                )
-            _check_points(pts[0], "points")
-            batch, num = pts.shape[:2]
-            if lengths is None:
-                counts = torch.full((batch,), num, dtype=torch.int64, device=pts.device)
-            else:
-                counts = torch.as_tensor(np.asarray(lengths) if not isinstance(lengths, Tensor) else lengths)
-                counts = counts.to(device=pts.device, dtype=torch.int64)
-                if counts.shape != (batch,) or bool((counts < 0).any()) or bool((counts > num).any()):
-                    raise ValueError(f"lengths must be ({batch},) counts in [0, {num}], got {counts.tolist()}")
-            keep = torch.arange(num, device=pts.device)[None] < counts[:, None]
-            flat = pts[keep]
+        flat = _check_points(as_tensor(points, "points"), "points")
+        counts = torch.tensor([flat.shape[0]], dtype=torch.int64, device=flat.device)
     if flat.shape[1] == 3:
         flat = torch.cat([flat, flat.new_zeros(flat.shape[0], 1)], 1)
     starts = torch.cumsum(counts, 0) - counts
-    num_max = int(counts.max()) if counts.numel() else 0
-    if not batched:
-        num_max = int(flat.shape[0])
-    return flat, starts, counts, num_max
+    return flat, starts, counts, int(counts.max())
 
 
 def _device_of(points: PointsInput) -> torch.device:
@@ -568,7 +550,12 @@ def _split_points(points: PointsInput, lengths: Tensor | np.ndarray | Sequence[i
         raise ValueError("points must hold at least one sweep, got a batch of 0")
     _check_points(pts[0], "points")
     batch, num = pts.shape[:2]
-    counts = [num] * batch if lengths is None else [int(n) for n in np.asarray(lengths).reshape(-1)]
+    if lengths is None:
+        counts = [num] * batch
+    elif isinstance(lengths, Tensor):  # on any device: np.asarray cannot read a CUDA tensor
+        counts = [int(n) for n in lengths.reshape(-1).tolist()]
+    else:
+        counts = [int(n) for n in np.asarray(lengths).reshape(-1)]
     if len(counts) != batch or any(n < 0 or n > num for n in counts):
         raise ValueError(f"lengths must be ({batch},) counts in [0, {num}], got {counts}")
     return [pts[b, :n] for b, n in enumerate(counts)]
@@ -599,26 +586,17 @@ def _check_points(pts: Tensor, name: str) -> Tensor:
 def _flatten_beam_ids(
     beam_ids: Tensor | np.ndarray | Sequence[Tensor | np.ndarray],
     counts: Tensor,
-    num_max: int,
     batched: bool,
     device: torch.device,
 ) -> Tensor:
-    if isinstance(beam_ids, (list, tuple)):
-        if not batched or len(beam_ids) != counts.shape[0]:
-            raise ValueError(f"beam_ids must be a list of one (N_b,) array per sweep ({int(counts.shape[0])})")
-        parts = [_check_ids(as_tensor(v, f"beam_ids[{i}]"), f"beam_ids[{i}]", int(n)) for i, (v, n) in
-                 enumerate(zip(beam_ids, counts.tolist()))]  # fmt: skip
-        return torch.cat(parts).to(device) if parts else torch.zeros(0, dtype=torch.int64, device=device)
-    ids = as_tensor(beam_ids, "beam_ids")
+    """``(T,)`` int64 beam ids of the concatenated sweeps, checked like the points they belong to."""
+    lengths = counts.tolist()
     if not batched:
-        return _check_ids(ids, "beam_ids", int(counts[0])).to(device)
-    if ids.ndim != 2 or ids.shape[0] != counts.shape[0] or ids.shape[1] < num_max:
-        raise ValueError(
-            f"Invalid shape for beam_ids, expected ({int(counts.shape[0])}, N) like points. Got {tuple(ids.shape)}"
-        )
-    _check_ids(ids[0], "beam_ids", int(ids.shape[1]))
-    keep = torch.arange(ids.shape[1], device=ids.device)[None] < counts.to(ids.device)[:, None]
-    return ids[keep].to(device=device, dtype=torch.int64)
+        if isinstance(beam_ids, (list, tuple)):
+            raise ValueError(f"beam_ids must be one ({lengths[0]},) array for one sweep, got a list")
+        return _check_ids(as_tensor(beam_ids, "beam_ids"), "beam_ids", lengths[0]).to(device)
+    parts = [part.to(device) for part in _split_beam_ids(beam_ids, lengths)]
+    return torch.cat(parts) if len(parts) > 1 else parts[0]
 
 
 def _check_ids(ids: Tensor, name: str, num: int) -> Tensor:
