@@ -57,6 +57,13 @@ def _opencv(intrinsics: np.ndarray, extrinsic: np.ndarray, distortion: np.ndarra
     return uv[:, 0]
 
 
+def _matrix_dtype(dtype: torch.dtype) -> torch.dtype:
+    """The camera's own dtype for points in ``dtype``: half-precision matrices are refused (their rounded rotation
+    is off orthonormal by more than the 1e-4 tolerance), and :meth:`Camera.project` computes in the points' dtype
+    whatever the camera's."""
+    return dtype if dtype in (torch.float32, torch.float64) else torch.float32
+
+
 def _pixel_atol(dtype: torch.dtype) -> float:
     """Absolute pixel tolerance: a few hundred roundings of ``dtype`` at pixel coordinates of a few thousand."""
     return 1e-6 if dtype == torch.float64 else 1e4 * torch.finfo(dtype).eps
@@ -187,10 +194,16 @@ class TestCamera:
         assert folded.any() and (~folded).any()
         assert torch.isnan(uv[folded]).all() and torch.isfinite(uv[~folded]).all()
         assert not barrel.visible(uv, depth)[folded].any()
+        # in correspondences: never valid, and no image position (zero)
+        corr = barrel.correspondences(_range_image(wide.numpy(), np.ones((10, 20), bool)))
+        stored_uv, _ = barrel.project(wide.float().double())  # the range image holds float32
+        folded = torch.isnan(stored_uv).any(1)
+        assert folded.any() and not corr.valid[folded].any() and (corr.image_xy[folded] == 0).all()
+        assert corr.valid.any()
 
     @pytest.mark.parametrize("count", [4, 5, 8])
     def test_feature_against_opencv(self, count: int, dtype: torch.dtype, tolerance: object) -> None:
-        camera = _camera(count, dtype)
+        camera = _camera(count, _matrix_dtype(dtype))
         xyz = torch.from_numpy(_points(300, seed=count)).to(dtype)
         uv, _ = camera.project(xyz)
         expected = _opencv(K, LIDAR_TO_CAMERA, DISTORTION[count], xyz.double().numpy())
@@ -200,7 +213,7 @@ class TestCamera:
     def test_feature_against_opencv_real_camera(self, opencalib: object, dtype: torch.dtype, tolerance: object) -> None:
         # Every point in front of the bundled distorted 1920 x 1200 camera within 63 degrees of its axis (normalised
         # radius 2), not only those that land in the image.
-        camera = opencalib.camera.to(dtype=dtype)
+        camera = opencalib.camera.to(dtype=_matrix_dtype(dtype))
         xyz = torch.from_numpy(opencalib.xyz).to(dtype)
         uv, depth = camera.project(xyz)
         camera_xyz = transform_points(opencalib.camera.lidar_to_camera, xyz.double())
@@ -215,17 +228,19 @@ class TestCamera:
         )
 
     def test_feature_pinhole_against_kornia(self, dtype: torch.dtype, tolerance: object) -> None:
-        camera = _camera(dtype=dtype)
-        xyz = torch.from_numpy(_points(200, seed=3)).to(dtype)
-        uv, depth = camera.project(xyz)
-        extrinsic, intrinsics = torch.tensor(LIDAR_TO_CAMERA, dtype=dtype), torch.tensor(K, dtype=dtype)
+        camera = _camera(dtype=_matrix_dtype(dtype))
+        xyz = torch.from_numpy(_points(200, seed=3))
+        uv, depth = camera.project(xyz.to(dtype))
+        assert uv.dtype == depth.dtype == dtype
         rtol, atol = tolerance(dtype)
-        reference = project_points(transform_points(extrinsic, xyz), intrinsics)
-        torch.testing.assert_close(uv, reference, rtol=rtol, atol=atol)
-        torch.testing.assert_close(camera.to_kornia().project(xyz[None])[0], uv, rtol=rtol, atol=atol)
-        torch.testing.assert_close(depth, transform_points(extrinsic, xyz)[:, 2], rtol=rtol, atol=atol)
+        camera_xyz = transform_points(torch.tensor(LIDAR_TO_CAMERA), xyz)
+        reference = project_points(camera_xyz, torch.tensor(K))
+        torch.testing.assert_close(uv.double(), reference, rtol=rtol, atol=_pixel_atol(dtype))
+        torch.testing.assert_close(depth.double(), camera_xyz[:, 2], rtol=rtol, atol=atol)
+        kornia_uv = camera.to_kornia().project(xyz.to(camera.dtype)[None])[0]
+        torch.testing.assert_close(kornia_uv.double(), reference, rtol=rtol, atol=_pixel_atol(camera.dtype))
         # and against OpenCV without distortion
-        expected = torch.from_numpy(_opencv(K, LIDAR_TO_CAMERA, None, xyz.double().numpy()))
+        expected = torch.from_numpy(_opencv(K, LIDAR_TO_CAMERA, None, xyz.numpy()))
         torch.testing.assert_close(uv.double(), expected, rtol=rtol, atol=_pixel_atol(dtype))
 
     def test_feature_skew_by_hand(self) -> None:

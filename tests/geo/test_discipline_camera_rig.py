@@ -52,6 +52,12 @@ def _rig(yaws: tuple[float, ...] = (0.0, 70.0, 180.0), distorted: tuple[bool, ..
     return CameraRig(cameras, names=[f"yaw{int(y)}" for y in yaws])
 
 
+def _matrix_dtype(dtype: torch.dtype) -> torch.dtype:
+    """The rig's dtype for points in ``dtype``: a half-precision camera is refused (its rounded rotation fails the
+    rigidity check), and the rig projects in the points' dtype whatever its own."""
+    return dtype if dtype in (torch.float32, torch.float64) else torch.float32
+
+
 def _opencv(camera: Camera, xyz: np.ndarray) -> np.ndarray:
     extrinsic = camera.lidar_to_camera.double().numpy()
     local = xyz @ extrinsic[:3, :3].T + extrinsic[:3, 3]
@@ -138,10 +144,10 @@ def nuscenes_range_image(nuscenes: object) -> RangeImage:
 
 class TestCameraRig:
     def test_smoke(self, device: torch.device, dtype: torch.dtype) -> None:
-        rig = _rig().to(device, dtype)
+        rig = _rig().to(device, _matrix_dtype(dtype))
         uv, depth = rig.project(torch.from_numpy(_sweep(8)).to(device, dtype))
         assert uv.shape == (3, 8, 2) and depth.shape == (3, 8)
-        assert uv.dtype == depth.dtype == rig.dtype == dtype and uv.device.type == device.type
+        assert uv.dtype == depth.dtype == dtype and uv.device.type == device.type
         assert rig.visible(uv, depth).shape == (3, 8)
         assert len(rig) == 3 and rig.names == ["yaw0", "yaw70", "yaw180"] and rig["yaw70"] is rig[1]
         result = rig.correspondences(_range_images([np.ones((4, 16), bool)]))
@@ -244,11 +250,11 @@ class TestCameraRig:
         assert (depth < 0).all() and not rig.visible(uv, depth).any()
 
     def test_feature_project_against_opencv(self, dtype: torch.dtype, tolerance: object) -> None:
-        rig = _rig().to(dtype=dtype)
+        rig = _rig().to(dtype=_matrix_dtype(dtype))
         xyz = torch.from_numpy(_sweep(600, seed=4)).to(dtype)
         uv, depth = rig.project(xyz)
         rtol, _ = tolerance(dtype)
-        atol = 1e-6 if dtype == torch.float64 else 1e4 * torch.finfo(dtype).eps
+        atol = 1e-6 if dtype == torch.float64 else 1e4 * torch.finfo(dtype).eps  # pixels of a few hundred
         for k, camera in enumerate(_rig()):
             ahead = depth[k] > 0.5
             local = xyz.double() @ camera.lidar_to_camera[:3, :3].T + camera.lidar_to_camera[:3, 3]
@@ -304,7 +310,7 @@ class TestCameraRig:
         assert not any(t.requires_grad for t in (result.mask, result.counts, result.visible, result.target_xy))
 
     def test_dynamo(self, device: torch.device, dtype: torch.dtype) -> None:
-        rig = _rig().to(device, dtype)
+        rig = _rig().to(device, _matrix_dtype(dtype))
         torch._dynamo.reset()
         compiled = torch.compile(rig.project, fullgraph=True, backend="aot_eager")
         xyz = torch.from_numpy(_sweep(50, seed=9)).to(device, dtype)

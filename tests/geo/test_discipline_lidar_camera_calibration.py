@@ -178,7 +178,8 @@ class TestLidarCameraCalibration:
         assert (expected[:, 2] > 0).any() and (expected[:, 2] < 0).any()  # points in front of and behind it
         rtol, atol = tolerance(dtype)
         torch.testing.assert_close(depth.double(), expected[:, 2], rtol=rtol, atol=atol)
-        torch.testing.assert_close(uv.double(), expected[:, :2], rtol=rtol, atol=atol * 100)
+        pixel_atol = 1e-6 if dtype == torch.float64 else 1e4 * torch.finfo(dtype).eps  # pixels of a few hundred
+        torch.testing.assert_close(uv.double(), expected[:, :2], rtol=rtol, atol=pixel_atol)
         np.testing.assert_allclose(_calibration(name).projection.numpy(), projection, rtol=1e-12)
 
     def test_feature_camera_equals_the_hand_projection(self, frame: object) -> None:

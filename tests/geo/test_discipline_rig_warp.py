@@ -293,7 +293,10 @@ class TestRigWarp:
         np.testing.assert_array_equal(visible.numpy(), expected_visible)
         assert torch.equal(merged_visible, visible)
         rtol, atol = tolerance(dtype)
-        atol = max(atol, 1e-9 if dtype == torch.float64 else 2e-4)  # ramps of ~1 evaluated at fitted positions
+        # The ramps reach ~5: a float32 fit's positions move them by ~1e-4; half-precision features are rounded
+        # on input and output (two roundings at that magnitude).
+        scale = float(np.abs(expected_warped).max())
+        atol = max(atol, 1e-9 if dtype == torch.float64 else 2e-4, 2 * scale * torch.finfo(dtype).eps)
         torch.testing.assert_close(warped.double(), torch.from_numpy(expected_warped), rtol=rtol, atol=atol)
         torch.testing.assert_close(merged.double(), torch.from_numpy(expected_merged), rtol=rtol, atol=atol)
 
