@@ -322,6 +322,7 @@ class TestHybridField:
         for got, expected in zip(compiled(target, source, mask), levels(target, source, mask)):
             torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-4)
 
+    @pytest.mark.slow  # a few seconds of compilation
     def test_dynamo_positions(self, device: torch.device) -> None:
         # positions at arbitrary points size their residual grid from the data (the extent of the correspondences),
         # a data-dependent shape: they compile with a graph break, not as one graph

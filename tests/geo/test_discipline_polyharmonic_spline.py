@@ -309,6 +309,15 @@ class TestPolyharmonicSpline:
             grads.append(padded.grad)
         torch.testing.assert_close(grads[0], grads[1])
 
+    def test_gradcheck_to_kornia(self, device: torch.device) -> None:
+        # kornia's tensors as functions of the correspondences: the folded normalisation is differentiable
+        centers, values, _ = (t.to(device) for t in _problem(batch=2, num=6, seed=6))
+
+        def fn(c: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, ...]:
+            return PolyharmonicSpline.fit(c, v, order=2).to_kornia()
+
+        assert torch.autograd.gradcheck(fn, (centers.requires_grad_(), values.requires_grad_()), fast_mode=True)
+
     def test_gradcheck_from_kornia(self, device: torch.device) -> None:
         centers, values, query = (t.to(device) for t in _problem(batch=1, num=6, queries=4, seed=5))
         kernel_weights, affine_weights = _kornia_fit(centers, values)
@@ -345,3 +354,23 @@ class TestPolyharmonicSpline:
             torch._dynamo.mark_dynamic(query, 1)
             torch.testing.assert_close(compiled(spline, query), spline(query), rtol=1e-5, atol=1e-3)
         assert counter.frame_count == 1
+
+    @pytest.mark.slow  # a few seconds of compilation
+    def test_dynamo_kornia_conversions(self, device: torch.device) -> None:
+        # ours handed to kornia's warp_points_tps, and kornia's fit brought in, each traced as one graph
+        torch._dynamo.reset()
+        centers, values, query = (t.to(device) for t in _problem(num=9, queries=6, dtype=torch.float32))
+        kernel_weights, affine_weights = (t.float() for t in _kornia_fit(centers.double(), values.double()))
+
+        def handed(c: torch.Tensor, v: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+            return warp_points_tps(q, *PolyharmonicSpline.fit(c, v, order=2).to_kornia())
+
+        def brought(c: torch.Tensor, w: torch.Tensor, a: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+            return PolyharmonicSpline.from_kornia(c, w, a)(q)
+
+        for fn, args in (
+            (handed, (centers, values, query)),
+            (brought, (centers, kernel_weights, affine_weights, query)),
+        ):
+            compiled = torch.compile(fn, fullgraph=True, backend="aot_eager")
+            torch.testing.assert_close(compiled(*args), fn(*args), rtol=1e-5, atol=1e-3)  # ~1e3 px

@@ -219,6 +219,7 @@ class TestWarpImagePolyharmonic:
         rtol, atol = tolerance(dtype)
         torch.testing.assert_close(compiled(image, field), warp(image, field), rtol=rtol, atol=atol)
 
+    @pytest.mark.slow  # a few seconds of compilation
     def test_dynamo_through_the_module(self, device: torch.device) -> None:
         # SplineWarp's fit feeding the functional, one graph (what a model's forward does)
         torch._dynamo.reset()
