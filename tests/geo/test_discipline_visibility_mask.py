@@ -171,6 +171,15 @@ class TestVisibilityMask:
         expected = _reference(xy.double().numpy(), mask.numpy(), (375, 1242), (375, 1242))
         np.testing.assert_array_equal(out.numpy(), expected)
 
+    @pytest.mark.xfail(
+        strict=True,
+        reason="the same linear index in float32 is not exact past 2^24 pixels: in a 4096 x 8192 frame the position "
+        "(4097.5, 4095.5) lands one column left, in (4095, 4096)",
+    )
+    def test_feature_float32_large_frame(self) -> None:
+        out = visibility_mask(torch.tensor([[[4097.5, 4095.5]]]), (4096, 8192), (4096, 8192))
+        assert torch.nonzero(out).tolist() == [[0, 4095, 4097]]
+
     def test_gradcheck_not_differentiable(self) -> None:
         # A bool mask is piecewise constant in the positions: positions that require grad are accepted and the
         # result carries no graph.
