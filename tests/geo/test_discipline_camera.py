@@ -6,7 +6,9 @@ pinhole camera; and, for :meth:`Camera.correspondences`, the visibility rule of 
 ``0 <= uv + 0.5 < (W, H)``) applied to OpenCV's pixels of a hand-made range image.
 
 Gradients flow from the pixels to the points, the intrinsics, the extrinsic and the distortion coefficients; the
-visibility of a correspondence is piecewise constant (a boolean).
+visibility of a correspondence is piecewise constant (a boolean). Under ``--dtype bfloat16`` / ``float16`` the
+points are in that dtype and the camera in float32: a half-precision rotation is off orthonormal by more than the
+camera's 1e-4 tolerance, and the projection computes in the points' dtype anyway.
 """
 
 from __future__ import annotations
@@ -65,7 +67,7 @@ def _matrix_dtype(dtype: torch.dtype) -> torch.dtype:
 
 
 def _pixel_atol(dtype: torch.dtype) -> float:
-    """Absolute pixel tolerance: a few hundred roundings of ``dtype`` at pixel coordinates of a few thousand."""
+    """Absolute pixel tolerance: about ten roundings of ``dtype`` at pixel coordinates of up to ~2000."""
     return 1e-6 if dtype == torch.float64 else 1e4 * torch.finfo(dtype).eps
 
 

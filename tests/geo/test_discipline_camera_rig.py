@@ -280,7 +280,9 @@ class TestCameraRig:
     def test_feature_correspondences_of_a_batch(self) -> None:
         rng = np.random.default_rng(7)
         masks = [rng.random((8, 48)) < p for p in (0.9, 0.3, 0.6)]
-        rig = _rig()  # pinhole, distorted, pinhole
+        # pinhole, distorted of another image size, pinhole
+        middle = Camera(K, _yawed(70.0), (300, 400), DIST)
+        rig = CameraRig([Camera(K, _yawed(0.0), SIZE), middle, Camera(K, _yawed(180.0), SIZE)])
         images = _range_images(masks, seed=11)
         reference = _reference(_matrices(rig), images.data.numpy(), images.mask.numpy())
         assert all(len(reference[b][k][2]) > 5 for b in range(3) for k in range(3))
