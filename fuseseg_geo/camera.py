@@ -88,6 +88,40 @@ def range_image_correspondences(
     return Correspondences(range_xy, image_xy.to(torch.float32), inside, depth.to(torch.float32))
 
 
+def lidar_points(xyz: Tensor | np.ndarray, device: torch.device, owner: str) -> Tensor:
+    """``xyz`` ``(..., N, 3)`` as a float tensor on ``device`` (that of the ``owner``, a camera or a rig), checked."""
+    points = as_tensor(xyz, "xyz")
+    if points.ndim < 2 or points.shape[-1] != 3:
+        raise ValueError(f"Invalid shape for xyz, expected (..., N, 3). Got {tuple(points.shape)}")
+    if not points.is_floating_point():
+        points = points.to(torch.float64)
+    if points.device != device:
+        raise ValueError(f"xyz is on {points.device}, expected {device} (that of the {owner})")
+    return points
+
+
+def normalised_to_pixels(
+    normalised: Tensor, intrinsics: Tensor, distortion: Tensor | None, max_radius: float | Tensor
+) -> Tensor:
+    """Normalised image coordinates ``(..., N, 2)`` (``x / z``, ``y / z``) to OpenCV pixels, through the lens.
+
+    One camera: ``intrinsics (3, 3)``, ``distortion (n,)`` or None, ``max_radius`` a float. ``K`` cameras at once:
+    ``normalised (K, N, 2)``, ``intrinsics (K, 3, 3)``, ``distortion (K, 8)``, ``max_radius (K, 1)``. Points beyond
+    ``max_radius``, where the radial model folds back, become NaN rather than a wrong pixel.
+    """
+    dtype = normalised.dtype
+    if distortion is not None:
+        eye = torch.eye(3, dtype=dtype, device=normalised.device)
+        distorted = distort_points(normalised, eye, distortion.to(dtype))
+        if isinstance(max_radius, Tensor) or math.isfinite(max_radius):
+            limit = max_radius.to(dtype) if isinstance(max_radius, Tensor) else max_radius
+            folded = normalised.detach().norm(dim=-1) > limit
+            distorted = torch.where(folded[..., None], torch.full_like(distorted, math.nan), distorted)
+        normalised = distorted
+    k = intrinsics.to(dtype)
+    return normalised @ k[..., :2, :2].transpose(-1, -2) + k[..., None, :2, 2]
+
+
 def check_rigid(matrix: Tensor, name: str, tolerance: float = RIGID_TOLERANCE) -> None:
     """Raise unless ``matrix`` ``(..., 4, 4)`` is rigid: orthonormal rotation (det +1) within ``tolerance``,
     bottom row ``(0, 0, 0, 1)``, finite."""
@@ -237,29 +271,14 @@ class Camera:
             for integer input). Points at depth 0, and points beyond :attr:`max_radius` of a distorted camera,
             get non-finite ``uv``; points behind the camera get the pixel of their mirror image (check ``depth``).
         """
-        points = as_tensor(xyz, "xyz")
-        if points.ndim < 2 or points.shape[-1] != 3:
-            raise ValueError(f"Invalid shape for xyz, expected (..., N, 3). Got {tuple(points.shape)}")
-        if not points.is_floating_point():
-            points = points.to(torch.float64)
-        if points.device != self.device:
-            raise ValueError(f"xyz is on {points.device}, expected {self.device} (that of the camera)")
+        points = lidar_points(xyz, self.device, "camera")
         camera_xyz = transform_points(self.lidar_to_camera.to(points.dtype), points)
         depth = camera_xyz[..., 2]
         normalised = camera_xyz[..., :2] / depth[..., None]
         return self._to_pixels(normalised), depth
 
     def _to_pixels(self, normalised: Tensor) -> Tensor:
-        dtype = normalised.dtype
-        if self.distortion is not None:
-            eye = torch.eye(3, dtype=dtype, device=normalised.device)
-            distorted = distort_points(normalised, eye, self.distortion.to(dtype))
-            if math.isfinite(self.max_radius):
-                folded = normalised.detach().norm(dim=-1) > self.max_radius
-                distorted = torch.where(folded[..., None], torch.full_like(distorted, math.nan), distorted)
-            normalised = distorted
-        k = self.intrinsics.to(dtype)
-        return normalised @ k[:2, :2].T + k[:2, 2]
+        return normalised_to_pixels(normalised, self.intrinsics, self.distortion, self.max_radius)
 
     def visible(self, uv: Tensor, depth: Tensor) -> Tensor:
         """``(..., N)`` bool: in front of the camera and inside the image (``0 <= uv + 0.5 < (W, H)``)."""

@@ -9,7 +9,6 @@ Convention:
 
 from __future__ import annotations
 
-import math
 import pickle
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -17,12 +16,11 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch
-from kornia.geometry.calibration import distort_points
 from kornia.geometry.linalg import transform_points
 from torch import Tensor
 
-from fuseseg_geo._checks import as_tensor, check_size
-from fuseseg_geo.camera import Camera
+from fuseseg_geo._checks import check_size
+from fuseseg_geo.camera import Camera, lidar_points, normalised_to_pixels
 from fuseseg_geo.range_image import RangeImage
 
 __all__ = ["CameraRig", "RigCorrespondences", "read_mmdet3d_info"]
@@ -149,28 +147,15 @@ class CameraRig:
             ``uv`` ``(..., K, N, 2)`` OpenCV pixel coordinates and ``depth`` ``(..., K, N)``, in ``xyz``'s dtype
             (float64 for integer input); camera ``k`` gives what ``rig[k].project(xyz)`` gives.
         """
-        points = as_tensor(xyz, "xyz")
-        if points.ndim < 2 or points.shape[-1] != 3:
-            raise ValueError(f"Invalid shape for xyz, expected (..., N, 3). Got {tuple(points.shape)}")
-        if not points.is_floating_point():
-            points = points.to(torch.float64)
-        if points.device != self.device:
-            raise ValueError(f"xyz is on {points.device}, expected {self.device} (that of the rig)")
+        points = lidar_points(xyz, self.device, "rig")
         lead, num = points.shape[:-2], points.shape[-2]
-        dtype = points.dtype
         cameras = len(self)
         flat = points.reshape(1, -1, 3).expand(cameras, -1, -1)  # (K, P * N, 3)
-        camera_xyz = transform_points(self.lidar_to_camera.to(dtype), flat)
+        camera_xyz = transform_points(self.lidar_to_camera.to(points.dtype), flat)
         depth = camera_xyz[..., 2]
         normalised = camera_xyz[..., :2] / depth[..., None]
-        if self.has_distortion:
-            eye = torch.eye(3, dtype=dtype, device=points.device)
-            distorted = distort_points(normalised, eye, self.distortion.to(dtype))
-            limit = self.max_radius.to(dtype)[:, None]
-            folded = normalised.detach().norm(dim=-1) > limit
-            normalised = torch.where(folded[..., None], torch.full_like(distorted, math.nan), distorted)
-        k = self.intrinsics.to(dtype)
-        uv = normalised @ k[:, :2, :2].transpose(1, 2) + k[:, None, :2, 2]
+        distortion = self.distortion if self.has_distortion else None
+        uv = normalised_to_pixels(normalised, self.intrinsics, distortion, self.max_radius[:, None])
         uv = uv.reshape(cameras, *lead, num, 2).movedim(0, -3)
         depth = depth.reshape(cameras, *lead, num).movedim(0, -2)
         return uv, depth
