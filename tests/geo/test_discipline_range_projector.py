@@ -269,6 +269,22 @@ class TestRangeProjector:
         else:
             assert none.pixel.tolist() == [[18, 256]] and int(none.mask.sum()) == 1  # floor((2 + 5.71) / 27 * 64)
 
+    @pytest.mark.xfail(
+        strict=True,
+        reason="a point on the z axis (x = y = 0, range > 0) has the azimuth atan2(0, 0) = 0 and gets its pixel with "
+        "a field of view of a half turn or more, but none with a narrower one: the conservative pre-test of the field "
+        "of view requires x * cos(mid) + y * sin(mid) > 0, which is 0 there",
+    )
+    def test_feature_points_on_the_z_axis(self) -> None:
+        # Not finite or zero range are the only points without a pixel (module docstring): whatever the field of
+        # view, as long as it holds azimuth 0.
+        points = torch.tensor([[0.0, 0.0, 5.0, 0.1], [0.0, 0.0, -2.0, 0.1]])
+        ids = torch.tensor([3, 4])
+        for fov_deg in ((-180.0, 180.0), (-90.0, 90.0), (-45.0, 45.0), (-10.0, 30.0)):
+            col = math.floor(fov_deg[1] / (fov_deg[1] - fov_deg[0]) * 512)
+            image = RangeProjector(64, 512, fov_deg)(points, beam_ids=ids)
+            assert image.pixel.tolist() == [[3, col], [4, col]], fov_deg
+
     @pytest.mark.parametrize(("height", "width"), [(64, 2048), (16, 64)])
     @pytest.mark.parametrize("seed", range(2))
     def test_feature_spherical_against_semantic_kitti(self, height: int, width: int, seed: int) -> None:
