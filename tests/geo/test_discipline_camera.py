@@ -13,6 +13,8 @@ camera's 1e-4 tolerance, and the projection computes in the points' dtype anyway
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 import pytest
@@ -202,6 +204,23 @@ class TestCamera:
         folded = torch.isnan(stored_uv).any(1)
         assert folded.any() and not corr.valid[folded].any() and (corr.image_xy[folded] == 0).all()
         assert corr.valid.any()
+
+    @pytest.mark.xfail(
+        strict=True,
+        reason="distortion_max_radius (camera.py) searches for the turning point of the radial model only out to "
+        "normalised radius 20: a lens that turns back beyond it gets max_radius = inf, and points folded from "
+        "88 degrees off axis land inside the image as visible",
+    )
+    def test_cardinality_folding_beyond_radius_20_is_never_visible(self) -> None:
+        # k1 = 0.1, k2 = -1e-4: r (1 + k1 r^2 + k2 r^4) grows up to r ~ 24.5, then falls through 0 at r ~ 31.78
+        k1, k2 = 0.1, -1e-4
+        root = math.sqrt((k1 + math.sqrt(k1 * k1 - 4 * k2)) / (-2 * k2))
+        camera = Camera(K, np.eye(4), SIZE, np.array([k1, k2, 0.0, 0.0, 0.0]))
+        folded = torch.tensor([[root - 1e-3, 0.0, 1.0]], dtype=torch.float64)  # 88.2 degrees off the axis
+        reference = _opencv(K, np.eye(4), np.array([k1, k2, 0.0, 0.0, 0.0]), folded.numpy())
+        assert 0 <= reference[0, 0] < SIZE[1]  # the model itself puts it inside the image
+        uv, depth = camera.project(folded)
+        assert not camera.visible(uv, depth).any()
 
     @pytest.mark.parametrize("count", [4, 5, 8])
     def test_feature_against_opencv(self, count: int, dtype: torch.dtype, tolerance: object) -> None:
