@@ -5,7 +5,7 @@ What it runs (the ``fuseseg`` command line and :mod:`run_miniature`'s helpers):
 1. Generates the synthetic train/val scenes once (the cache ``experiments/work/cache`` that ``run_miniature.py``
    shares).
 2. Trains ``fuseseg`` with ``model.rgb_crop=false`` and ``model.rgb_crop=true`` for every seed (same seed, same
-   initialisation, data order and augmentation draws in both arms; two runs at a time, one torch thread each).
+   initialisation, data order and augmentation draws in both arms; all six at once, one torch thread each).
    The crop's margin is ``--margin`` (default 0, not the model's 64): the miniature's camera image is at 1/2
    scale (188 x 621) and the LiDAR reaches its rows 53-58 and below, so a 64-pixel margin reaches row 0 and the
    crop would never be taken. With margin 0 the box starts at row 32 (32 of 188 rows cut) and keeps only ~22
@@ -38,6 +38,7 @@ from run_miniature import QUICK, ROOT, WORK, evaluate_run, fuseseg_cmd, log, mea
 
 CLASSES = ("car", "pedestrian", "cyclist")
 ARMS = {"off": "false", "on": "true"}
+PRESET_STEPS = 250  # fuseseg/configs/miniature.yaml's train.steps
 
 
 def iou_row(summary: dict[str, Any]) -> list[float]:
@@ -48,24 +49,30 @@ def iou_row(summary: dict[str, Any]) -> list[float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", default="0,1,2", help="training seeds")
-    parser.add_argument("--parallel", type=int, default=2, help="training runs at a time")
-    parser.add_argument("--steps", type=int, default=None, help="training steps (default: the preset's)")
+    parser.add_argument("--parallel", type=int, default=6, help="training runs at a time")
+    parser.add_argument("--steps", type=int, default=None, help="training steps (default: the preset's 250)")
     parser.add_argument("--margin", type=int, default=0, help="rgb_crop_margin of both arms (image pixels)")
     parser.add_argument("--quick", action="store_true", help="tiny smoke run of the whole pipeline")
     parser.add_argument("--out", type=Path, default=ROOT / "experiments" / "rgb_crop.md")
     args = parser.parse_args()
     started = time.perf_counter()
     seeds = [int(s) for s in args.seeds.split(",")]
-    tag = "rgb_crop_quick" if args.quick else "rgb_crop"
-    work = WORK / tag
-    common = [f"data.cache_dir={WORK / 'cache'}", "train.threads=1", "train.progress=false"]
-    common += QUICK if args.quick else []
-    common += [f"train.steps={args.steps}"] if args.steps else []
-    common.append(f"model.options={{rgb_crop_margin: {args.margin}}}")
-    torch.set_num_threads(1)
-
     from fuseseg.config import load_config
     from fuseseg.engine.data import build_dataset
+
+    tag = "rgb_crop_quick" if args.quick else "rgb_crop"
+    work = WORK / tag
+    # Validation only at the end (train.eval_every_epochs=0): the final checkpoint is what is compared, and
+    # evaluating does not touch the training's random streams.
+    common = [f"data.cache_dir={WORK / 'cache'}", "train.threads=1", "train.progress=false"]
+    common.append("train.eval_every_epochs=0")
+    common += QUICK if args.quick else []
+    if args.steps:  # fewer steps: the learning-rate schedule shrinks with them (as many halvings as the preset's)
+        preset = load_config("miniature")
+        lr_step = max(1, round(preset.optim.lr_step * args.steps / preset.train.steps))
+        common += [f"train.steps={args.steps}", f"optim.lr_step={lr_step}"]
+    common.append(f"model.options={{rgb_crop_margin: {args.margin}}}")
+    torch.set_num_threads(1)
 
     cfg = load_config("miniature", common)
     log(f"data: {cfg.data.synthetic_train_samples} + {cfg.data.synthetic_val_samples} scenes")
@@ -136,6 +143,17 @@ def write_report(
         "in feature pixels about what the full-scale KITTI crop keeps with a margin of 0-16 (its default 64 keeps "
         "2-3): a harder case than the default.",
         "",
+    ]
+    if cfg.train.steps != PRESET_STEPS:
+        lines += [
+            f"**Shortened**: {cfg.train.steps} steps instead of the preset's {PRESET_STEPS} (the learning rate halved "
+            f"every {cfg.optim.lr_step} steps, as many halvings as the preset's): six trainings of {PRESET_STEPS} "
+            "steps did not fit the CPU time available on the shared machine. The models are less trained than "
+            "`miniature.md`'s, so their IoU is not comparable with that table's; the paired difference is what "
+            "this table is for.",
+            "",
+        ]
+    lines += [
         "## Per seed",
         "",
         "| arm | seed | car | ped | cyc | avg |",

@@ -32,6 +32,7 @@ from os import PathLike
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 __all__ = [
@@ -43,6 +44,7 @@ __all__ = [
     "MobileNetV2",
     "RandomInitWarning",
     "WeightsMismatchError",
+    "conv_bn",
 ]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -65,8 +67,33 @@ class WeightsMismatchError(ValueError):
     """A weights file does not hold a torchvision ``mobilenet_v2`` state dict."""
 
 
+def conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d, x: Tensor) -> Tensor:
+    """``bn(conv(x))``; one convolution with the folded weights where ``bn`` uses its running statistics.
+
+    In eval mode BatchNorm is an affine map per channel, so it folds into the convolution before it:
+    ``w' = w * gamma / sqrt(var + eps)``, ``b' = beta + (b - mean) * gamma / sqrt(var + eps)``. The result is the
+    same function up to float rounding; on the CPU at batch 1 the separate BatchNorm pass over the NHWC map costs
+    about as much as the convolutions. The folded weights are recomputed at each call (a few small elementwise ops
+    on the parameters), so nothing is cached that a weight update or ``load_state_dict`` could leave stale, and the
+    fold is differentiable. In training (or with ``track_running_stats=False``) this is ``bn(conv(x))``.
+    """
+    if bn.training or bn.running_mean is None or bn.running_var is None:
+        return bn(conv(x))
+    scale = torch.rsqrt(bn.running_var + bn.eps)
+    if bn.weight is not None:
+        scale = scale * bn.weight
+    shift = -bn.running_mean * scale if conv.bias is None else (conv.bias - bn.running_mean) * scale
+    if bn.bias is not None:
+        shift = shift + bn.bias
+    weight = conv.weight * scale.to(conv.weight.dtype).view(-1, 1, 1, 1)
+    return F.conv2d(x, weight, shift.to(weight.dtype), conv.stride, conv.padding, conv.dilation, conv.groups)
+
+
 class Conv2dNormActivation(nn.Sequential):
-    """Conv (no bias) - BatchNorm - ReLU6, torchvision's ``Conv2dNormActivation`` (children ``0``, ``1``, ``2``)."""
+    """Conv (no bias) - BatchNorm - ReLU6, torchvision's ``Conv2dNormActivation`` (children ``0``, ``1``, ``2``).
+
+    In eval mode the convolution and the BatchNorm run as one convolution (:func:`conv_bn`).
+    """
 
     def __init__(
         self,
@@ -83,6 +110,9 @@ class Conv2dNormActivation(nn.Sequential):
             nn.ReLU6(inplace=True),
         )
         self.out_channels = out_channels
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self[2](conv_bn(self[0], self[1], x))
 
 
 class InvertedResidual(nn.Module):
@@ -109,9 +139,12 @@ class InvertedResidual(nn.Module):
         self.out_channels = oup
 
     def forward(self, x: Tensor) -> Tensor:
-        if self.use_res_connect:
-            return x + self.conv(x)
-        return self.conv(x)
+        *blocks, project, bn = self.conv  # the Conv2dNormActivation blocks, then the linear projection and its BN
+        y = x
+        for block in blocks:
+            y = block(y)
+        y = conv_bn(project, bn, y)
+        return x + y if self.use_res_connect else y
 
 
 class MobileNetV2(nn.Module):

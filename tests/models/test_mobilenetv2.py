@@ -138,6 +138,51 @@ class TestMobileNetV2:
         with torch.no_grad():
             assert net(torch.rand(1, 3, 64, 64, device=device))[0].device.type == device.type
 
+    @staticmethod
+    def _unfolded(net: MobileNetV2, image: torch.Tensor) -> list[torch.Tensor]:
+        """The features with every BatchNorm run as its own module (torch's), for comparison with the fold."""
+        from torch import nn
+
+        from fuseseg.models.mobilenetv2 import Conv2dNormActivation, InvertedResidual
+
+        def run(module: nn.Module, x: torch.Tensor) -> torch.Tensor:
+            if isinstance(module, Conv2dNormActivation):
+                return nn.Sequential.forward(module, x)
+            if isinstance(module, InvertedResidual):
+                y = x
+                for child in module.conv:
+                    y = run(child, y)
+                return x + y if module.use_res_connect else y
+            return module(x)
+
+        x, found = net.normalize(image).contiguous(memory_format=torch.channels_last), {}
+        for i, layer in enumerate(net.features):
+            x = found[i] = run(layer, x)
+        return [found[i] for i in net.return_layers]
+
+    def test_eval_batchnorm_folded_into_the_convolutions(self, randomised_state: Path) -> None:
+        net = MobileNetV2(weights=randomised_state).eval()
+        image = torch.rand(2, 3, 96, 160, requires_grad=True)
+        folded, plain = net(image), self._unfolded(net, image)
+        for a, b in zip(folded, plain):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4 * float(b.detach().abs().max()))
+        # The fold is differentiable: the same gradients reach the image and the BatchNorm parameters.
+        grads = [torch.autograd.grad(sum(f.sum() for f in out), (image, net.features[3].conv[1][1].weight))
+                 for out in (folded, plain)]  # fmt: skip
+        for a, b in zip(*grads):
+            torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-3 * float(b.abs().max()))
+        # In training BatchNorm normalises by the batch and updates its statistics, exactly as without the fold.
+        net.train()
+        trained, reference = MobileNetV2(weights=randomised_state).train(), MobileNetV2(weights=randomised_state)
+        reference.train()
+        with torch.no_grad():
+            out, ref = trained(image), self._unfolded(reference, image)
+        for a, b in zip(out, ref):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+        bn, bn_ref = trained.features[5].conv[3], reference.features[5].conv[3]
+        torch.testing.assert_close(bn.running_mean, bn_ref.running_mean)
+        assert not torch.equal(bn.running_mean, net.features[5].conv[3].running_mean)  # it did update
+
     def test_exceptions(self) -> None:
         net = MobileNetV2()
         with pytest.raises(ValueError, match="too small for MobileNetV2's strides"):
