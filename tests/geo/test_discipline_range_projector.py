@@ -353,11 +353,12 @@ class TestRangeProjector:
 
     @pytest.mark.parametrize("mode", ["beam", "spherical"])
     @pytest.mark.parametrize("layout", ["list", "padded"])
-    def test_feature_batch_equals_references(self, mode: str, layout: str) -> None:
+    @pytest.mark.parametrize("fov_deg", [(-180.0, 180.0), (-45.0, 45.0)], ids=["full-turn", "front"])
+    def test_feature_batch_equals_references(self, mode: str, layout: str, fov_deg: tuple[float, float]) -> None:
         counts = [900, 0, 2500]
         sweeps = [_sweep(n, seed=20 + i) for i, n in enumerate(counts)]
         rows = [np.random.default_rng(i).integers(0, 16, n) for i, n in enumerate(counts)]
-        projector = RangeProjector(16, 128, (-180.0, 180.0), mode=mode, vertical_fov_deg=(-25.0, 3.0))
+        projector = RangeProjector(16, 128, fov_deg, mode=mode, vertical_fov_deg=(-25.0, 3.0))
         if layout == "list":
             image = projector(sweeps, beam_ids=rows)
         else:
@@ -367,14 +368,11 @@ class TestRangeProjector:
                 padded[b, : len(s)], padded_rows[b, : len(s)] = s, r
             image = projector(torch.from_numpy(padded), torch.from_numpy(padded_rows), lengths=counts)
         for sweep, row, part in zip(sweeps, rows, image.unbind(), strict=True):
-            if mode == "beam":
-                expected = _beam_reference(sweep, row, 16, 128, (-180.0, 180.0))
-            else:  # the azimuth winner on spherical rows: the beam rule with rows from the elevation bins
+            if mode == "spherical":  # the azimuth winner on spherical rows: the beam rule, rows from elevation bins
                 xyz = sweep[:, :3].astype(np.float64)
                 elevation = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
-                expected = _beam_reference(sweep, np.floor((3.0 - elevation) / 28.0 * 16).astype(np.int64), 16, 128,
-                                           (-180.0, 180.0))  # fmt: skip
-            expected.assert_equal(part)
+                row = np.floor((3.0 - elevation) / 28.0 * 16).astype(np.int64)
+            _beam_reference(sweep, row, 16, 128, fov_deg).assert_equal(part)
 
     def test_feature_value_maps(self) -> None:
         # Per-point labels onto the image and back: the shown points keep theirs, a point that lost its pixel
