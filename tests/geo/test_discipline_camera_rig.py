@@ -220,12 +220,13 @@ class TestCameraRig:
 
     @pytest.mark.parametrize("batch", [1, 2, 3])
     @pytest.mark.parametrize("yaws", [(0.0,), (0.0, 70.0, 180.0)])
-    def test_cardinality_correspondences(self, batch: int, yaws: tuple[float, ...]) -> None:
-        # Degenerate but legal: a sample without any valid pixel among others gets counts 0 and all-padding rows;
-        # a batch in which no camera sees anything gets M = 0.
+    @pytest.mark.parametrize("empty", [0, -1])
+    def test_cardinality_correspondences(self, batch: int, yaws: tuple[float, ...], empty: int) -> None:
+        # Degenerate but legal: a sample without any valid pixel among others (first or last) gets counts 0 and
+        # all-padding rows, the others are unaffected; a batch in which no camera sees anything gets M = 0.
         rng = np.random.default_rng(batch)
         masks = [rng.random((6, 24)) < 0.5 for _ in range(batch)]
-        masks[-1][:] = False
+        masks[empty][:] = False
         rig = _rig(yaws, tuple(i == 1 for i in range(len(yaws))))
         images = _range_images(masks, seed=batch)
         result = rig.correspondences(images)
@@ -235,8 +236,11 @@ class TestCameraRig:
         assert result.mask.shape == result.depth.shape == (batch, cameras, size)
         assert result.counts.shape == (batch, cameras) and result.counts.dtype == torch.int64
         assert result.visible.shape == (batch, cameras, 6, 24) and result.visible.dtype == torch.bool
-        assert (result.counts[-1] == 0).all() and not result.visible[-1].any()
+        assert (result.counts[empty] == 0).all() and not result.visible[empty].any()
         torch.testing.assert_close(result.mask.sum(-1), result.counts)
+        _assert_matches(
+            result, _reference(_matrices(rig), images.data.numpy(), images.mask.numpy()), (batch, cameras, 6, 24)
+        )
         nothing = rig.correspondences(_range_images([np.zeros((6, 24), bool)] * batch))
         assert nothing.target_xy.shape == (batch, cameras, 0, 2) and (nothing.counts == 0).all()
 

@@ -318,10 +318,11 @@ class TestRigWarp:
         torch.testing.assert_close(warped[keep], torch.from_numpy(expected)[keep], rtol=1e-7, atol=1e-9)
 
     def test_feature_per_camera_source_sizes(self) -> None:
-        # One camera reported at another size: its positions are read in that frame, the others' are unchanged.
-        target_np, source_np, mask_np = _correspondences(1, 3, 30, seed=6)
+        # One camera reported at another size: its positions are read in that frame, the others' are unchanged
+        # (two samples: the sizes follow the cameras, not the flattened pairs).
+        target_np, source_np, mask_np = _correspondences(2, 3, 30, seed=6)
         target, source, mask = _tensors(target_np, source_np, mask_np)
-        features = _tensors(_features(1, 3, 1))[0]
+        features = _tensors(_features(2, 3, 1))[0]
         rig_warp = RigWarp(num_control_points=10)
         field = rig_warp.fit(target, source, mask)
         sizes = {"target_size": (4, 16), "target_frame_size": FRAME}
@@ -335,7 +336,8 @@ class TestRigWarp:
         s = _centres((4, 16)) @ a.T + t
         coefficients = _ramp(2, 1)[0]
         half = coefficients[0] * s[..., 0] / 2 + coefficients[1] * s[..., 1] / 2 + coefficients[2]
-        torch.testing.assert_close(mixed[0, 2, 0], torch.from_numpy(half), rtol=1e-7, atol=1e-9)
+        for b in range(2):
+            torch.testing.assert_close(mixed[b, 2, 0], torch.from_numpy(half), rtol=1e-7, atol=1e-9)
 
     def test_feature_rig_field(self) -> None:
         target_np, source_np, mask_np = _correspondences(2, 3, 30, seed=8)
