@@ -339,6 +339,36 @@ class TestRigWarp:
         for b in range(2):
             torch.testing.assert_close(mixed[b, 2, 0], torch.from_numpy(half), rtol=1e-7, atol=1e-9)
 
+    @pytest.mark.parametrize("option", ["occlusion", "edge_aware"])
+    def test_feature_options_equal_single_camera_fits(self, option: str) -> None:
+        # With positions off the affine map (so that the fit depends on which points it keeps), every pair's field
+        # equals the single-camera warp fitted on that pair alone: depth and a per-camera pixel_scale for
+        # occlusion="drop", the range for sampler="edge_aware".
+        target_np, source_np, mask_np = _correspondences(2, 3, 60, seed=12)
+        rng = np.random.default_rng(13)
+        target, source, mask = _tensors(target_np, source_np + rng.normal(0, 2, source_np.shape), mask_np)
+        depth = torch.from_numpy(rng.choice([5.0, 20.0], mask_np.shape) + rng.uniform(-0.1, 0.1, mask_np.shape))
+        if option == "occlusion":
+            options, extras = {"occlusion": "drop"}, {"depth": depth}
+            scale = torch.tensor([[0.5, 1.0, 2.0], [1.0, 1.5, 0.7]], dtype=torch.float64)
+        else:
+            options, extras = {"sampler": "edge_aware"}, {"target_range": depth}
+            scale = torch.ones(2, 3, dtype=torch.float64)
+        field = RigWarp(num_control_points=10, **options).fit(target, source, mask, pixel_scale=scale, **extras)
+        plain = RigWarp(num_control_points=10).fit(target, source, mask)
+        query = torch.rand(2, 9, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(2)) * 8
+        assert float((field.camera(0)(query) - plain.camera(0)(query)).abs().max()) > 0.1  # the option matters
+        for b in range(2):
+            for k in range(3):
+                m = mask[b, k]
+                alone = SplineWarp(10, **options).fit(
+                    target[b, k][m][None],
+                    source[b, k][m][None],
+                    pixel_scale=float(scale[b, k]),
+                    **{name: value[b, k][m][None] for name, value in extras.items()},
+                )
+                torch.testing.assert_close(field.camera(k)(query)[b], alone(query[b : b + 1])[0], rtol=1e-9, atol=1e-9)
+
     def test_feature_rig_field(self) -> None:
         target_np, source_np, mask_np = _correspondences(2, 3, 30, seed=8)
         target, source, mask = _tensors(target_np, source_np, mask_np)
