@@ -26,7 +26,14 @@ import torch
 from torch import nn
 
 from fuseseg.config import WARP_KEYS, Config, ModelConfig
-from fuseseg.engine.tensorfile import TensorFileError, UnsafeFileError, load_tensor_file, save_tensor_file
+from fuseseg.engine.tensorfile import (
+    ForeignFileError,
+    TensorFileError,
+    UnreadableFileError,
+    UnsafeFileError,
+    load_tensor_file,
+    save_tensor_file,
+)
 
 __all__ = [
     "FORMAT",
@@ -146,15 +153,15 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         if _read_legacy(path) is not None:
             raise CheckpointError(_legacy_message(path)) from None
         raise CheckpointError(f"refused checkpoint: {error}") from None
+    except ForeignFileError:
+        if _read_legacy(path) is not None:
+            raise CheckpointError(_legacy_message(path)) from None
+        raise CheckpointError(f"{path} is not a fuseseg checkpoint (expected format {FORMAT!r})") from None
+    except UnreadableFileError as error:
+        raise CheckpointError(
+            f"{error}. Use an earlier checkpoint (writes are atomic, so last.pt of a run is never half-written)"
+        ) from None
     except TensorFileError as error:
-        if "not a fuseseg tensor file" in str(error):
-            if _read_legacy(path) is not None:
-                raise CheckpointError(_legacy_message(path)) from None
-            raise CheckpointError(f"{path} is not a fuseseg checkpoint (expected format {FORMAT!r})") from None
-        if "truncated or corrupt" in str(error):
-            raise CheckpointError(
-                f"{error}. Use an earlier checkpoint (writes are atomic, so last.pt of a run is never half-written)"
-            ) from None
         raise CheckpointError(str(error)) from None
     if not isinstance(data, dict):
         raise CheckpointError(f"{path} is not a fuseseg checkpoint (its payload is not a mapping)")

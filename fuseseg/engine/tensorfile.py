@@ -32,7 +32,9 @@ from fuseseg.engine.atomic import write_with
 
 __all__ = [
     "CONTAINER",
+    "ForeignFileError",
     "TensorFileError",
+    "UnreadableFileError",
     "UnsafeFileError",
     "decode",
     "encode",
@@ -51,6 +53,14 @@ class TensorFileError(ValueError):
 
 class UnsafeFileError(TensorFileError):
     """A file holds Python objects beyond tensors (loading it could run code); it was not loaded."""
+
+
+class UnreadableFileError(TensorFileError):
+    """``torch.load`` cannot read a file at all: it is truncated or corrupt."""
+
+
+class ForeignFileError(TensorFileError):
+    """A file that ``torch.load`` reads but that is not a fuseseg tensor file (another container or none)."""
 
 
 # ------------------------------------------------------------------------------------------------ encoding
@@ -154,7 +164,9 @@ def load_tensor_file(path: str | Path, kind: str | tuple[str, ...], map_location
     Raises:
         FileNotFoundError: ``path`` does not exist.
         UnsafeFileError: the file refers to Python objects beyond tensors (nothing of it was run).
-        TensorFileError: it is truncated or damaged, fails its checksum, or is not a tensor file of ``kind``.
+        UnreadableFileError: it is truncated or corrupt (``torch.load`` cannot read it).
+        ForeignFileError: ``torch.load`` reads it, but it is not a fuseseg tensor file.
+        TensorFileError: it is damaged, fails its checksum, or is a tensor file of another ``kind``.
     """
     path = Path(path)
     kinds = (kind,) if isinstance(kind, str) else kind
@@ -172,13 +184,13 @@ def load_tensor_file(path: str | Path, kind: str | tuple[str, ...], map_location
                 f"{path} holds Python objects beyond tensors ({shown or 'see torch.load'}): loading it could run "
                 "code, so it was not loaded (nothing of it ran)"
             ) from None
-        raise TensorFileError(f"cannot read {path} ({size} bytes): it is truncated or corrupt ({error})") from None
+        raise UnreadableFileError(f"cannot read {path} ({size} bytes): it is truncated or corrupt ({error})") from None
     except Exception as error:  # torch raises RuntimeError / EOFError / ValueError for damaged files
         text = str(error).splitlines()[0] if str(error) else type(error).__name__
-        raise TensorFileError(f"cannot read {path} ({size} bytes): it is truncated or corrupt ({text})") from None
+        raise UnreadableFileError(f"cannot read {path} ({size} bytes): it is truncated or corrupt ({text})") from None
     if not isinstance(record, dict) or record.get("format") != CONTAINER:
         tag = record.get("format") if isinstance(record, dict) else None
-        raise TensorFileError(f"{path} is not a fuseseg tensor file (format {tag!r}, expected {CONTAINER!r})")
+        raise ForeignFileError(f"{path} is not a fuseseg tensor file (format {tag!r}, expected {CONTAINER!r})")
     if record.get("kind") not in kinds:
         raise TensorFileError(f"{path} holds a {record.get('kind')!r}, expected {' or '.join(map(repr, kinds))}")
     meta, tensors = record.get("meta"), record.get("tensors")
