@@ -54,6 +54,9 @@ def main() -> None:
     parser.add_argument("--margin", type=int, default=0, help="rgb_crop_margin of both arms (image pixels)")
     parser.add_argument("--quick", action="store_true", help="tiny smoke run of the whole pipeline")
     parser.add_argument("--out", type=Path, default=ROOT / "experiments" / "rgb_crop.md")
+    parser.add_argument(
+        "--evaluate-only", action="store_true", help="evaluate the runs' latest checkpoints (last.pt) without training"
+    )
     args = parser.parse_args()
     started = time.perf_counter()
     seeds = [int(s) for s in args.seeds.split(",")]
@@ -86,8 +89,9 @@ def main() -> None:
             sets = [*common, f"seed={seed}", "model.variant=fuseseg", f"model.rgb_crop={value}"]
             sets.append(f"train.out_dir={work / 'runs' / name}")
             jobs.append((name, fuseseg_cmd("train", "--config", "miniature", *[a for s in sets for a in ("--set", s)])))
-    log(f"{len(jobs)} training runs, {args.parallel} at a time")
-    run_parallel(jobs, args.parallel, work / "logs")
+    if not args.evaluate_only:
+        log(f"{len(jobs)} training runs, {args.parallel} at a time")
+        run_parallel(jobs, args.parallel, work / "logs")
 
     # results[arm][seed]: "off" / "on" as trained; "off_test_crop": the crop-off checkpoint run with the crop.
     results: dict[str, dict[int, Any]] = {"off": {}, "on": {}, "off_test_crop": {}}
@@ -103,7 +107,8 @@ def main() -> None:
     command = "nice -n 15 .venv/bin/python experiments/run_rgb_crop.py" + "".join(
         f" --{k} {v}"
         for k, v in (("seeds", args.seeds if args.seeds != "0,1,2" else None), ("steps", args.steps),
-                     ("margin", args.margin if args.margin else None))
+                     ("margin", args.margin if args.margin else None),
+                     ("evaluate-only", "" if args.evaluate_only else None))
         if v is not None
     )  # fmt: skip
     report, summary = write_report(command, cfg, seeds, results, wall, args.margin)
@@ -153,16 +158,25 @@ def write_report(
             "this table is for.",
             "",
         ]
+    steps = sorted({r["step"] for arm in results.values() for r in arm.values()})
+    if steps != [cfg.train.steps]:
+        lines += [
+            f"**Stopped early**: the trainings were stopped at their last checkpoint (steps {steps} of "
+            f"{cfg.train.steps}; column `step`) because the shared CPU could not finish them in time; both arms of a "
+            "seed are compared at the step given.",
+            "",
+        ]
     lines += [
         "## Per seed",
         "",
-        "| arm | seed | car | ped | cyc | avg |",
-        "|---|---|---|---|---|---|",
+        "| arm | seed | step | car | ped | cyc | avg |",
+        "|---|---|---|---|---|---|---|",
     ]
     rows = {arm: {s: iou_row(results[arm][s]["all"]) for s in seeds} for arm in results}
     for arm in results:
         for s in seeds:
-            lines.append(f"| {labels[arm]} | {s} | " + " | ".join(f"{v:.1f}" for v in rows[arm][s]) + " |")
+            cells = " | ".join(f"{v:.1f}" for v in rows[arm][s])
+            lines.append(f"| {labels[arm]} | {s} | {results[arm][s]['step']} | {cells} |")
     lines += ["", "## Mean ± std over the seeds, and the paired difference", "",
               "| | car | ped | cyc | avg |", "|---|---|---|---|---|"]  # fmt: skip
     summary: dict[str, Any] = {}
