@@ -276,13 +276,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     overrides = list(args.overrides) + ([f"train.out_dir={args.out_dir}"] if args.out_dir else [])
     cfg = load_config(args.config, overrides)
+    checkpoint = None  # read once: for the configuration here, for the weights and state by the trainer
     if args.resume and args.config is None:  # no --config: resume with the run's own configuration, --set on top
         from fuseseg.engine.checkpoint import load_checkpoint
 
         last = Path(cfg.train.out_dir) / "last.pt" if args.resume == "last" else Path(args.resume)
         if last.is_file():
-            stored = load_checkpoint(last)["config"]
-            cfg = load_config(None, [f"train.out_dir={cfg.train.out_dir}", *overrides], base=stored)
+            checkpoint = load_checkpoint(last)
+            cfg = load_config(None, [f"train.out_dir={cfg.train.out_dir}", *overrides], base=checkpoint["config"])
     if args.print_config:
         print(dump_yaml(cfg), end="")
         return 0
@@ -295,7 +296,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 raise FileNotFoundError(f"--resume: no checkpoint {Path(cfg.train.out_dir) / 'last.pt'}")
         elif args.resume:
             resume = Path(args.resume)
-        trainer = Trainer(cfg, world, resume, overwrite=args.overwrite, allow_changed=args.allow_changed)
+        trainer = Trainer(
+            cfg, world, resume, overwrite=args.overwrite, allow_changed=args.allow_changed, checkpoint=checkpoint
+        )
         if world.is_main:
             where = f"{world.world_size} processes" if world.distributed else str(world.device)
             start = f" from step {trainer.step}" if resume else ""

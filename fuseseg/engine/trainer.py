@@ -179,6 +179,8 @@ class Trainer:
         overwrite: replace the run in ``out_dir`` (its checkpoints and logs are deleted).
         allow_changed: resume although training keys differ from the checkpoint's (recorded; see the module
             docstring).
+        checkpoint: ``resume``'s checkpoint as :func:`~fuseseg.engine.checkpoint.load_checkpoint` returned it,
+            when the caller has read it already (the CLI reads it for its configuration): it is not read twice.
 
     Raises:
         RunFolderError: ``out_dir`` holds a run and neither ``resume`` nor ``overwrite`` is set, or another
@@ -195,6 +197,7 @@ class Trainer:
         *,
         overwrite: bool = False,
         allow_changed: bool = False,
+        checkpoint: dict[str, Any] | None = None,
     ) -> None:
         self.cfg = cfg
         self.world = world or World()
@@ -204,13 +207,13 @@ class Trainer:
         self._lock = RunLock(self.out_dir)
         self._take_folder(bool(resume), overwrite)
         try:
-            self._set_up(resume)
+            self._set_up(resume, checkpoint)
         except BaseException:
             self.close()  # nothing was trained: the folder is free again at once
             raise
 
     # ------------------------------------------------------------------------------------------------ set-up
-    def _set_up(self, resume: Path | bool | None) -> None:
+    def _set_up(self, resume: Path | bool | None, checkpoint: dict[str, Any] | None) -> None:
         cfg = self.cfg
         if cfg.train.batch_size % self.world.world_size:
             raise ValueError(
@@ -266,7 +269,7 @@ class Trainer:
         self._interrupts = 0
         self.last_checkpoint: Path | None = None
         if resume:
-            self._resume(self.out_dir / "last.pt" if resume is True else Path(resume))
+            self._resume(self.out_dir / "last.pt" if resume is True else Path(resume), checkpoint)
 
     def _take_folder(self, resume: bool, overwrite: bool) -> None:
         """The guard and the lock (rank 0 locks; every rank stops if it could not)."""
@@ -317,9 +320,9 @@ class Trainer:
             return torch.optim.SGD(params, lr=o.lr, momentum=o.momentum, weight_decay=o.weight_decay)
         return torch.optim.AdamW(params, lr=o.lr, betas=tuple(o.betas), weight_decay=o.weight_decay)  # type: ignore[arg-type]
 
-    def _resume(self, path: Path) -> None:
+    def _resume(self, path: Path, ckpt: dict[str, Any] | None = None) -> None:
         # On the CPU: the RNG states must stay there; load_state_dict moves weights and optimiser state to the model.
-        ckpt = load_checkpoint(path, map_location="cpu")
+        ckpt = load_checkpoint(path, map_location="cpu") if ckpt is None else ckpt
         check_compatible(ckpt, self.cfg, path)
         for key in ("optimizer", "scheduler", "step", "epoch", "batch_in_epoch", "rng"):
             if key not in ckpt:
