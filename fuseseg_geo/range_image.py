@@ -401,7 +401,8 @@ class RangeProjector:
         """Indices of the points that can fall into a field of view narrower than a half turn, in order: a
         cheap, conservative test in the points' own precision (a margin of 1e-3 rad around the field of view,
         far beyond float32 rounding), before the float64 projection decides. ``None`` for wider fields of view.
-        Non-finite and zero points are left out here; they get no pixel anyway."""
+        Non-finite points are left out here (they get no pixel anyway); points on the z axis are kept, since
+        their azimuth is a convention of atan2."""
         low, high = (math.radians(v) for v in self.fov_deg)
         half = (high - low) / 2 + 1e-3
         if half >= math.pi / 2 - 1e-2:
@@ -413,6 +414,7 @@ class RangeProjector:
         forward = x * cos_mid + y * sin_mid if sin_mid else x * cos_mid
         across = y * cos_mid - x * sin_mid if sin_mid else y * cos_mid
         keep = (forward > 0) & (across.abs() <= forward * math.tan(half))
+        keep |= (x == 0) & (y == 0)  # on the z axis: atan2 gives the azimuth 0 (or 180 deg for x = -0.0)
         return torch.nonzero(keep).squeeze(1)
 
     def _project_each(self, sweeps: list[Tensor], beam_ids: list[Tensor] | None) -> RangeImage:

@@ -269,12 +269,6 @@ class TestRangeProjector:
         else:
             assert none.pixel.tolist() == [[18, 256]] and int(none.mask.sum()) == 1  # floor((2 + 5.71) / 27 * 64)
 
-    @pytest.mark.xfail(
-        strict=True,
-        reason="a point on the z axis (x = y = 0, range > 0) has the azimuth atan2(0, 0) = 0 and gets its pixel with "
-        "a field of view of a half turn or more, but none with a narrower one: the conservative pre-test of the field "
-        "of view requires x * cos(mid) + y * sin(mid) > 0, which is 0 there",
-    )
     def test_feature_points_on_the_z_axis(self) -> None:
         # Not finite or zero range are the only points without a pixel (module docstring): whatever the field of
         # view, as long as it holds azimuth 0.
