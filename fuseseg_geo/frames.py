@@ -90,11 +90,19 @@ def visibility_mask(
     height, width = check_size(frame_size, "frame_size")
     batch, num, _ = target_xy.shape
     valid = check_mask(mask, "mask", (batch, num), target_xy.device)
-    x, y = target_xy.detach().unbind(-1)
+    positions = target_xy.detach()
+    if positions.dtype in (torch.float16, torch.bfloat16):  # exactly, so that W and H compare unrounded
+        positions = positions.float()
+    x, y = positions.unbind(-1)
     # NaN fails every comparison, so it is outside too.
     inside = valid & (x >= 0) & (x < width) & (y >= 0) & (y < height)
     # Positions that are not used go to an extra bin past the frame, so one scatter of a constant marks the rest.
-    cells = torch.where(inside, y.floor() * width + x.floor(), float(height * width)).to(torch.int64)
+    # The linear index is formed in int64: in the positions' dtype it would round (bfloat16, float32 past 2^24
+    # pixels) or overflow (float16).
+    zero = torch.zeros((), dtype=x.dtype, device=x.device)
+    col = torch.where(inside, x, zero).floor().to(torch.int64)
+    row = torch.where(inside, y, zero).floor().to(torch.int64)
+    cells = torch.where(inside, row * width + col, height * width)
     hit = torch.zeros(batch, height * width + 1, dtype=torch.uint8, device=target_xy.device)
     hit.scatter_(1, cells, 1)
     hit = hit[:, :-1].view(batch, 1, height, width)

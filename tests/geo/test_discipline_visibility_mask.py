@@ -157,12 +157,6 @@ class TestVisibilityMask:
         np.testing.assert_array_equal(out.numpy(), expected)
         assert 0.2 < out.float().mean() < 1.0  # the LiDAR covers the lower part of the image only
 
-    @pytest.mark.xfail(
-        strict=True,
-        reason="visibility_mask forms the linear pixel index floor(y) * W + floor(x) in the positions' dtype: "
-        "in bfloat16 it is rounded to 8 bits (wrong pixels), in float16 it overflows past 65504 (inf, then an "
-        "out-of-bounds index in scatter_) for frames such as 375 x 1242; float32 has the same limit at H * W >= 2^24",
-    )
     @pytest.mark.parametrize("low", [torch.float16, torch.bfloat16], ids=["float16", "bfloat16"])
     def test_feature_low_precision_positions(self, low: torch.dtype) -> None:
         xy, mask = _positions(2, 200, (375, 1242), seed=5)
@@ -171,11 +165,6 @@ class TestVisibilityMask:
         expected = _reference(xy.double().numpy(), mask.numpy(), (375, 1242), (375, 1242))
         np.testing.assert_array_equal(out.numpy(), expected)
 
-    @pytest.mark.xfail(
-        strict=True,
-        reason="the same linear index in float32 is not exact past 2^24 pixels: in a 4096 x 8192 frame the position "
-        "(4097.5, 4095.5) lands one column left, in (4095, 4096)",
-    )
     def test_feature_float32_large_frame(self) -> None:
         out = visibility_mask(torch.tensor([[[4097.5, 4095.5]]]), (4096, 8192), (4096, 8192))
         assert torch.nonzero(out).tolist() == [[0, 4095, 4097]]
