@@ -79,13 +79,15 @@ def read_point_cloud(path: str | Path) -> dict[str, np.ndarray]:
 
 
 def _read_float_rows(path: Path, fields: tuple[str, ...]) -> dict[str, np.ndarray]:
-    raw = np.fromfile(path, dtype="<f4")
-    if raw.size % len(fields):
+    # Checked on the file's size, not on the array: np.fromfile drops a trailing partial float32 without a word.
+    record = 4 * len(fields)
+    size = path.stat().st_size
+    if size % record:
         raise ValueError(
-            f"{path}: {raw.size * 4} bytes are not whole rows of {len(fields)} float32 ({', '.join(fields)}); "
-            "the file is truncated or not in this format"
+            f"{path}: {size} bytes is not a multiple of {record}, so not whole rows of {len(fields)} float32 "
+            f"({', '.join(fields)}) of {record} bytes each; the file is truncated or not in this format"
         )
-    rows = raw.reshape(-1, len(fields))
+    rows = np.fromfile(path, dtype="<f4").reshape(-1, len(fields))
     return {field: rows[:, i].copy() for i, field in enumerate(fields)}
 
 

@@ -203,11 +203,6 @@ class TestReadPointCloud:
         with pytest.raises(ValueError, match=f"{name.replace('.', '[.]')}: .*{match}"):
             read_point_cloud(path)
 
-    @pytest.mark.xfail(
-        strict=True,
-        reason="_read_float_rows reads with np.fromfile, which drops a trailing partial float32: a .bin / .pcd.bin "
-        "whose size is not a multiple of 4 bytes is read without error",
-    )
     @pytest.mark.parametrize(("name", "size"), [("odd.bin", 17), ("odd.pcd.bin", 22)])
     def test_exception_partial_float(self, name: str, size: int, tmp_path: Path) -> None:
         (tmp_path / name).write_bytes(b"\x00" * size)
@@ -235,6 +230,14 @@ class TestReadPointCloud:
         path = tmp_path / "u8.pcd"
         path.write_bytes(f"FIELDS v\nSIZE 8\nTYPE U\nPOINTS 2\nDATA ascii\n{2**63 + 5}\n{2**64 - 1}\n".encode())
         assert read_point_cloud(path)["v"].tolist() == [2**63 + 5, 2**64 - 1]
+
+    @pytest.mark.parametrize(("name", "size", "record"), [("odd.bin", 20, 16), ("odd.pcd.bin", 24, 20)])
+    def test_exception_partial_row_names_size_and_record(
+        self, name: str, size: int, record: int, tmp_path: Path
+    ) -> None:
+        (tmp_path / name).write_bytes(b"\x00" * size)  # whole float32, but not whole rows
+        with pytest.raises(ValueError, match=rf"{name.replace('.', '[.]')}: {size} bytes .* multiple of {record}"):
+            read_point_cloud(tmp_path / name)
 
     def test_exception_missing(self, tmp_path: Path) -> None:
         for name in ("absent.bin", "absent.pcd.bin", "absent.pcd"):
