@@ -46,10 +46,14 @@ the bounding box of the image positions the warp samples at the visible range fe
 receptive field, its origin aligned to the branch's total stride (32) so that the crop's feature maps are sub-grids
 of the full image's. The cropped features are zero-padded back onto the full feature grid before the warp (after
 the squeeze, where the maps are small), so the warp and its frame conventions are exactly the uncropped ones; the
-only difference is MobileNetV2's zero padding at the crop border. On KITTI frame 000001 (margin 64, crop rows
-32-375) it leaves ``features[6]`` unchanged, changes ``features[13]`` by 0.2 % (mean at visible pixels) but
-``features[18]``, whose receptive field exceeds the image, by about 7 % (``tests/models/test_rgb_crop.py``).
-Reading the box needs one host sync (four numbers, at the model's
+only difference is MobileNetV2's zero padding at the crop border. On the bundled KITTI frames 000000 and 000001
+(margin 64: rows 32-370 and 32-375 of the images, all columns) it leaves ``features[6]`` unchanged, changes
+``features[13]`` by 0.2-0.4 % (mean absolute difference over mean magnitude at the visible pixels, BatchNorm
+calibrated to O(1) features) and ``features[18]``, whose receptive field exceeds the image, by 9-11 %; the logits
+move by 0.6-0.8 % and the arg-max class of 0.5 % of the visible pixels changes (``tests/models/test_rgb_crop.py``
+holds the features to 1 % and 20 %). A tighter ``rgb_crop_margin`` keeps fewer rows but leaves those bounds: 32
+(rows 64-) changes ``features[13]`` by 1.6-3.0 % and ``features[18]`` by 17-21 %, 0 (rows 96-) by 7-10 % and
+28-32 % (1.5-1.6 % of the arg-max classes). Reading the box needs one host sync (four numbers, at the model's
 edge). A batch with nothing visible, or whose positions reach the whole image, runs uncropped; so does the export
 graph (its shapes are static: an exported ``rgb_crop=True`` model computes what the uncropped one does). The
 switch is off by default: turning it on by default needs the segmentation tables rerun with it (seeds' paired

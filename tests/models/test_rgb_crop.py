@@ -51,6 +51,32 @@ def test_crop_is_stride_aligned_and_covers_what_the_warp_reads(kitti_batch: dict
         assert float(x.min()) - RGB_CROP_MARGIN >= left or left == 0, layer
 
 
+def test_margin_widens_the_box_by_whole_strides(kitti_batch: dict) -> None:
+    boxes = {m: _box(_model(rgb_crop=True, rgb_crop_margin=m), kitti_batch) for m in (0, 32, 64, 200)}
+    field = _model().fit(kitti_batch)
+    tops = []  # the highest image row the warp samples at a visible pixel, over the three fused levels
+    for width_stride in (4, 8, 16):
+        level = (64, 512 // width_stride)
+        seen = SplineWarp.visibility(kitti_batch["corr_range_xy"], level, RANGE, kitti_batch["corr_mask"])[0]
+        tops.append(float(field.level_positions(level, RANGE)[0][seen.flatten()][:, 1].min()))
+    y_top = min(tops)
+    for margin, box in boxes.items():
+        if margin == 200:
+            assert box is None  # the margin reaches the whole image
+            continue
+        assert box is not None
+        top = box[0]
+        # The origin is the stride-32 row at or above the highest position less the margin, never lower.
+        assert top % 32 == 0 and top <= max(0.0, y_top - margin) < top + 32 + 1e-6, (margin, top, y_top)
+    assert boxes[0][0] >= boxes[32][0] >= boxes[64][0]
+
+
+@pytest.mark.parametrize("margin", [-1, 1.5, True, "64"])
+def test_margin_must_be_a_non_negative_int(margin: object) -> None:
+    with pytest.raises(ValueError, match="rgb_crop_margin must be an int >= 0"):
+        _model(rgb_crop=True, rgb_crop_margin=margin)
+
+
 def test_crop_off_or_whole_image_gives_no_crop(kitti_batch: dict) -> None:
     assert _box(_model(), kitti_batch) is None  # the switch is off by default
     # Correspondences that reach the whole image: a 64 x 64 range frame onto a 64 x 64 image, one to one.
