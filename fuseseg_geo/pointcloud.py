@@ -98,7 +98,7 @@ def _read_pcd(path: Path) -> dict[str, np.ndarray]:
     num = header["points"]
     kind = header["data"]
     if kind == "ascii":
-        columns = _pcd_ascii(blob[body_start:], path, dtypes, counts, num)
+        columns = _pcd_ascii(blob[body_start:], path, fields, dtypes, counts, num)
     elif kind == "binary":
         record = np.dtype([(f"f{i}", d, (c,)) for i, (d, c) in enumerate(zip(dtypes, counts))])
         need = record.itemsize * num
@@ -193,7 +193,9 @@ def _pcd_header(blob: bytes, path: Path) -> tuple[dict, int]:
     return header, position
 
 
-def _pcd_ascii(body: bytes, path: Path, dtypes: list[str], counts: list[int], num: int) -> list[np.ndarray]:
+def _pcd_ascii(
+    body: bytes, path: Path, fields: list[str], dtypes: list[str], counts: list[int], num: int
+) -> list[np.ndarray]:
     tokens = body.split()
     width = sum(counts)
     if len(tokens) < width * num:
@@ -203,12 +205,33 @@ def _pcd_ascii(body: bytes, path: Path, dtypes: list[str], counts: list[int], nu
         )
     table = np.array(tokens[: width * num], dtype=object).reshape(num, width)
     columns, start = [], 0
-    for dtype, count in zip(dtypes, counts):
+    for field, dtype, count in zip(fields, dtypes, counts):
         text = table[:, start : start + count].astype(str)
         try:
-            # Integers are parsed as integers: a float round trip would round 64-bit values.
-            columns.append(text.astype(np.float64 if dtype[1] == "f" else np.int64).astype(dtype))
+            column = text.astype(np.float64) if dtype[1] == "f" else _parse_integers(text, dtype)
         except ValueError:
-            raise ValueError(f"{path}: PCD ascii body holds a value that is not a number of type {dtype}") from None
+            raise ValueError(
+                f"{path}: PCD ascii body holds a value of field {field!r} that is not a number of type "
+                f"{np.dtype(dtype).name}"
+            ) from None
+        if dtype[1] != "f" and column.size:
+            # The cast to the field's type would wrap an out-of-range value silently (-1 -> 255 in U 1).
+            info = np.iinfo(dtype)
+            outside = ((column < info.min) | (column > info.max)).astype(bool)
+            if outside.any():
+                raise ValueError(
+                    f"{path}: PCD ascii value {column[outside].flat[0]} of field {field!r} is out of the range of "
+                    f"its type {np.dtype(dtype).name}, [{info.min}, {info.max}]"
+                )
+        columns.append(column.astype(dtype))
         start += count
     return columns
+
+
+def _parse_integers(text: np.ndarray, dtype: str) -> np.ndarray:
+    """Integer text as integers (a float round trip would round 64-bit values): uint64 for unsigned fields (U 8
+    values >= 2^63 do not fit int64), int64 for signed ones, Python ints where a value fits neither."""
+    try:
+        return text.astype(np.uint64 if np.dtype(dtype).kind == "u" else np.int64)
+    except OverflowError:  # negative for uint64, or beyond 64 bits: left to the range check, value by value
+        return np.array([int(token) for token in text.ravel()], dtype=object).reshape(text.shape)

@@ -209,11 +209,6 @@ class TestReadPointCloud:
         with pytest.raises(ValueError, match=name.replace(".", "[.]")):
             read_point_cloud(tmp_path / name)
 
-    @pytest.mark.xfail(
-        strict=True,
-        reason="_pcd_ascii parses integer fields as int64 and casts to the field's type unchecked: a value out of "
-        "its range wraps silently (-1 -> 255 in U 1, 300 -> 44, 200 -> -56 in I 1)",
-    )
     @pytest.mark.parametrize(("kind", "value"), [("U", "-1"), ("U", "300"), ("I", "200")])
     def test_exception_ascii_integer_out_of_range(self, kind: str, value: str, tmp_path: Path) -> None:
         path = tmp_path / "range.pcd"
@@ -221,15 +216,35 @@ class TestReadPointCloud:
         with pytest.raises(ValueError, match="range[.]pcd"):
             read_point_cloud(path)
 
-    @pytest.mark.xfail(
-        strict=True,
-        raises=OverflowError,
-        reason="_pcd_ascii parses U 8 fields through int64: a legal value >= 2^63 raises a bare OverflowError",
-    )
     def test_feature_ascii_uint64_above_int64(self, tmp_path: Path) -> None:
         path = tmp_path / "u8.pcd"
         path.write_bytes(f"FIELDS v\nSIZE 8\nTYPE U\nPOINTS 2\nDATA ascii\n{2**63 + 5}\n{2**64 - 1}\n".encode())
         assert read_point_cloud(path)["v"].tolist() == [2**63 + 5, 2**64 - 1]
+
+    @pytest.mark.parametrize(
+        ("kind", "size", "values", "bad", "low", "high"),
+        [
+            ("U", 1, ["0", "255", "-1"], -1, 0, 255),
+            ("I", 2, ["-32768", "32768", "5"], 32768, -32768, 32767),
+            ("U", 8, [str(2**64 - 1), str(2**64)], 2**64, 0, 2**64 - 1),
+            ("I", 8, [str(-(2**63)), str(-(2**63) - 1)], -(2**63) - 1, -(2**63), 2**63 - 1),
+        ],
+    )
+    def test_exception_ascii_integer_out_of_range_names_field_value_and_range(
+        self, kind: str, size: int, values: list[str], bad: int, low: int, high: int, tmp_path: Path
+    ) -> None:
+        # in the second field, after a legal first one: the message names the field, the value and the range
+        path = tmp_path / "range.pcd"
+        body = "".join(f"1 {v}\n" for v in values)
+        header = f"FIELDS x ring\nSIZE 4 {size}\nTYPE F {kind}\nPOINTS {len(values)}\nDATA ascii\n"
+        path.write_bytes((header + body).encode())
+        with pytest.raises(ValueError, match=rf"range[.]pcd: .*value {bad} of field 'ring' .*\[{low}, {high}\]"):
+            read_point_cloud(path)
+        # the same values inside the range are read exactly (as Python ints: no float round trip)
+        legal = [v for v in values if low <= int(v) <= high]
+        path.write_bytes((header.replace(f"POINTS {len(values)}", f"POINTS {len(legal)}")
+                          + "".join(f"1 {v}\n" for v in legal)).encode())  # fmt: skip
+        assert read_point_cloud(path)["ring"].tolist() == [int(v) for v in legal]
 
     @pytest.mark.parametrize(("name", "size", "record"), [("odd.bin", 20, 16), ("odd.pcd.bin", 24, 20)])
     def test_exception_partial_row_names_size_and_record(
