@@ -1,6 +1,6 @@
 """torch.compile (inductor, fullgraph, dynamic shapes) of fit + three-level warp against eager, on CPU, in one run.
 
-    OMP_NUM_THREADS=1 python -m pytest benchmarks/test_bench_compile.py --benchmark-enable --benchmark-only
+    python -m pytest benchmarks/test_bench_compile.py --benchmark-enable --benchmark-only
 
 The real KITTI frame 000000 replicated to B = 8, N = 48, the paper's warp: fit (farthest point sampling + spline
 solve) and the three FuseSeg levels (64 x 128 / 64 / 32 from MobileNetV2 maps of 32 / 96 / 1280 channels).
@@ -43,6 +43,8 @@ def _inputs() -> tuple[torch.Tensor, ...]:
 
 INPUTS = _inputs()
 WARP = SplineWarp(48)
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # see conftest.py: compiled and eager on one thread
 
 
 def fit_and_warp(target, source, mask, *features):

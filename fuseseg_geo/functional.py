@@ -78,31 +78,47 @@ def warp_image_polyharmonic(
     return _sample_at_positions(image, positions, output_size, source_frame, field.valid)
 
 
+def _sample_scaled(image: Tensor, grid: Tensor, scale: Tensor) -> Tensor:
+    """``grid_sample`` (bilinear, border, ``align_corners=False``) times ``scale`` ``(B, 1, H', W')``.
+
+    In place on the samples: ``grid_sample``'s backward does not need its output, and a fresh ``(B, C, H', W')``
+    product costs a full pass of memory traffic on CPU.
+    """
+    sampled = F.grid_sample(image, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    return sampled.mul_(scale)
+
+
 @torch.library.custom_op("fuseseg_geo::grid_sample_bilinear_border", mutates_args=())
-def _grid_sample_op(image: Tensor, grid: Tensor) -> Tensor:
-    """``grid_sample`` (bilinear, border, ``align_corners=False``) as an opaque op for ``torch.compile``: inductor
-    decomposes ``grid_sample`` on CPU into gathers that run several times slower than ATen's kernel on wide
-    feature maps (1280 channels), so a compiled graph calls the kernel instead. Exported graphs keep the plain op."""
-    return F.grid_sample(image, grid, mode="bilinear", padding_mode="border", align_corners=False)
+def _grid_sample_op(image: Tensor, grid: Tensor, scale: Tensor) -> Tensor:
+    """:func:`_sample_scaled` as an opaque op for ``torch.compile``: inductor decomposes ``grid_sample`` on CPU into
+    gathers that run several times slower than ATen's kernel on wide feature maps (1280 channels), and it fuses the
+    scaling with the comparisons that build ``scale``, recomputing them for every channel (1.4x the eager pass),
+    so a compiled graph calls the eager kernels instead. Exported graphs keep the plain ops."""
+    return _sample_scaled(image, grid, scale)
 
 
 @_grid_sample_op.register_fake
-def _(image: Tensor, grid: Tensor) -> Tensor:
+def _(image: Tensor, grid: Tensor, scale: Tensor) -> Tensor:
     return image.new_empty(image.shape[0], image.shape[1], grid.shape[1], grid.shape[2])
 
 
-def _grid_sample_setup(ctx: object, inputs: tuple[Tensor, Tensor], output: Tensor) -> None:
+def _grid_sample_setup(ctx: object, inputs: tuple[Tensor, Tensor, Tensor], output: Tensor) -> None:
     ctx.save_for_backward(*inputs)  # type: ignore[attr-defined]
 
 
-def _grid_sample_backward(ctx: object, grad: Tensor) -> tuple[Tensor | None, Tensor | None]:
-    image, grid = ctx.saved_tensors  # type: ignore[attr-defined]
+def _grid_sample_backward(ctx: object, grad: Tensor) -> tuple[Tensor | None, Tensor | None, Tensor | None]:
+    image, grid, scale = ctx.saved_tensors  # type: ignore[attr-defined]
     needs = ctx.needs_input_grad  # type: ignore[attr-defined]
-    # interpolation 0 = bilinear, padding 1 = border, as the forward
-    grad_image, grad_grid = torch.ops.aten.grid_sampler_2d_backward(
-        grad.contiguous(), image, grid, 0, 1, False, [bool(needs[0]), bool(needs[1])]
-    )
-    return (grad_image if needs[0] else None), (grad_grid if needs[1] else None)
+    grad_image = grad_grid = grad_scale = None
+    if needs[0] or needs[1]:
+        # interpolation 0 = bilinear, padding 1 = border, as the forward
+        grad_image, grad_grid = torch.ops.aten.grid_sampler_2d_backward(
+            (grad * scale).contiguous(), image, grid, 0, 1, False, [bool(needs[0]), bool(needs[1])]
+        )
+    if needs[2]:
+        sampled = F.grid_sample(image, grid, mode="bilinear", padding_mode="border", align_corners=False)
+        grad_scale = (grad * sampled).sum(1, keepdim=True)
+    return (grad_image if needs[0] else None), (grad_grid if needs[1] else None), grad_scale
 
 
 _grid_sample_op.register_autograd(_grid_sample_backward, setup_context=_grid_sample_setup)
@@ -139,11 +155,10 @@ def _sample_at_positions(
         inside = inside & valid[:, None]
     grid = frame_to_grid(positions, source_frame_size).reshape(batch, height, width, 2)
     # "border" keeps the half-pixel rim of the frame at full strength; outside the frame the mask gives zeros.
-    if torch.compiler.is_compiling() and not torch.compiler.is_exporting():
-        sampled = _grid_sample_op(image.to(work), grid)
-    else:
-        sampled = F.grid_sample(image.to(work), grid, mode="bilinear", padding_mode="border", align_corners=False)
     scale = inside.to(work) if weight is None else inside * weight.to(work)
-    # In place: grid_sample's backward does not need its output, and a fresh (B, C, H', W') product costs a full
-    # pass of memory traffic on CPU.
-    return sampled.mul_(scale.reshape(batch, 1, height, width)).to(image.dtype)
+    scale = scale.reshape(batch, 1, height, width)
+    if torch.compiler.is_compiling() and not torch.compiler.is_exporting():
+        sampled = _grid_sample_op(image.to(work), grid, scale)
+    else:
+        sampled = _sample_scaled(image.to(work), grid, scale)
+    return sampled.to(image.dtype)

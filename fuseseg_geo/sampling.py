@@ -171,7 +171,7 @@ def _grid_farthest_point_sampling(coords: Tensor, k: int, valid: Tensor) -> tupl
     group_rows = groups - groups // (cells + 1)  # their table rows (a masked group's lands on the next sample's)
     real = groups % (cells + 1) < cells
     starts = (np.cumsum(counts) - counts)[groups]
-    columns, boxes = [], []
+    columns, boxes = [], []  # (B C, P) per coordinate; (B, C) lower and upper bounds per grid coordinate
     for d, value in enumerate(values):
         ordered = value.reshape(-1)[order]
         table = np.zeros(trash + 1, dtype=dtype)
@@ -182,59 +182,66 @@ def _grid_farthest_point_sampling(coords: Tensor, k: int, valid: Tensor) -> tupl
                 box = np.full(rows, empty, dtype=dtype)
                 box[group_rows[real]] = reduce.reduceat(ordered, starts)[real]
                 boxes.append(box.reshape(batch, cells))
+    points = [value.reshape(-1) for value in values]  # (B M,) per coordinate
     ids = np.full(trash + 1, num, dtype=np.int64)
     ids[slots] = order % num
-    ids = ids[:trash].reshape(rows, size)
+    ids = ids[:trash]  # flat over the (B C, P) table
     state = np.full(trash + 1, -np.inf, dtype=dtype)
     state[slots] = np.inf
     table_state = state[:trash].reshape(rows, size)
-    target = np.empty(batch * num, dtype=np.int64)  # each point's slot
+    target = np.empty(batch * num, dtype=np.int64)  # each point's slot, flat over (B, M)
     target[order] = slots
-    target = target.reshape(batch, num)
     cell_max = table_state.max(1).reshape(batch, cells)
-    cell_first = ids[:, 0].reshape(batch, cells).copy()  # every filled cell starts at inf: its first slot
+    cell_first = ids.reshape(rows, size)[:, 0].reshape(batch, cells).copy()  # filled cells start at inf: slot 0
     flat_max, flat_first = cell_max.reshape(-1), cell_first.reshape(-1)
     row_batch = np.repeat(np.arange(batch), cells)
-    # The cell of each point within its sample (masked points: cell 0, any cell of the sample will do).
-    cell_of_point = np.where(mask, target // size - (np.arange(batch) * cells)[:, None], 0)
+    row_start = np.arange(rows) * size
+    # The cell of each point within its sample, flat over (B, M) (masked points: cell 0, any of the sample's).
+    cell_of_point = np.where(mask.reshape(-1), target // size - np.repeat(np.arange(batch) * cells, num), 0)
     zero = dtype.type(0)
 
+    # The loop gathers with ndarray.take: numpy's fancy indexing costs several microseconds more per call, and a
+    # step is some forty calls on small arrays.
     picks = np.empty((batch, k), dtype=np.int64)
     current = mask.argmax(1)  # first valid point (0 for all-masked samples)
     samples = np.arange(batch)
+    base = samples * num
     stale = True
     for step in range(k):
         picks[:, step] = current
-        pick = [value[samples, current][:, None] for value in values]  # (B, 1) per coordinate
-        state[target[samples, current]] = -1.0  # taken (the trash slot for masked picks)
+        flat = base + current
+        pick = [point.take(flat) for point in points]  # (B,) per coordinate
+        state[target.take(flat)] = -1.0  # taken (the trash slot for masked picks)
         bound = None
         for d in range(grid_dims):
-            gap = np.maximum(boxes[2 * d] - pick[d], pick[d] - boxes[2 * d + 1])
+            value = pick[d][:, None]
+            gap = np.maximum(boxes[2 * d] - value, value - boxes[2 * d + 1])
             np.maximum(gap, zero, out=gap)
             gap *= gap
             bound = gap if bound is None else np.add(bound, gap, out=bound)  # rounded as the distances
         active = cell_max > bound
         if stale:  # a pick at distance 0 leaves its own cell's maximum stale unless the cell is updated
-            active[samples, cell_of_point[samples, current]] = True
+            active[samples, cell_of_point.take(flat)] = True
         touched = np.flatnonzero(active)
-        owner = row_batch[touched]
-        dist = columns[0][touched] - pick[0][owner]
-        dist *= dist
-        for d in range(1, dims):
-            diff = columns[d][touched] - pick[d][owner]
+        owner = row_batch.take(touched)
+        dist = None
+        for column, value in zip(columns, pick):
+            diff = column.take(touched, axis=0)
+            diff -= value.take(owner)[:, None]
             diff *= diff
-            dist += diff
-        np.minimum(dist, table_state[touched], out=dist)
+            dist = diff if dist is None else np.add(dist, diff, out=dist)
+        assert dist is not None
+        np.minimum(dist, table_state.take(touched, axis=0), out=dist)
         table_state[touched] = dist
         slot = dist.argmax(1)  # the first of equal maxima: the lowest index in the cell
-        flat_max[touched] = dist[np.arange(touched.size), slot]
-        flat_first[touched] = ids[touched, slot]
+        flat_max[touched] = dist.reshape(-1).take(row_start[: touched.size] + slot)
+        flat_first[touched] = ids.take(row_start.take(touched) + slot)
         top = cell_max.max(1)
         current = np.where(cell_max == top[:, None], cell_first, num).min(1)
         stale = bool(top.min() <= 0)
         if stale:
             current = np.where(top >= 0, current, 0)  # exhausted (all -1) or empty: 0, as the dense loop
-    final = np.where(mask, state[target], dtype.type(-1.0))
+    final = np.where(mask, state[target].reshape(batch, num), dtype.type(-1.0))
     return torch.from_numpy(picks), torch.from_numpy(final)
 
 

@@ -17,7 +17,8 @@ why:
 - centres and queries are normalised per sample (masked mean, largest radius) before the solve. The interpolant
   is invariant to it (the :math:`r^k \log s` term a rescaling adds is a polynomial the side conditions absorb),
   but in pixel units the order-2 system has a condition number around 1e6;
-- the solve runs in float64 with ``lu_factor`` / ``lu_solve``, batched only for small systems on CPU: torch's
+- the solve runs in float64: without autograd on CPU with the symmetric ``ldl_factor`` / ``ldl_solve`` (half
+  LU's flops), otherwise with ``lu_factor`` / ``lu_solve``, batched only for small systems on CPU: torch's
   batched CPU LU (``lu_factor`` and ``linalg.solve``, which kornia calls) calls MKL's ``getrf`` from several
   threads at once, and past ~150 x 150 that fails ("Parameter 6 was incorrect on entry to DLASWP") and can hang
   once ``torch.set_num_threads(n > 1)`` is set (pytorch issues 142815 / 141358). Larger CPU systems are factorised
@@ -106,6 +107,20 @@ def _polyharmonic_kernel_(squared_distance: Tensor, order: int) -> Tensor:
     return squared_distance.pow_(order // 2).mul_(log).mul_(0.5)
 
 
+def _symmetric_solve(system: Tensor, rhs: Tensor, track: bool) -> Tensor:
+    """Solve the symmetric saddle-point system ``(B, n, n)`` for ``(B, n, D)``.
+
+    Without autograd on CPU: Bunch-Kaufman ``L D L^T`` (``ldl_factor`` / ``ldl_solve``, LAPACK ``sytrf``), half
+    the flops of LU and stable on symmetric indefinite systems; torch factorises its batch one sample after the
+    other, so it has none of the batched LU's threading trouble (B = 8, n = 387, one thread: 2x faster than the
+    per-sample LU). With autograd, on other devices and while tracing: :func:`_lu_solve`.
+    """
+    if not track and system.device.type == "cpu" and not torch.compiler.is_compiling():
+        factor, pivots = torch.linalg.ldl_factor(system)
+        return torch.linalg.ldl_solve(factor, pivots, rhs)
+    return _lu_solve(system, rhs)
+
+
 def _lu_solve(system: Tensor, rhs: Tensor) -> Tensor:
     """Solve ``system @ x = rhs`` for ``(B, n, n)`` / ``(B, n, D)`` without torch's batched CPU LU past its limit.
 
@@ -128,13 +143,32 @@ def _storage_dtype(dtype: torch.dtype) -> torch.dtype:
 
 
 def _pairwise_squared(a: Tensor, b: Tensor) -> Tensor:
-    """``(B, P, Q)`` squared distances from explicit differences (no |a|^2 + |b|^2 - 2ab cancellation)."""
+    """``(B, P, Q)`` squared distances from explicit differences (no |a|^2 + |b|^2 - 2ab cancellation).
+
+    One coordinate at a time from contiguous columns: broadcasting the strided ``a[..., dim]`` directly runs
+    torch's non-vectorised strided loop, several times slower on ``(8, 384, 384)``.
+    """
     out = None
-    for dim in range(a.shape[-1]):
-        diff = a[:, :, None, dim] - b[:, None, :, dim]
+    for a_col, b_col in zip(a.unbind(-1), b.unbind(-1)):
+        diff = a_col.contiguous()[:, :, None] - b_col.contiguous()[:, None, :]
         out = diff * diff if out is None else out + diff * diff
     assert out is not None
     return out
+
+
+@torch.library.custom_op("fuseseg_geo::polyharmonic_lattice", mutates_args=())
+def _lattice_op(
+    centers: Tensor, weights: Tensor, affine: Tensor, offset: Tensor, scale: Tensor, grid: Tensor, order: int
+) -> Tensor:
+    """:meth:`PolyharmonicSpline._evaluate_lattice` as an opaque op for ``torch.compile`` (no autograd): inductor
+    fuses the traced evaluation into one loop over ``(B, Q, N)`` that takes no advantage of the grid (one add per
+    kernel entry here) and runs slower than the eager tiles, so a compiled graph calls them instead."""
+    return PolyharmonicSpline(centers, weights, affine, offset, scale, order=order)._evaluate_lattice(grid)
+
+
+@_lattice_op.register_fake
+def _(centers: Tensor, weights: Tensor, affine: Tensor, offset: Tensor, scale: Tensor, grid: Tensor, order: int):
+    return weights.new_empty(centers.shape[0], weights.shape[-1], grid.shape[0] * grid.shape[1])
 
 
 class PolyharmonicSpline:
@@ -413,10 +447,8 @@ class PolyharmonicSpline:
         # Later duplicates of a valid centre are dropped: identical rows would make the system singular.
         with torch.no_grad():
             squared = _pairwise_squared(c, c)
-            pair = valid[:, :, None] & valid[:, None, :]
             earlier = torch.ones(num, num, dtype=torch.bool, device=c.device).tril_(-1)
-            valid = valid & ~((squared == 0) & earlier & pair).any(-1)
-            pair = valid[:, :, None] & valid[:, None, :]
+            valid = valid & ~((squared == 0) & earlier & valid[:, None, :]).any(-1)
         count = valid.sum(1).clamp_min(1).to(work)  # (B,)
         weight = valid.to(work)[..., None]
         # The interpolant depends on the normalisation only through the regularisation (which acts in the
@@ -444,22 +476,32 @@ class PolyharmonicSpline:
         system = torch.zeros(batch, num + space + 1, num + space + 1, dtype=work, device=c.device)
         if track:
             kernel = polyharmonic_kernel(_pairwise_squared(normalised, normalised), order)
+            pair = valid[:, :, None] & valid[:, None, :]
             system[:, :num, :num] = torch.where(pair, kernel, 0.0) + torch.diag_embed(diagonal)
         else:
-            kernel = _polyharmonic_kernel_(squared.div_(scale.square()), order).masked_fill_(~pair, 0.0)
+            # the rows, then the columns of the masked centres: two broadcast fills, no (B, N, N) mask
+            kernel = _polyharmonic_kernel_(squared.div_(scale.square()), order)
+            kernel.masked_fill_(~valid[:, :, None], 0.0).masked_fill_(~valid[:, None, :], 0.0)
             kernel.diagonal(dim1=1, dim2=2).copy_(diagonal)  # phi(0) = 0, so this adds sigma * lambda
             system[:, :num, :num] = kernel
         system[:, :num, num] = weight[..., 0]
         system[:, :num, num + 1 :] = normalised * weight
         system[:, num:, :num] = system[:, :num, num:].transpose(1, 2)
         rhs = torch.cat([v * weight, torch.zeros(batch, space + 1, dims, dtype=work, device=c.device)], 1)
-        # A degenerate sample solves the identity system for zeros. Without a data-dependent branch (a host
-        # synchronisation, and a graph break under torch.compile): one select over the systems.
+        # A degenerate sample solves the identity system for zeros. Traced or on an accelerator without a
+        # data-dependent branch (a graph break, a host synchronisation): one select over the systems; in eager
+        # mode on CPU the host read is free and the full (B, n, n) select is not.
         eye = torch.eye(num + space + 1, dtype=work, device=c.device)
-        system = torch.where(sample_ok[:, None, None], system, eye)
-        rhs = torch.where(sample_ok[:, None, None], rhs, 0.0)
+        if torch.compiler.is_compiling() or c.device.type != "cpu":
+            system = torch.where(sample_ok[:, None, None], system, eye)
+            rhs = torch.where(sample_ok[:, None, None], rhs, 0.0)
+        else:
+            degenerate = ~sample_ok
+            if bool(degenerate.any()):
+                system[degenerate] = eye
+                rhs[degenerate] = 0.0
 
-        solution = _lu_solve(system, rhs)
+        solution = _symmetric_solve(system, rhs, track)
         return cls(
             centers=centers if centers.dtype == out_dtype else centers.to(out_dtype),
             weights=solution[:, :num].to(out_dtype),
@@ -510,7 +552,67 @@ class PolyharmonicSpline:
 
     def _level_positions(self, level_size: tuple[int, int], frame_size: tuple[int, int]) -> Tensor:
         queries = feature_pixel_centres(level_size, frame_size, self.device, self.dtype)
+        if self.centers.shape[-1] == 2 and not self._tracks_gradients():
+            grid = queries.view(*level_size, 2)
+            if not torch.compiler.is_compiling():
+                return self._evaluate_lattice(grid).transpose(1, 2)
+            if not torch.compiler.is_exporting():  # an exported graph keeps plain ops
+                tensors = (self.centers, self.weights, self.affine, self.offset, self.scale)
+                return _lattice_op(*tensors, grid, self.order).transpose(1, 2)
         return self._evaluate(queries.expand(self.centers.shape[0], -1, -1))
+
+    def _tracks_gradients(self, *extra: Tensor) -> bool:
+        return torch.is_grad_enabled() and any(
+            t.requires_grad for t in (*extra, self.centers, self.weights, self.affine, self.offset, self.scale)
+        )
+
+    def _evaluate_lattice(self, grid: Tensor) -> Tensor:
+        """The planar spline on a regular grid of queries ``(h, w, 2)`` (rows share y, columns x), without
+        autograd, as ``(B, D, h * w)`` (contiguous; :meth:`_level_positions` returns its transposed view).
+
+        A squared distance is the ``dy^2`` of its row plus the ``dx^2`` of its column, so each kernel entry costs
+        one add where explicit differences cost two subtractions, two products and an add, and it is exact as they
+        are (each square rounded once, then one add; no ``|q|^2 - 2 q c + |c|^2`` cancellation, at any ``N``). The
+        ``(B, rows, cols, N)`` tiles of :data:`QUERY_TILE_ELEMENTS` reuse one buffer.
+        """
+        batch, num, _ = self.centers.shape
+        height, width = grid.shape[:2]
+        dims = self.weights.shape[-1]
+        centers = torch.nan_to_num((self.centers - self.offset) / self.scale, nan=0.0, posinf=0.0, neginf=0.0)
+        # The normalised grid coordinates per sample, the values _evaluate's (q - offset) / scale gives them.
+        xs = (grid[0, :, 0][None] - self.offset[:, :, 0]) / self.scale[:, :, 0]  # (B, w)
+        ys = (grid[:, 0, 1][None] - self.offset[:, :, 1]) / self.scale[:, :, 0]  # (B, h)
+        centers_x, centers_y = (c.contiguous() for c in centers.unbind(-1))  # (B, N) each
+        dx2 = (xs[:, :, None] - centers_x[:, None, :]).square_()  # (B, w, N)
+        dy2 = (ys[:, :, None] - centers_y[:, None, :]).square_()  # (B, h, N)
+        per_row = max(batch * width * num, 1)  # empty batches and splines still take one (empty) tile
+        cols = width if per_row <= QUERY_TILE_ELEMENTS else max(1, QUERY_TILE_ELEMENTS // max(batch * num, 1))
+        rows = max(1, QUERY_TILE_ELEMENTS // per_row) if cols == width else 1
+        rows = min(rows, height)
+        storage = xs.new_empty(batch * rows * cols * num)
+        weights_t = self.weights.transpose(1, 2)  # (B, D, N): the wide (D, T) product beats (T, D) for D = 2
+        out = xs.new_empty(batch, dims, height, width)
+        flat = out.view(batch, dims, height * width)
+        for top in range(0, height, rows):
+            bottom = min(top + rows, height)
+            for left in range(0, width, cols):
+                right = min(left + cols, width)
+                block = storage[: batch * (bottom - top) * (right - left) * num]
+                block = block.view(batch, bottom - top, right - left, num)
+                torch.add(dy2[:, top:bottom, None], dx2[:, None, left:right], out=block)
+                # a sum of squares is never negative: no clamp before the square root
+                kernel = block.sqrt_() if self.order == 1 else _polyharmonic_kernel_(block, self.order)
+                kernel = kernel.view(batch, (bottom - top) * (right - left), num).transpose(1, 2)
+                if right - left == width:
+                    torch.bmm(weights_t, kernel, out=flat[:, :, top * width : bottom * width])
+                else:
+                    out[:, :, top:bottom, left:right] = torch.bmm(weights_t, kernel).view(
+                        batch, dims, bottom - top, right - left
+                    )
+        # The affine part in place, in _evaluate's order: constant, then x, then y.
+        affine = self.affine[..., None, None]  # (B, 3, D, 1, 1)
+        out.add_(affine[:, 0]).addcmul_(xs[:, None, None, :], affine[:, 1]).addcmul_(ys[:, None, :, None], affine[:, 2])
+        return flat
 
     def _evaluate(self, queries: Tensor, name: str = "queries") -> Tensor:
         """The spline at ``queries`` (:meth:`__call__`; subclasses that redefine calling keep this)."""
@@ -524,9 +626,7 @@ class PolyharmonicSpline:
         # Masked centres carry zero weight, but their coordinates may be NaN padding: neutralise them.
         centers = torch.nan_to_num((self.centers - self.offset) / self.scale, nan=0.0, posinf=0.0, neginf=0.0)
         normalised = (queries - self.offset) / self.scale
-        track = torch.is_grad_enabled() and any(
-            t.requires_grad for t in (queries, self.centers, self.weights, self.affine, self.offset, self.scale)
-        )
+        track = self._tracks_gradients(queries)
         if track or centers.dtype == torch.float64:
             radial = self._radial_reference(normalised, centers)
         elif torch.compiler.is_compiling():
