@@ -9,8 +9,9 @@ correspondences). Groups:
 - ``models-parts``: fuseseg (N = 48) beside its parts: the warp (fit + three samplings of the squeezed maps),
   the fit alone, MobileNetV2 on the image, SqueezeSeg without the CRF, the CRF alone;
 - ``models-squeeze-before-warp``: fuseseg with the RGB squeeze before the warp (default) and after it (plain);
-- ``models-interleaved``: sqseg, fuseseg (N = 4, 48, 384), the warp and MobileNetV2 timed round-robin, and the
-  three ratios from them (in ``extra_info``): the robust comparison on a shared machine.
+- ``models-interleaved``: sqseg, fuseseg (N = 4, 48, 384; N = 48 also with ``rgb_crop``), the warp and
+  MobileNetV2 timed round-robin, and the ratios from them (in ``extra_info``): the robust comparison on a shared
+  machine (``test_bench_rgb_crop.py`` compares the crop's variants on both bundled frames).
 
     .venv/bin/pytest benchmarks/test_bench_models.py --benchmark-enable --benchmark-only \\
         --benchmark-json=benchmarks/models.json
@@ -169,11 +170,12 @@ def test_interleaved_ratios(benchmark) -> None:
     """Every round times each case once, so a shared machine's drifting load hits all cases alike.
 
     The timed quantity is one round of all cases; ``extra_info`` holds each case's min and median (ms) and the
-    three ratios computed from the mins.
+    ratios computed from the mins.
     """
     cases: dict[str, Callable[[], object]] = {
         "sqseg": lambda: model("sqseg")(**FRAME),
         "fuseseg": lambda: model("fuseseg")(**FRAME),
+        "fuseseg_crop": lambda: model("fuseseg", rgb_crop=True)(**FRAME),
         "fuseseg_n4": lambda: model("fuseseg", num_control_points=4)(**FRAME),
         "fuseseg_n384": lambda: model("fuseseg", num_control_points=384)(**FRAME),
         "warp_n48": _warp(model("fuseseg")),
@@ -196,5 +198,6 @@ def test_interleaved_ratios(benchmark) -> None:
         benchmark.extra_info[f"{name}_min_ms"] = round(best[name] * 1000, 2)
         benchmark.extra_info[f"{name}_median_ms"] = round(statistics.median(t) * 1000, 2)
     benchmark.extra_info["fuseseg_over_sqseg"] = round(best["fuseseg"] / best["sqseg"], 3)
+    benchmark.extra_info["fuseseg_crop_over_sqseg"] = round(best["fuseseg_crop"] / best["sqseg"], 3)
     benchmark.extra_info["warp_share_of_fuseseg"] = round(best["warp_n48"] / best["fuseseg"], 4)
     benchmark.extra_info["n384_over_n4"] = round(best["fuseseg_n384"] / best["fuseseg_n4"], 3)
