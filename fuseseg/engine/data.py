@@ -160,6 +160,7 @@ class PreparedDataset(Dataset):
         from tqdm import tqdm
 
         changed, touched = [], False
+        manifests: dict[int, list[list[Any]]] = {}  # of the changed frames: each file is hashed once
         if frames is None:
             frames = [{} for _ in range(len(self))]
             changed = list(range(len(self)))
@@ -171,12 +172,12 @@ class PreparedDataset(Dataset):
                     frame["files"] = manifest  # same content (perhaps a new modification time): keep the sample
                 else:
                     changed.append(i)
+                    manifests[i] = manifest
             if changed:
-                first = _first_difference(frame_files(self.base, changed[0]), frames[changed[0]].get("files", []))
+                first = _first_difference(manifests[changed[0]], frames[changed[0]].get("files", []))
                 _note(f"cache {path}: {len(changed)} of {len(self)} frames changed on disk ({first}); prepared afresh")
         for i in tqdm(changed, desc=f"preparing {self.describe}", leave=False, disable=not changed):
-            files = frame_files(self.base, i)
-            manifest, _ = _manifest(files, [])
+            manifest = manifests[i] if i in manifests else _manifest(frame_files(self.base, i), [])[0]
             frames[i] = {"files": manifest, "sample": self.prepare(self.base[i])}
         self._cache = {i: frame["sample"] for i, frame in enumerate(frames)}
         if not changed and not touched and path.is_file():
@@ -228,16 +229,17 @@ def _manifest(files: list[Path], stored: list[list[Any]]) -> tuple[list[list[Any
     return manifest, same
 
 
-def _first_difference(files: list[Path], stored: list[list[Any]]) -> str:
+def _first_difference(manifest: list[list[Any]], stored: list[list[Any]]) -> str:
+    """What differs first between a frame's current ``manifest`` (of :func:`_manifest`) and the ``stored`` one."""
     known = {entry[0]: entry for entry in stored}
-    for file in files:
-        if str(file) not in known:
-            return f"new file {file}"
-        if not file.is_file():
-            return f"{file} is gone"
-        if _sha256(file) != known[str(file)][3]:
-            return f"{file} changed"
-    gone = set(known) - {str(f) for f in files}
+    for name, size, _, digest in manifest:
+        if name not in known:
+            return f"new file {name}"
+        if size < 0:
+            return f"{name} is gone"
+        if digest != known[name][3]:
+            return f"{name} changed"
+    gone = set(known) - {entry[0] for entry in manifest}
     return f"{sorted(gone)[0]} is no longer read" if gone else "files changed"
 
 

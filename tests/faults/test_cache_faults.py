@@ -12,6 +12,7 @@ import torch
 from faultkit import run_child, sha
 
 from fuseseg.config import load_config
+from fuseseg.engine import data as data_module
 from fuseseg.engine.data import build_dataset
 from fuseseg_geo import samples
 
@@ -46,7 +47,7 @@ def _cache_file(cache: Path) -> Path:
 
 
 def test_a_changed_frame_is_prepared_afresh_and_an_unchanged_one_is_not(
-    kitti: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    kitti: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     cache = tmp_path / "cache"
     cfg = _config(kitti, cache)
@@ -63,7 +64,12 @@ def test_a_changed_frame_is_prepared_afresh_and_an_unchanged_one_is_not(
 
     # Other content (one point fewer): that frame is prepared from its file; the other frame is kept.
     bin0.write_bytes(bin0.read_bytes()[:-16])
+    hashed: list[Path] = []
+    real_sha256 = data_module._sha256
+    monkeypatch.setattr(data_module, "_sha256", lambda path: hashed.append(Path(path)) or real_sha256(path))
     changed = build_dataset(cfg, "train", train=False)
+    monkeypatch.setattr(data_module, "_sha256", real_sha256)
+    assert hashed == [bin0]  # the changed file, read once: for the check, the note and the new manifest
     err = capsys.readouterr().err
     assert f"1 of 2 frames changed on disk ({bin0} changed); prepared afresh" in err
     assert not torch.equal(changed[0]["range_image"], first[0]["range_image"])
@@ -102,7 +108,8 @@ def test_kill_9_during_the_cache_write_leaves_no_cache_and_the_next_run_builds_i
     cache = tmp_path / "cache"
     script = f"""
         from fuseseg.config import load_config
-        from fuseseg.engine.data import build_dataset
+        from fuseseg.engine import data as data_module
+from fuseseg.engine.data import build_dataset
         sets = ["data.source=kitti-object", "data.root={kitti}", "data.train_split=all", "data.cache_dir={cache}",
                 "data.range_width=64", "data.image_scale=0.25"]
         build_dataset(load_config(overrides=sets).data, "train", train=False)
@@ -120,7 +127,8 @@ def test_a_cache_that_cannot_be_written_is_skipped(kitti_one: Path, tmp_path: Pa
     kitti, cache = kitti_one, tmp_path / "cache"
     script = f"""
         from fuseseg.config import load_config
-        from fuseseg.engine.data import build_dataset
+        from fuseseg.engine import data as data_module
+from fuseseg.engine.data import build_dataset
         sets = ["data.source=kitti-object", "data.root={kitti}", "data.train_split=all", "data.cache_dir={cache}",
                 "data.range_width=64", "data.image_scale=0.25"]
         data = build_dataset(load_config(overrides=sets).data, "train", train=False)
