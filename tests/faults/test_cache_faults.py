@@ -108,8 +108,7 @@ def test_kill_9_during_the_cache_write_leaves_no_cache_and_the_next_run_builds_i
     cache = tmp_path / "cache"
     script = f"""
         from fuseseg.config import load_config
-        from fuseseg.engine import data as data_module
-from fuseseg.engine.data import build_dataset
+        from fuseseg.engine.data import build_dataset
         sets = ["data.source=kitti-object", "data.root={kitti}", "data.train_split=all", "data.cache_dir={cache}",
                 "data.range_width=64", "data.image_scale=0.25"]
         build_dataset(load_config(overrides=sets).data, "train", train=False)
@@ -127,8 +126,7 @@ def test_a_cache_that_cannot_be_written_is_skipped(kitti_one: Path, tmp_path: Pa
     kitti, cache = kitti_one, tmp_path / "cache"
     script = f"""
         from fuseseg.config import load_config
-        from fuseseg.engine import data as data_module
-from fuseseg.engine.data import build_dataset
+        from fuseseg.engine.data import build_dataset
         sets = ["data.source=kitti-object", "data.root={kitti}", "data.train_split=all", "data.cache_dir={cache}",
                 "data.range_width=64", "data.image_scale=0.25"]
         data = build_dataset(load_config(overrides=sets).data, "train", train=False)
