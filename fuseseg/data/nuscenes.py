@@ -35,7 +35,7 @@ As on KITTI, a point inside several boxes takes the class of the smallest; every
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -240,7 +240,7 @@ class NuScenesInfoDataset(Dataset[dict[str, Any]]):
 
     def __init__(
         self,
-        info_path: str | Path,
+        info_path: str | Path | NuScenesInfo,
         data_root: str | Path | None = None,
         *,
         frames: Sequence[int] | None = None,
@@ -253,7 +253,7 @@ class NuScenesInfoDataset(Dataset[dict[str, Any]]):
         class_map: Mapping[str, int] | None = None,
         transform: Transform | None = None,
     ) -> None:
-        self.info = read_nuscenes_info(info_path)
+        self.info = info_path if isinstance(info_path, NuScenesInfo) else read_nuscenes_info(info_path)
         self.root = Path(data_root) if data_root is not None else self.info.path.parent
         if not self.root.is_dir():
             raise FileNotFoundError(f"nuScenes data root not found: {self.root}")
@@ -333,9 +333,12 @@ class NuScenesInfoDataset(Dataset[dict[str, Any]]):
     def __getitem__(self, index: int) -> dict[str, Any]:
         if not -len(self) <= index < len(self):
             raise IndexError(f"sample index {index} out of range for {len(self)} frames")
-        index %= len(self)
+        return self._sample(index % len(self))
+
+    def _sample(self, index: int, sweep: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict[str, Any]:
+        """Sample ``index``; ``sweep`` is its ``(points, ring)`` when the caller has read it already."""
         paths = self._paths(index)
-        points, ring = read_ring_sweep(paths["lidar"])
+        points, ring = read_ring_sweep(paths["lidar"]) if sweep is None else sweep
         point_labels = label_points(points, self.boxes(index), self.class_map, source=str(self.info.path))
         full = [read_image(paths[name]) for name in self.camera_names(index)]
         rig = self.rig(index, [tuple(image.shape[1:]) for image in full])  # type: ignore[misc]
@@ -386,12 +389,15 @@ class NuScenesFrame:
         index: the frame in its ``data_list``.
         velodyne: the frame's sweep (``.pcd.bin``).
         data_root: where the info's files are (None: the info file's folder).
+        parsed: the info file as read already (:func:`nuscenes_frames` shares one among its frames); read on
+            demand when None.
     """
 
     info: Path
     index: int
     velodyne: Path
     data_root: Path | None = None
+    parsed: NuScenesInfo | None = field(default=None, compare=False, repr=False)
 
     @property
     def stem(self) -> str:
@@ -400,12 +406,14 @@ class NuScenesFrame:
     def read_sample(self, data: DataConfig) -> dict[str, Any]:
         """The frame's rig sample with the data settings of a configuration (``data.sensor``, ``range_width``,
         ``fov_deg``, ``image_scale``, ``cameras``, ``azimuth_origin_deg``)."""
-        if data.sensor == "fit":
-            sensor = SensorSpec.fit(*read_ring_sweep(self.velodyne), name="fitted to the sweep")
+        sweep = None
+        if data.sensor == "fit":  # the sweep read for the fit is the one projected
+            sweep = read_ring_sweep(self.velodyne)
+            sensor = SensorSpec.fit(*sweep, name="fitted to the sweep")
         else:
             sensor = sensor_from_config(data.sensor)
         dataset = NuScenesInfoDataset(
-            self.info,
+            self.info if self.parsed is None else self.parsed,
             self.data_root,
             frames=[self.index],
             sensor=sensor,
@@ -417,7 +425,7 @@ class NuScenesFrame:
                 NUSCENES_AZIMUTH_ORIGIN_DEG if data.azimuth_origin_deg is None else data.azimuth_origin_deg
             ),
         )
-        return dataset[0]
+        return dataset._sample(0, sweep)
 
 
 def nuscenes_frames(
@@ -434,5 +442,5 @@ def nuscenes_frames(
     frames = []
     for i in indices:
         path = find_file(root, parsed.frame(i)["lidar_points"]["lidar_path"], "LIDAR_TOP")
-        frames.append(NuScenesFrame(parsed.path, i % len(parsed), path, None if data_root is None else root))
+        frames.append(NuScenesFrame(parsed.path, i % len(parsed), path, None if data_root is None else root, parsed))
     return frames
