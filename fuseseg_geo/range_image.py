@@ -20,6 +20,10 @@ Convention:
     order.
 
     Points that are not finite or have zero range (sensors write (0, 0, 0) for "no return") get no pixel.
+
+    Gradients: for points that require grad, ``data`` carries the gradient of the shown points' coordinates,
+    range and intensity (each pixel is a copy of its point, so the gradient is that selection). Which point is
+    shown where (``mask``, ``index``, ``pixel``) is piecewise constant in the points and has none.
 """
 
 from __future__ import annotations
