@@ -155,21 +155,50 @@ def check_intrinsics(matrix: Tensor, name: str = "intrinsics") -> None:
 
 
 def distortion_max_radius(distortion: np.ndarray | None) -> float:
-    """Largest normalised radius up to which the radial part of ``distortion`` keeps growing (inf if it always does).
+    """Normalised radius at which the radial part of ``distortion`` stops growing (inf if it always grows).
 
-    Searched on a grid out to radius 20 (87 degrees off the optical axis); the tangential terms are ignored (they
-    are orders of magnitude smaller on real lenses).
+    The distorted radius is ``f(r) = r N(r^2) / D(r^2)`` with ``N(s) = 1 + k1 s + k2 s^2 + k3 s^3`` and
+    ``D(s) = 1 + k4 s + k5 s^2 + k6 s^3``. Its derivative is ``g(s) / D(s)^2`` with the polynomial
+    ``g(s) = (N + 2 s N') D - 2 s N D'`` (degree 3 for 4 / 5 coefficients, 6 for 8), so ``f`` grows up to the
+    first radius where ``g`` changes sign or the radial factor ``N / D`` does (a pole of the rational model, where
+    ``f`` jumps from +inf to -inf). Found exactly: the real roots of ``g``, ``N`` and ``D`` (``numpy.roots``)
+    split the radii into intervals of constant signs, and the first root where they turn is refined by
+    bisection. Beyond it the model folds points from outside the field of view back into the image; a root where
+    ``f`` only flattens and keeps growing is no turning point. The tangential terms are ignored (they are orders
+    of magnitude smaller on real lenses).
     """
     if distortion is None:
         return math.inf
     k = np.zeros(8)
     k[: distortion.size] = distortion
-    r = np.linspace(0.0, 20.0, 20001)
-    r2 = r * r
-    radial = (1 + k[0] * r2 + k[1] * r2**2 + k[4] * r2**3) / (1 + k[5] * r2 + k[6] * r2**2 + k[7] * r2**3)
-    distorted = r * radial
-    turning = np.flatnonzero((np.diff(distorted) <= 0) | ~np.isfinite(distorted[1:]) | (radial[1:] <= 0))
-    return math.inf if turning.size == 0 else float(r[turning[0]])
+    num = np.polynomial.Polynomial([1.0, k[0], k[1], k[4]])
+    den = np.polynomial.Polynomial([1.0, k[5], k[6], k[7]])
+    s = np.polynomial.Polynomial([0.0, 1.0])
+    slope = (num + 2 * s * num.deriv()) * den - 2 * s * num * den.deriv()  # sign of f'(r) at s = r^2
+
+    def folds(x: float) -> bool:  # f stops growing at s = x, or the radial factor N / D is not positive there
+        return bool(slope(x) <= 0 or num(x) * den(x) <= 0)
+
+    # Every real positive root of g, N and D, taken generously (a real root may come out of numpy.roots with a
+    # small imaginary part): a spurious candidate only splits an interval, on which the signs are checked anyway.
+    roots = np.concatenate([poly.trim().roots() for poly in (slope, num, den)])
+    near_real = np.abs(roots.imag) <= 1e-6 * np.maximum(np.abs(roots), 1.0)
+    candidates = np.unique(roots.real[near_real & (roots.real > 0)])
+    if candidates.size == 0:
+        return math.inf
+    # No root lies strictly between neighbouring candidates, so each interval has the signs of its middle; the
+    # first one, from s = 0 (g = N = D = 1), never folds.
+    middles = np.concatenate([[0.5 * candidates[0]], 0.5 * (candidates[:-1] + candidates[1:]), [2 * candidates[-1]]])
+    for i in range(1, middles.size):
+        if folds(middles[i]):
+            lo, hi = float(middles[i - 1]), float(middles[i])  # folds is false at lo, true at hi: the root between
+            for _ in range(200):  # bisection to float64 resolution
+                mid = 0.5 * (lo + hi)
+                if not lo < mid < hi:
+                    break
+                lo, hi = (lo, mid) if folds(mid) else (mid, hi)
+            return math.sqrt(lo)
+    return math.inf
 
 
 class Camera:

@@ -205,12 +205,6 @@ class TestCamera:
         assert folded.any() and not corr.valid[folded].any() and (corr.image_xy[folded] == 0).all()
         assert corr.valid.any()
 
-    @pytest.mark.xfail(
-        strict=True,
-        reason="distortion_max_radius (camera.py) searches for the turning point of the radial model only out to "
-        "normalised radius 20: a lens that turns back beyond it gets max_radius = inf, and points folded from "
-        "88 degrees off axis land inside the image as visible",
-    )
     def test_cardinality_folding_beyond_radius_20_is_never_visible(self) -> None:
         # k1 = 0.1, k2 = -1e-4: r (1 + k1 r^2 + k2 r^4) grows up to r ~ 24.5, then falls through 0 at r ~ 31.78
         k1, k2 = 0.1, -1e-4
@@ -221,6 +215,45 @@ class TestCamera:
         assert 0 <= reference[0, 0] < SIZE[1]  # the model itself puts it inside the image
         uv, depth = camera.project(folded)
         assert not camera.visible(uv, depth).any()
+
+    @pytest.mark.parametrize("count", [5, 8])
+    def test_feature_max_radius_against_brute_force(self, count: int) -> None:
+        # The first radius where r * radial(r) stops growing (or the radial factor turns non-positive: a pole of the
+        # rational model), found here on a fine geometric grid of radii out to 1e4 (89.99 degrees off the axis).
+        rng = np.random.default_rng(count)
+        radii = np.geomspace(1e-4, 1e4, 400_001)
+        step = radii[1] / radii[0] - 1  # relative grid spacing
+        finite = 0
+        for _ in range(12):
+            k = np.zeros(8)
+            k[[0, 1, 4]] = rng.normal(0.0, [0.3, 0.1, 0.03])
+            if count == 8:
+                k[5:] = rng.normal(0.0, [0.5, 0.1, 0.03])
+            s = radii * radii
+            radial = (1 + k[0] * s + k[1] * s**2 + k[4] * s**3) / (1 + k[5] * s + k[6] * s**2 + k[7] * s**3)
+            distorted = radii * radial
+            turn = np.flatnonzero((np.diff(distorted) <= 0) | ~np.isfinite(distorted[1:]) | (radial[1:] <= 0))
+            max_radius = Camera(K, np.eye(4), SIZE, k[:count]).max_radius
+            if turn.size == 0:
+                assert max_radius == math.inf or max_radius > radii[-1], k
+            else:
+                finite += 1
+                assert max_radius == pytest.approx(radii[turn[0]], rel=3 * step), k
+        assert finite >= 4  # the draws exercise the turning points, not only lenses that always grow
+
+    def test_feature_max_radius_by_hand(self) -> None:
+        # r (1 + k1 r^2 + k2 r^4) turns where 1 + 3 k1 r^2 + 5 k2 r^4 = 0; r / (1 + k4 r^2) where 1 - k4 r^2 = 0;
+        # r / (1 - r^2 / 4) runs into its pole at r = 2 while still growing; r (1 + r^2) / (1 + r^2) never turns.
+        k1, k2 = 0.1, -1e-4
+        lenses = [
+            ([k1, k2, 0.0, 0.0, 0.0], math.sqrt((-3 * k1 - math.sqrt(9 * k1 * k1 - 20 * k2)) / (10 * k2))),
+            ([0.0, 0.0, 0.0, 0.0, 0.0, 0.25, 0.0, 0.0], 2.0),
+            ([0.0, 0.0, 0.0, 0.0, 0.0, -0.25, 0.0, 0.0], 2.0),
+            ([1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0], math.inf),
+            ([0.2, 0.05, 0.0, 0.0], math.inf),
+        ]
+        for dist, expected in lenses:
+            assert Camera(K, np.eye(4), SIZE, np.array(dist)).max_radius == pytest.approx(expected, rel=1e-12), dist
 
     @pytest.mark.parametrize("count", [4, 5, 8])
     def test_feature_against_opencv(self, count: int, dtype: torch.dtype, tolerance: object) -> None:
