@@ -7,10 +7,13 @@ one :class:`~fuseseg_geo.SplineWarp` fit (farthest point sampling and spline sol
 loop over cameras; each pair's field is exactly the one the single-camera warp fits on that pair alone.
 
 Merging (where several cameras see a pixel): the output is the **mean over the cameras that see the pixel**, zero
-where none does. A camera sees a feature pixel of a level when any target-frame pixel of the pixel's footprint holds
-one of the camera's correspondences (:func:`~fuseseg_geo.visibility_mask`): visibility comes from the
-correspondences, at each level's resolution, so the spline's extrapolation beyond a camera's field of view never
-enters the output. The per-camera visibility ``(B, K, h, w)`` is returned beside the merged features.
+where none does. A camera sees a feature pixel of a level when its field for that sample is valid and any
+target-frame pixel of the pixel's footprint holds one of the camera's correspondences
+(:func:`~fuseseg_geo.visibility_mask`): visibility comes from the correspondences, at each level's resolution, so
+the spline's extrapolation beyond a camera's field of view never enters the output. A camera without a valid field
+in a sample (fewer than 3 usable correspondences there) sees nothing in it: it has no features to give, and counting
+it would pull the mean of the cameras that do towards zero. The per-camera visibility ``(B, K, h, w)`` is returned
+beside the merged features.
 """
 
 from __future__ import annotations
@@ -80,12 +83,12 @@ class RigField:
 
     def visibility(self, level_size: tuple[int, int], frame_size: tuple[int, int]) -> Tensor:
         """:math:`(B, K, h, w)` bool: the feature pixels of a target level that each camera sees (module
-        docstring)."""
+        docstring): those its correspondences fall in, nowhere for a pair whose fit is invalid."""
         level_size = check_size(level_size, "level_size")
         frame_size = check_size(frame_size, "frame_size")
         key = (level_size, frame_size)
         if key not in self._visibility:
-            seen = visibility_mask(self.target_xy, level_size, frame_size, self.mask)
+            seen = visibility_mask(self.target_xy, level_size, frame_size, self.mask) & self.field.valid[:, None, None]
             self._visibility[key] = seen.view(self.batch_size, self.num_cameras, *level_size)
         return self._visibility[key]
 
@@ -140,7 +143,7 @@ class RigWarp(nn.Module):
 
         Returns:
             the :class:`RigField`; a camera with fewer than 3 usable correspondences in a sample gets an invalid
-            pair (zero features, and not visible anywhere unless it has correspondences).
+            pair (zero features, visible nowhere in that sample, so left out of the merge).
         """
         check_shape(target_xy, "target_xy", ("B", "K", "M", 2))
         check_shape(source_xy, "source_xy", tuple(target_xy.shape))
@@ -204,7 +207,8 @@ class RigWarp(nn.Module):
 
         Returns:
             ``(features (B, C, H', W'), visibility (B, K, H', W') bool)``: the mean over the cameras that see each
-            pixel (zero where none does), and which cameras see it (``visibility.any(1)``: where any does).
+            pixel (zero where none does), and which cameras see it (``visibility.any(1)``: where any does). A
+            camera whose field is invalid in a sample sees no pixel of it (module docstring).
         """
         return self._warp(features, field, target_size, target_frame_size, source_frame_size, merge=True)
 

@@ -224,7 +224,7 @@ class TestRigWarp:
 
     def test_cardinality_degenerate_cameras(self) -> None:
         # Documented: a camera with fewer than 3 correspondences in a sample is an invalid pair with zero
-        # features, visible only where it has correspondences; one with none is visible nowhere. No
+        # features, visible nowhere (even where its correspondences fall); one with none is visible nowhere. No
         # correspondences at all (M = 0) gives invalid pairs everywhere and a zero merge.
         target, source, mask = _tensors(*_correspondences(2, 3, 10, seed=3), dtype=torch.float32)
         mask[0, 1] = False
@@ -236,27 +236,18 @@ class TestRigWarp:
         features = torch.rand(2, 3, 2, *FEATURES) + 1.0
         warped, visible = rig_warp.warp_cameras(features, field, **_sizes(FRAME))
         assert (warped[0, 1] == 0).all() and (warped[1, 2] == 0).all() and (warped[0, 0] != 0).any()
-        assert not visible[0, 1].any() and int(visible[1, 2].sum()) == len(
-            {tuple(t) for t in target[1, 2, :2].tolist()}
-        )
+        assert not visible[0, 1].any() and not visible[1, 2].any()
+        assert (visible[0, 0] | visible[0, 2]).any() and (visible[1, 0] | visible[1, 1]).any()
         merged, _ = rig_warp(features, field, **_sizes(FRAME))
-        # The mean over the cameras that see a pixel, where no invalid pair is visible (those pixels: the xfail
-        # case below).
+        # the mean over the cameras that see a pixel
         seen = visible.sum(1, keepdim=True)
-        plain = ~(visible & ~field.valid[..., None, None]).any(1)[:, None]
         mean = (warped * visible[:, :, None]).sum(1) / seen.clamp_min(1)
-        torch.testing.assert_close(merged[plain.expand_as(mean)], mean[plain.expand_as(mean)])
+        torch.testing.assert_close(merged, mean)
         empty = rig_warp.fit(torch.zeros(2, 3, 0, 2), torch.zeros(2, 3, 0, 2))
         assert not empty.valid.any()
         merged, visible = rig_warp(features, empty, **_sizes((4, 16)))
         assert (merged == 0).all() and not visible.any()
 
-    @pytest.mark.xfail(
-        strict=True,
-        reason="RigWarp.forward counts an invalid pair (a camera with fewer than 3 correspondences in a sample) "
-        "among the cameras that see its correspondences' pixels; its zero features then halve the valid "
-        "camera's features there instead of leaving them out of the mean",
-    )
     def test_feature_an_invalid_pair_does_not_dilute_the_merge(self) -> None:
         target, source, mask = _tensors(*_correspondences(1, 2, 10, seed=3))
         target[0, 1], source[0, 1] = target[0, 0], source[0, 0]  # camera 1 sees camera 0's pixels ...
@@ -268,7 +259,9 @@ class TestRigWarp:
         features = torch.ones(1, 2, 1, *FEATURES, dtype=torch.float64)
         merged, visible = rig_warp(features, field, **_sizes(FRAME))
         alone, _ = rig_warp.warp_cameras(features, field, **_sizes(FRAME))
-        assert int((visible[0, 0] & visible[0, 1]).sum()) == 2
+        # camera 1's two correspondences fall on pixels camera 0 sees; without a field, camera 1 sees none of them
+        cols, rows = target[0, 1, :2].floor().long().T  # the level is the target frame: one pixel per pixel
+        assert visible[0, 0, rows, cols].all() and not visible[0, 1].any()
         seen = visible[0, 0]  # only camera 0 has features to give
         torch.testing.assert_close(merged[0][:, seen], alone[0, 0][:, seen])
 
