@@ -37,7 +37,8 @@ spline stored in float32 (half precision cannot hold pixel positions: bfloat16 s
 Compilation: fit and evaluation trace with ``torch.compile(fullgraph=True, dynamic=True)`` (no host
 synchronisation; value checks are skipped while tracing, see :mod:`fuseseg_geo._checks`). ``torch.func.vmap`` over
 :meth:`PolyharmonicSpline.fit` is not supported: its value checks read the data (vmap refuses data-dependent control
-flow), and without them the saddle-point system is assembled in place in one fresh buffer, which vmap cannot batch.
+flow), and without them the saddle-point system is assembled in place (``out=`` writes) in one fresh buffer, which
+vmap cannot batch.
 The fit is batched already: pass ``(B, N, C)`` and a ``mask`` (:class:`~fuseseg_geo.RigWarp` flattens a camera
 dimension that way).
 
@@ -444,9 +445,30 @@ class PolyharmonicSpline:
         v = torch.where(valid[..., None], values, zero).to(work)
         track = torch.is_grad_enabled() and (centers.requires_grad or values.requires_grad)
 
+        # The saddle-point system [[K + sigma lambda I, P], [P^T, 0]] is built in one buffer: on CPU each fresh
+        # (B, N, N) float64 temporary costs page faults on the scale of the factorisation. Without autograd in
+        # eager mode the squared distances are written into the buffer's kernel block and turned into the kernel
+        # in place (rounded as _pairwise_squared's).
+        size = num + space + 1
+        in_place = not track and not torch.compiler.is_compiling()  # a traced graph does not take out= views
+        system = torch.empty(batch, size, size, dtype=work, device=c.device) if in_place else None
         # Later duplicates of a valid centre are dropped: identical rows would make the system singular.
         with torch.no_grad():
-            squared = _pairwise_squared(c, c)
+            if system is not None:
+                squared = system[:, :num, :num]
+                scratch = None
+                for column in c.unbind(-1):
+                    column = column.contiguous()
+                    if scratch is None:
+                        torch.sub(column[:, :, None], column[:, None, :], out=squared).mul_(squared)
+                        scratch = torch.empty_like(squared) if space > 1 else None
+                    else:
+                        torch.sub(column[:, :, None], column[:, None, :], out=scratch)
+                        squared.add_(scratch.mul_(scratch))
+                if squared.numel() == 0 or space == 0:
+                    squared.zero_()
+            else:
+                squared = _pairwise_squared(c, c)
             earlier = torch.ones(num, num, dtype=torch.bool, device=c.device).tril_(-1)
             valid = valid & ~((squared == 0) & earlier & valid[:, None, :]).any(-1)
         count = valid.sum(1).clamp_min(1).to(work)  # (B,)
@@ -470,10 +492,11 @@ class PolyharmonicSpline:
             sample_ok = (valid.sum(1) >= space + 1) & spans
         normalised = (c - offset) / scale
 
-        # The saddle-point system [[K + sigma lambda I, P], [P^T, 0]] is built in one buffer: on CPU each fresh
-        # (B, N, N) float64 temporary costs more than the LU factorisation itself.
         diagonal = torch.where(valid, _regularization_sign(order) * float(regularization), 1.0).to(work)
-        system = torch.zeros(batch, num + space + 1, num + space + 1, dtype=work, device=c.device)
+        if system is None:
+            system = torch.zeros(batch, size, size, dtype=work, device=c.device)
+        else:
+            system[:, num:, num:] = 0.0
         if track:
             kernel = polyharmonic_kernel(_pairwise_squared(normalised, normalised), order)
             pair = valid[:, :, None] & valid[:, None, :]
@@ -483,7 +506,8 @@ class PolyharmonicSpline:
             kernel = _polyharmonic_kernel_(squared.div_(scale.square()), order)
             kernel.masked_fill_(~valid[:, :, None], 0.0).masked_fill_(~valid[:, None, :], 0.0)
             kernel.diagonal(dim1=1, dim2=2).copy_(diagonal)  # phi(0) = 0, so this adds sigma * lambda
-            system[:, :num, :num] = kernel
+            if not in_place:
+                system[:, :num, :num] = kernel
         system[:, :num, num] = weight[..., 0]
         system[:, :num, num + 1 :] = normalised * weight
         system[:, num:, :num] = system[:, :num, num:].transpose(1, 2)

@@ -68,7 +68,7 @@ def test_value_checks_are_off_while_tracing():
 
 def test_vmap_over_the_fit_is_unsupported_as_documented():
     # the fit is batched itself (pass (B, N, C) and a mask): vmap trips on its value checks, then on its in-place
-    # assembly of the system
+    # assembly of the system (out= writes into one buffer)
     centers, values = torch.rand(3, 6, 2), torch.rand(3, 6, 2)
 
     def fit_one(c, v):
@@ -76,7 +76,7 @@ def test_vmap_over_the_fit_is_unsupported_as_documented():
 
     with pytest.raises(RuntimeError, match="data-dependent control flow"):
         torch.func.vmap(fit_one)(centers, values)
-    with set_checks_enabled(False), pytest.raises(RuntimeError, match="inplace"):
+    with set_checks_enabled(False), pytest.raises(RuntimeError, match="inplace|out="):
         torch.func.vmap(fit_one)(centers, values)
 
 
