@@ -105,13 +105,13 @@ def main() -> None:
 
     wall = time.perf_counter() - started
     command = "nice -n 15 .venv/bin/python experiments/run_rgb_crop.py" + "".join(
-        f" --{k} {v}"
+        f" --{k}" + (f" {v}" if v != "" else "")
         for k, v in (("seeds", args.seeds if args.seeds != "0,1,2" else None), ("steps", args.steps),
                      ("margin", args.margin if args.margin else None),
                      ("evaluate-only", "" if args.evaluate_only else None))
         if v is not None
     )  # fmt: skip
-    report, summary = write_report(command, cfg, seeds, results, wall, args.margin)
+    report, summary = write_report(command, cfg, seeds, results, wall, args.margin, args.evaluate_only)
     out = args.out if not args.quick else work / "rgb_crop.md"
     out.write_text(report)
     payload = {"command": command, "seeds": seeds, "steps": cfg.train.steps, "margin": args.margin}
@@ -121,7 +121,13 @@ def main() -> None:
 
 
 def write_report(
-    command: str, cfg: Any, seeds: list[int], results: dict[str, dict[int, Any]], wall: float, margin: int
+    command: str,
+    cfg: Any,
+    seeds: list[int],
+    results: dict[str, dict[int, Any]],
+    wall: float,
+    margin: int,
+    evaluate_only: bool = False,
 ) -> tuple[str, dict[str, Any]]:
     d = cfg.data
     labels = {
@@ -132,7 +138,8 @@ def write_report(
     lines = [
         "# FuseSeg's RGB crop (`model.rgb_crop`): 3 seeds, paired",
         "",
-        f"Made by `{command}` (wall time {wall / 60:.0f} min on 2 shared CPU cores; code as of this file's commit), "
+        f"Made by `{command}` ({'evaluation' if evaluate_only else 'wall'} time {wall / 60:.0f} min on 2 shared CPU "
+        "cores; code as of this file's commit), "
         f"preset `fuseseg/configs/miniature.yaml`: {d.synthetic_train_samples} training / {d.synthetic_val_samples} "
         f"validation synthetic scenes, range image 64 x {d.range_width}, camera image at {d.image_scale:g} scale, no "
         f"CRF, AdamW {cfg.optim.lr:g} halved every {cfg.optim.lr_step} steps, {cfg.train.steps} steps of "
