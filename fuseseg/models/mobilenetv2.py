@@ -79,13 +79,15 @@ def conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d, x: Tensor) -> Tensor:
     """
     if bn.training or bn.running_mean is None or bn.running_var is None:
         return bn(conv(x))
-    scale = torch.rsqrt(bn.running_var + bn.eps)
+    # In float32 whatever the parameters' dtype: a half-precision model's BatchNorm also normalises in float32.
+    scale = torch.rsqrt(bn.running_var.float() + bn.eps)
     if bn.weight is not None:
-        scale = scale * bn.weight
-    shift = -bn.running_mean * scale if conv.bias is None else (conv.bias - bn.running_mean) * scale
+        scale = scale * bn.weight.float()
+    mean = bn.running_mean.float()
+    shift = -mean * scale if conv.bias is None else (conv.bias.float() - mean) * scale
     if bn.bias is not None:
-        shift = shift + bn.bias
-    weight = conv.weight * scale.to(conv.weight.dtype).view(-1, 1, 1, 1)
+        shift = shift + bn.bias.float()
+    weight = (conv.weight.float() * scale.view(-1, 1, 1, 1)).to(conv.weight.dtype)
     return F.conv2d(x, weight, shift.to(weight.dtype), conv.stride, conv.padding, conv.dilation, conv.groups)
 
 
