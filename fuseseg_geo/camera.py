@@ -213,8 +213,8 @@ class Camera:
             for a pinhole camera.
 
     Tensors are kept as given (so a ``lidar_to_camera`` that requires grad receives gradients through
-    :meth:`project`); numpy input becomes float64. All tensors must share one device; :meth:`project` computes
-    in the dtype of its points.
+    :meth:`project`); numpy input becomes float64; float16 / bfloat16 are refused (see :meth:`to`). All tensors
+    must share one device; :meth:`project` computes in the dtype of its points.
 
     Example:
         >>> import torch
@@ -284,7 +284,13 @@ class Camera:
         return float(self.intrinsics[0, 0])
 
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> Camera:
-        """The same camera with its tensors on ``device`` / in ``dtype``."""
+        """The same camera with its tensors on ``device`` / in ``dtype``.
+
+        Raises:
+            ValueError: ``dtype`` is float16 or bfloat16: rounded to half precision, the rotation is off
+                orthonormal by more than the rigidity tolerance (1e-4). Keep the camera in float32 and project
+                half-precision points instead (:meth:`project` computes in the points' dtype).
+        """
         move = lambda t: None if t is None else t.to(device=device, dtype=dtype)  # noqa: E731
         return Camera(move(self.intrinsics), move(self.lidar_to_camera), self.image_size, move(self.distortion))
 
@@ -514,6 +520,14 @@ class Camera:
 
 def _floating(value: Tensor | np.ndarray, name: str) -> Tensor:
     tensor = as_tensor(value, name)
+    if tensor.dtype in (torch.float16, torch.bfloat16):
+        # Refused rather than silently promoted: a camera's dtype is the one it was asked for.
+        raise ValueError(
+            f"{name} is {tensor.dtype}: half-precision cameras are not supported, since rounding to it (eps "
+            f"{torch.finfo(tensor.dtype).eps:.1e}) puts a rotation off orthonormal by more than the rigidity "
+            f"tolerance {RIGID_TOLERANCE}; keep the camera in float32 or float64 (project computes in the points' "
+            "dtype, so half-precision points still project in half precision)"
+        )
     return tensor if tensor.is_floating_point() else tensor.to(torch.float64)
 
 

@@ -129,6 +129,28 @@ class TestCamera:
         with pytest.raises((ValueError, TypeError), match=name):
             Camera(**args)
 
+    @pytest.mark.parametrize("half", [torch.float16, torch.bfloat16])
+    def test_exception_half_precision_camera(self, half: torch.dtype) -> None:
+        # Refused by name, not as a "not rigid" extrinsic: the rounded rotation really is off orthonormal by more
+        # than the 1e-4 tolerance, while float32 keeps it within it. Half-precision points still project.
+        rotation = torch.tensor(LIDAR_TO_CAMERA[:3, :3])
+        for dtype, rigid in ((half, False), (torch.float32, True)):
+            rounded = rotation.to(dtype).double()
+            error = float((rounded.T @ rounded - torch.eye(3, dtype=torch.float64)).abs().max())
+            assert (error <= 1e-4) == rigid, (dtype, error)
+        with pytest.raises(ValueError, match=f"intrinsics is {half}: half-precision cameras are not supported"):
+            _camera().to(dtype=half)
+        with pytest.raises(ValueError, match=f"lidar_to_camera is {half}: half-precision"):
+            Camera(K, torch.tensor(LIDAR_TO_CAMERA, dtype=half), SIZE)
+        with pytest.raises(ValueError, match=f"distortion is {half}: half-precision"):
+            Camera(K, LIDAR_TO_CAMERA, SIZE, torch.tensor(DISTORTION[5], dtype=half))
+        camera = _camera(5).to(dtype=torch.float32)
+        xyz = torch.from_numpy(_points(20, seed=9))
+        uv, depth = camera.project(xyz.to(half))
+        assert uv.dtype == depth.dtype == half
+        reference = torch.from_numpy(_opencv(K, LIDAR_TO_CAMERA, DISTORTION[5], xyz.to(half).double().numpy()))
+        torch.testing.assert_close(uv.double(), reference, rtol=0, atol=_pixel_atol(half))
+
     @pytest.mark.parametrize("xyz", [np.zeros((5, 2)), np.zeros(3), [[1.0, 2.0, 3.0]]], ids=["N2", "1d", "list"])
     def test_exception_project(self, xyz: object) -> None:
         with pytest.raises((ValueError, TypeError), match="xyz"):
