@@ -20,7 +20,7 @@ from kornia.geometry.linalg import transform_points
 from torch import Tensor
 
 from fuseseg_geo._checks import check_size
-from fuseseg_geo.camera import Camera, lidar_points, normalised_to_pixels
+from fuseseg_geo.camera import Camera, check_intrinsics, check_rigid, lidar_points, normalised_to_pixels
 from fuseseg_geo.range_image import RangeImage
 
 __all__ = ["CameraRig", "RigCorrespondences", "read_mmdet3d_info"]
@@ -248,10 +248,18 @@ class CameraRig:
                 raise ValueError(f"{path}: camera {name!r} of sample {index} lacks cam2img / lidar2cam") from None
             if intrinsics.shape == (4, 4):  # some converters pad cam2img to 4 x 4
                 intrinsics = intrinsics[:3, :3]
+            where = f"{path}: camera {name!r} of sample {index}"
+            # Checked here under the info's own keys: Camera's errors name its arguments, which the info lacks.
+            for key, matrix, shape in (("cam2img", intrinsics, (3, 3)), ("lidar2cam", extrinsic, (4, 4))):
+                if matrix.shape != shape:
+                    padded = " (or 4 x 4, padded)" if key == "cam2img" else ""
+                    raise ValueError(f"{where}: invalid shape for {key}, expected {shape}{padded}. Got {matrix.shape}")
             try:
+                check_intrinsics(torch.from_numpy(intrinsics), "cam2img")
+                check_rigid(torch.from_numpy(extrinsic), "lidar2cam")
                 cameras.append(Camera(intrinsics, extrinsic, size))
             except ValueError as error:
-                raise ValueError(f"{path}: camera {name!r}: {error}") from None
+                raise ValueError(f"{where}: {error}") from None
             names.append(str(name))
         return cls(cameras, names)
 

@@ -201,7 +201,18 @@ class TestCameraRig:
             "nolist.pkl": ({"metainfo": {}}, "data_list"),
             "noimages.pkl": ({"data_list": [{"token": "x"}]}, "sample 0 has no 'images'"),
             "nocam2img.pkl": ({"data_list": [{"images": {"CAM_X": {"lidar2cam": np.eye(4)}}}]}, "'CAM_X'.*cam2img"),
-            "reflection.pkl": ({"data_list": [{"images": {"A": good, "CAM_Y": bad_rotation}}]}, "'CAM_Y'.*not rigid"),
+            "reflection.pkl": (
+                {"data_list": [{"images": {"A": good, "CAM_Y": bad_rotation}}]},
+                "'CAM_Y' of sample 0: lidar2cam is not rigid",
+            ),
+            "flipped.pkl": (
+                {"data_list": [{"images": {"CAM_Z": {**good, "cam2img": -K}}}]},
+                "'CAM_Z' of sample 0: cam2img must be",
+            ),
+            "shape.pkl": (
+                {"data_list": [{"images": {"CAM_W": {**good, "lidar2cam": np.eye(3)}}}]},
+                r"'CAM_W' of sample 0: invalid shape for lidar2cam, expected \(4, 4\)",
+            ),
         }
         for name, (content, match) in cases.items():
             (tmp_path / name).write_bytes(pickle.dumps(content))
