@@ -31,7 +31,8 @@ def read_calibration_file(path: str | Path) -> dict[str, np.ndarray]:
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
-        ValueError: the file is not text (e.g. an image passed by mistake), or a line is not ``key: numbers``.
+        ValueError: the file is not text (e.g. an image passed by mistake), a line is not ``key: numbers``, or a
+            key appears on two lines (which one holds the calibration is ambiguous).
     """
     path = Path(path)
     if not path.is_file():
@@ -43,18 +44,23 @@ def read_calibration_file(path: str | Path) -> dict[str, np.ndarray]:
     if "\x00" in text:
         raise ValueError(f"{path}: not a text calibration file (binary content, e.g. an image)")
     entries: dict[str, np.ndarray] = {}
+    lines: dict[str, int] = {}  # the line each key came from
     for number, line in enumerate(text.splitlines(), 1):
         if not line.strip():
             continue
         key, sep, rest = line.partition(":")
         if not sep:
             raise ValueError(f"{path}:{number}: expected 'key: values', got {line[:60]!r}")
+        key = key.strip()
         try:
-            entries[key.strip()] = np.array([float(v) for v in rest.split()], dtype=np.float64)
+            values = np.array([float(v) for v in rest.split()], dtype=np.float64)
         except ValueError:
-            if key.strip() == "calib_time":  # raw calibration files carry a timestamp line
+            if key == "calib_time":  # raw calibration files carry a timestamp line
                 continue
-            raise ValueError(f"{path}:{number}: values of {key.strip()!r} are not numbers: {rest[:60]!r}") from None
+            raise ValueError(f"{path}:{number}: values of {key!r} are not numbers: {rest[:60]!r}") from None
+        if key in lines:
+            raise ValueError(f"{path}:{number}: key {key!r} appears again (first on line {lines[key]})")
+        entries[key], lines[key] = values, number
     return entries
 
 

@@ -115,6 +115,7 @@ class TestFiles:
             ("R0_rect: 1 0 0 0 1 0 0 0 1\nTr_velo_to_cam: " + "0 " * 12, "missing entry 'P2'"),
             ("P2: " + "1 " * 11 + "x\n", "not numbers"),
             ("this is not a calibration file\n", "expected 'key: values'"),
+            ("P2: " + "1 " * 12 + "\nP2: " + "2 " * 12 + "\n", r"calib[.]txt:2: key 'P2' appears again \(first on"),
         ],
     )
     def test_malformed(self, tmp_path, text, match):
