@@ -7,11 +7,14 @@ solve) and the three FuseSeg levels (64 x 128 / 64 / 32 from MobileNetV2 maps of
 ``eager`` runs it as is, ``compiled`` through ``torch.compile(fullgraph=True)`` with the correspondence count
 marked dynamic (``torch._dynamo.mark_dynamic`` on ``M``: one graph for any ``M``, as ``dynamic=True`` gives, while the
 feature maps keep static shapes). The compilation happens in the warm-up round and is not timed. The ratio
-compiled / eager is written to the compiled entry's ``extra_info["ratio_to_eager"]`` (eager runs first).
-``grid_sample`` (80 % of the time) and farthest point sampling run as opaque ops in the graph (ATen's kernel and
-the grid-accelerated numpy FPS): inductor's CPU decomposition of ``grid_sample`` and the traced dense FPS loop made
-the compiled function 2.2x slower than eager (8.7x with every size symbolic), so on CPU compiling buys nothing
-here but costs nothing either.
+compiled / eager is written to the compiled entries' ``extra_info["ratio_to_eager"]`` (eager runs first);
+``compiled_dynamic`` compiles with ``dynamic=True`` (every size symbolic, the feature maps' too).
+``grid_sample`` (80 % of the time, with the output mask multiplied in the same op), the level positions (the
+spline on the level's pixel grid, separable squared distances) and farthest point sampling run as opaque ops in the
+graph that call the eager kernels (ATen's ``grid_sample``, the tiled grid evaluation, the grid-accelerated numpy
+FPS): inductor's CPU decomposition of ``grid_sample``, its fused mask multiply (the comparisons recomputed for
+every channel), its fused ``(B, Q, N)`` spline evaluation and the traced dense FPS loop each ran slower than eager,
+so on CPU the compiled function runs at eager speed (the rest of the graph is small at N = 48).
 """
 
 from __future__ import annotations
@@ -53,18 +56,22 @@ def fit_and_warp(target, source, mask, *features):
     return [WARP(f, field, target_size=level, **sizes) for f, level in zip(features, LEVELS)]
 
 
-@pytest.mark.parametrize("entry", ["eager", "compiled"])
+@pytest.mark.parametrize("entry", ["eager", "compiled", "compiled_dynamic"])
 def test_compiled_against_eager(benchmark, entry):
     benchmark.group = "fit + 3-level warp, B = 8, N = 48, CPU"
-    run = fit_and_warp
+    run, inputs = fit_and_warp, INPUTS
     if entry == "compiled":
         torch._dynamo.reset()
-        for tensor in INPUTS[:3]:  # target_xy, source_xy, mask: (B, M, ...)
+        inputs = tuple(t.clone() for t in INPUTS)
+        for tensor in inputs[:3]:  # target_xy, source_xy, mask: (B, M, ...)
             torch._dynamo.mark_dynamic(tensor, 1)
         run = torch.compile(fit_and_warp, fullgraph=True)
+    elif entry == "compiled_dynamic":  # every size symbolic, the feature maps' too
+        torch._dynamo.reset()
+        run = torch.compile(fit_and_warp, fullgraph=True, dynamic=True)
     with torch.no_grad():
-        out = benchmark.pedantic(run, args=INPUTS, rounds=10, warmup_rounds=1)
+        out = benchmark.pedantic(run, args=inputs, rounds=10, warmup_rounds=1)
     assert [o.shape[-2:] for o in out] == list(LEVELS)
     _MEDIANS[entry] = benchmark.stats.stats.median
-    if entry == "compiled" and "eager" in _MEDIANS:
-        benchmark.extra_info["ratio_to_eager"] = round(_MEDIANS["compiled"] / _MEDIANS["eager"], 3)
+    if entry != "eager" and "eager" in _MEDIANS:
+        benchmark.extra_info["ratio_to_eager"] = round(_MEDIANS[entry] / _MEDIANS["eager"], 3)
