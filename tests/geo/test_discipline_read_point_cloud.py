@@ -81,7 +81,7 @@ def _numpy_pcd(path: Path) -> dict[str, np.ndarray]:
         table = np.array(blob[offset:].split()[: num * sum(counts)], dtype=str).reshape(num, sum(counts))
         starts = np.cumsum([0, *counts])
         columns = [
-            table[:, a:b].astype(np.float64 if d.kind == "f" else np.int64).astype(d)
+            table[:, a:b].astype({"f": np.float64, "i": np.int64, "u": np.uint64}[d.kind]).astype(d)
             for a, b, d in zip(starts, starts[1:], dtypes)
         ]
     elif kind == "binary":
@@ -147,12 +147,12 @@ def _values(num: int, seed: int = 0) -> dict[str, np.ndarray]:
         if kind == "F":
             out[name] = rng.normal(0, 20, shape).astype(dtype)
         else:
-            info = np.iinfo(dtype)  # uint64 below 2^63: above it, see the xfail case
-            high = min(int(info.max), 2**63 - 1)
-            out[name] = rng.integers(info.min, high, shape, dtype=dtype, endpoint=True)
+            info = np.iinfo(dtype)
+            out[name] = rng.integers(info.min, info.max, shape, dtype=dtype, endpoint=True)
     if num > 2:
         out["x"][1] = np.nan  # NaN points stay
         out["i8"][2] = 2**62 + 1  # beyond float64's integers: parsed as an integer
+        out["u8"][2] = 2**63 + 1  # beyond int64: parsed as uint64
     return out
 
 
