@@ -24,7 +24,9 @@ why:
   once ``torch.set_num_threads(n > 1)`` is set (pytorch issues 142815 / 141358). Larger CPU systems are factorised
   one sample at a time, which is also no slower there (tests/geo/test_spline_threads.py runs 1, 2 and 4 threads);
 - evaluation runs in query tiles of ``(B, T, N)`` instead of kornia's ``(B, Q, N, 2)`` difference tensor:
-  memory stays flat and it is faster;
+  memory stays flat and it is faster; on a feature map's pixel grid (:meth:`PolyharmonicSpline.level_positions`)
+  the squared distances are separable, ``dy^2`` per row plus ``dx^2`` per column, one add per kernel entry and
+  as exact as explicit differences at any ``N``;
 - regularisation adds :math:`\sigma \lambda I` with the sign :math:`\sigma` that makes :math:`\sigma \phi`
   conditionally positive definite, so it smooths for every order (TF Addons adds :math:`+\lambda I`, which
   sharpens order 1, :math:`\phi = r` being conditionally *negative* definite, and turns singular at some
