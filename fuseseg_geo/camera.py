@@ -179,11 +179,11 @@ def distortion_max_radius(distortion: np.ndarray | None) -> float:
     def folds(x: float) -> bool:  # f stops growing at s = x, or the radial factor N / D is not positive there
         return bool(slope(x) <= 0 or num(x) * den(x) <= 0)
 
-    # Every real positive root of g, N and D, taken generously (a real root may come out of numpy.roots with a
-    # small imaginary part): a spurious candidate only splits an interval, on which the signs are checked anyway.
+    # The real part of every root of g, N and D: a real root may come out of numpy.roots with an imaginary part
+    # (a multiple root, by ~eps^(1/multiplicity)), and a complex one only splits an interval whose signs are
+    # checked anyway, so no tolerance decides which roots count as real.
     roots = np.concatenate([poly.trim().roots() for poly in (slope, num, den)])
-    near_real = np.abs(roots.imag) <= 1e-6 * np.maximum(np.abs(roots), 1.0)
-    candidates = np.unique(roots.real[near_real & (roots.real > 0)])
+    candidates = np.unique(roots.real[roots.real > 0])
     if candidates.size == 0:
         return math.inf
     # No root lies strictly between neighbouring candidates, so each interval has the signs of its middle; the
