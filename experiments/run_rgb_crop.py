@@ -54,6 +54,7 @@ def main() -> None:
     parser.add_argument("--margin", type=int, default=0, help="rgb_crop_margin of both arms (image pixels)")
     parser.add_argument("--quick", action="store_true", help="tiny smoke run of the whole pipeline")
     parser.add_argument("--out", type=Path, default=ROOT / "experiments" / "rgb_crop.md")
+    parser.add_argument("--resume", action="store_true", help="continue each training from its last.pt")
     parser.add_argument(
         "--evaluate-only", action="store_true", help="evaluate the runs' latest checkpoints (last.pt) without training"
     )
@@ -88,7 +89,8 @@ def main() -> None:
             name = f"fuseseg_crop_{arm}_s{seed}"
             sets = [*common, f"seed={seed}", "model.variant=fuseseg", f"model.rgb_crop={value}"]
             sets.append(f"train.out_dir={work / 'runs' / name}")
-            jobs.append((name, fuseseg_cmd("train", "--config", "miniature", *[a for s in sets for a in ("--set", s)])))
+            argv = fuseseg_cmd("train", "--config", "miniature", *[a for s in sets for a in ("--set", s)])
+            jobs.append((name, [*argv, "--resume"] if args.resume else argv))
     if not args.evaluate_only:
         log(f"{len(jobs)} training runs, {args.parallel} at a time")
         run_parallel(jobs, args.parallel, work / "logs")
@@ -108,7 +110,7 @@ def main() -> None:
         f" --{k}" + (f" {v}" if v != "" else "")
         for k, v in (("seeds", args.seeds if args.seeds != "0,1,2" else None), ("steps", args.steps),
                      ("margin", args.margin if args.margin else None),
-                     ("evaluate-only", "" if args.evaluate_only else None))
+                     ("resume", "" if args.resume else None), ("evaluate-only", "" if args.evaluate_only else None))
         if v is not None
     )  # fmt: skip
     report, summary = write_report(command, cfg, seeds, results, wall, args.margin, args.evaluate_only)
