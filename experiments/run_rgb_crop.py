@@ -203,14 +203,18 @@ def write_report(
     noise = summary["off"][3][1]
     se = sd / len(seeds) ** 0.5
     within = abs(m) <= noise and abs(m) <= 2 * se if len(seeds) > 1 else False
+    loss = m < -noise and m + 2 * se < 0  # worse by more than the seeds' spread, and consistently so
     summary["within_seed_noise"] = within
+    summary["loss_beyond_seed_noise"] = loss
     lines += [
         "",
         f"Mean IoU, crop on - crop off: {m:+.2f} ± {sd:.2f} points (per seed: "
         + ", ".join(f"{x:+.2f}" for x in summary["on_minus_off"]["per_seed"][3])
         + f"); the seed standard deviation of the crop-off arm is {noise:.2f} points. "
         f"Within seed noise (|mean difference| <= the crop-off seeds' std and <= 2 standard errors of the paired "
-        f"difference, {2 * se:.2f}): **{'yes' if within else 'no'}**.",
+        f"difference, {2 * se:.2f}): **{'yes' if within else 'no'}**. A loss beyond seed noise (the crop worse by "
+        f"more than that std, and the paired difference's mean + 2 standard errors below 0): "
+        f"**{'yes' if loss else 'no'}**.",
         "",
     ]
     return "\n".join(lines) + "\n", summary
