@@ -115,11 +115,16 @@ def _symmetric_solve(system: Tensor, rhs: Tensor, track: bool) -> Tensor:
 
     Without autograd on CPU: Bunch-Kaufman ``L D L^T`` (``ldl_factor`` / ``ldl_solve``, LAPACK ``sytrf``), half
     the flops of LU and stable on symmetric indefinite systems; torch factorises its batch one sample after the
-    other, so it has none of the batched LU's threading trouble (B = 8, n = 387, one thread: 2x faster than the
-    per-sample LU). With autograd, on other devices and while tracing: :func:`_lu_solve`.
+    other, so it has none of the batched LU's threading trouble (B = 8, n = 387, one thread: 1.5x faster than the
+    per-sample LU). It factorises ``system`` in place (its transposed view is the column-major layout LAPACK
+    works in, and the matrix is symmetric): no copy of the (B, n, n) buffer. With autograd, on other devices and
+    while tracing: :func:`_lu_solve`, which leaves ``system`` as it is.
     """
     if not track and system.device.type == "cpu" and not torch.compiler.is_compiling():
-        factor, pivots = torch.linalg.ldl_factor(system)
+        factor = system.mT
+        pivots = torch.empty(system.shape[:-1], dtype=torch.int32, device=system.device)
+        info = torch.empty(system.shape[:-2], dtype=torch.int32, device=system.device)
+        torch.linalg.ldl_factor_ex(factor, check_errors=True, out=(factor, pivots, info))
         return torch.linalg.ldl_solve(factor, pivots, rhs)
     return _lu_solve(system, rhs)
 
