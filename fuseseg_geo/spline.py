@@ -476,8 +476,12 @@ class PolyharmonicSpline:
                     squared.zero_()
             else:
                 squared = _pairwise_squared(c, c)
-            earlier = torch.ones(num, num, dtype=torch.bool, device=c.device).tril_(-1)
-            valid = valid & ~((squared == 0) & earlier & valid[:, None, :]).any(-1)
+            coincide = squared == 0
+            # In eager mode on CPU one host read skips the rest where only the diagonal coincides (the usual case;
+            # masked centres sit at the origin together, so a masked batch takes the full test).
+            if not (in_place and c.device.type == "cpu" and int(coincide.sum()) <= batch * num):
+                earlier = torch.ones(num, num, dtype=torch.bool, device=c.device).tril_(-1)
+                valid = valid & ~(coincide & earlier & valid[:, None, :]).any(-1)
         count = valid.sum(1).clamp_min(1).to(work)  # (B,)
         weight = valid.to(work)[..., None]
         # The interpolant depends on the normalisation only through the regularisation (which acts in the
@@ -511,7 +515,8 @@ class PolyharmonicSpline:
         else:
             # the rows, then the columns of the masked centres: two broadcast fills, no (B, N, N) mask
             kernel = _polyharmonic_kernel_(squared.div_(scale.square()), order)
-            kernel.masked_fill_(~valid[:, :, None], 0.0).masked_fill_(~valid[:, None, :], 0.0)
+            if not (in_place and c.device.type == "cpu" and bool(valid.all())):  # eager CPU: skip when all valid
+                kernel.masked_fill_(~valid[:, :, None], 0.0).masked_fill_(~valid[:, None, :], 0.0)
             kernel.diagonal(dim1=1, dim2=2).copy_(diagonal)  # phi(0) = 0, so this adds sigma * lambda
             if not in_place:
                 system[:, :num, :num] = kernel
