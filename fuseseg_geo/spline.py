@@ -468,10 +468,12 @@ class PolyharmonicSpline:
                     column = column.contiguous()
                     if scratch is None:
                         torch.sub(column[:, :, None], column[:, None, :], out=squared).mul_(squared)
-                        scratch = torch.empty_like(squared) if space > 1 else None
-                    else:
-                        torch.sub(column[:, :, None], column[:, None, :], out=scratch)
-                        squared.add_(scratch.mul_(scratch))
+                        scratch = squared.new_empty(num, num) if space > 1 else None
+                        continue
+                    # one sample at a time through an (N, N) scratch: a fresh (B, N, N) one costs page faults
+                    for sample, sample_squared in zip(column, squared):
+                        torch.sub(sample[:, None], sample[None, :], out=scratch)
+                        sample_squared.add_(scratch.mul_(scratch))
                 if squared.numel() == 0 or space == 0:
                     squared.zero_()
             else:
