@@ -113,7 +113,7 @@ def main() -> None:
                      ("resume", "" if args.resume else None), ("evaluate-only", "" if args.evaluate_only else None))
         if v is not None
     )  # fmt: skip
-    report, summary = write_report(command, cfg, seeds, results, wall, args.margin, args.evaluate_only)
+    report, summary = write_report(command, cfg, seeds, results, wall, args.margin, args.evaluate_only, args.resume)
     out = args.out if not args.quick else work / "rgb_crop.md"
     out.write_text(report)
     payload = {"command": command, "seeds": seeds, "steps": cfg.train.steps, "margin": args.margin}
@@ -130,6 +130,7 @@ def write_report(
     wall: float,
     margin: int,
     evaluate_only: bool = False,
+    resume: bool = False,
 ) -> tuple[str, dict[str, Any]]:
     d = cfg.data
     labels = {
@@ -158,6 +159,15 @@ def write_report(
         "2-3): a harder case than the default.",
         "",
     ]
+    if resume or evaluate_only:
+        lines += [
+            "The trainings ran in more than one invocation: "
+            + ("each continued from its own last checkpoint (`--resume`; with `train.deterministic` a resume is "
+               "bit-exact on the CPU). " if resume
+               else "")
+            + ("This file evaluates the runs' final checkpoints (`--evaluate-only`)." if evaluate_only else ""),
+            "",
+        ]  # fmt: skip
     if cfg.train.steps != PRESET_STEPS:
         lines += [
             f"**Shortened**: {cfg.train.steps} steps instead of the preset's {PRESET_STEPS} (the learning rate halved "
@@ -206,6 +216,12 @@ def write_report(
     loss = m < -noise and m + 2 * se < 0  # worse by more than the seeds' spread, and consistently so
     summary["within_seed_noise"] = within
     summary["loss_beyond_seed_noise"] = loss
+    class_losses = []  # the same one-sided rule per class
+    for i, name in enumerate(CLASSES):
+        cm, csd = summary["on_minus_off"]["mean_std"][i]
+        if cm < -summary["off"][i][1] and cm + 2 * csd / len(seeds) ** 0.5 < 0:
+            class_losses.append(f"{name} {cm:+.2f} ± {csd:.2f}")
+    summary["class_losses_beyond_seed_noise"] = class_losses
     lines += [
         "",
         f"Mean IoU, crop on - crop off: {m:+.2f} ± {sd:.2f} points (per seed: "
@@ -214,7 +230,8 @@ def write_report(
         f"Within seed noise (|mean difference| <= the crop-off seeds' std and <= 2 standard errors of the paired "
         f"difference, {2 * se:.2f}): **{'yes' if within else 'no'}**. A loss beyond seed noise (the crop worse by "
         f"more than that std, and the paired difference's mean + 2 standard errors below 0): "
-        f"**{'yes' if loss else 'no'}**.",
+        f"**{'yes' if loss else 'no'}**. Classes with such a loss (same rule per class): "
+        f"**{', '.join(class_losses) if class_losses else 'none'}**.",
         "",
     ]
     return "\n".join(lines) + "\n", summary
