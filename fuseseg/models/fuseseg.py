@@ -55,9 +55,13 @@ holds the features to 1 % and 20 %). A tighter ``rgb_crop_margin`` keeps fewer r
 (rows 64-) changes ``features[13]`` by 1.6-3.0 % and ``features[18]`` by 17-21 %, 0 (rows 96-) by 7-10 % and
 28-32 % (1.5-1.6 % of the arg-max classes). Reading the box needs one host sync (four numbers, at the model's
 edge). A batch with nothing visible, or whose positions reach the whole image, runs uncropped; so does the export
-graph (its shapes are static: an exported ``rgb_crop=True`` model computes what the uncropped one does). The
-switch is off by default: turning it on by default needs the segmentation tables rerun with it (seeds' paired
-differences), which has not been done.
+graph (its shapes are static: an exported ``rgb_crop=True`` model computes what the uncropped one does).
+
+The switch is off by default. In the miniature (``experiments/rgb_crop.md``: 3 paired seeds, a 100-step schedule,
+a crop tighter than the default: margin 0 on the half-scale image) switching the crop on at test time only changes
+the mean IoU by -0.02 ± 0.03 points, and training with it by -1.1 ± 3.9 (within the seeds' spread of 3.9), but the
+cyclist IoU is lower in every seed (-5.1 ± 2.9); and at the default margin the crop keeps 91 % of KITTI's image
+rows, so it saves only a few percent of FuseSeg's CPU latency (``benchmarks/test_bench_rgb_crop.py``).
 
 Warp options beyond the paper (``warp_sampler``, ``warp_occlusion``, ``warp_mode``; defaults the paper's, see
 :class:`fuseseg_geo.SplineWarp`): what they need beyond the correspondences (``corr_range`` for ``edge_aware``,
