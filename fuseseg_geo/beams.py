@@ -105,7 +105,9 @@ def _scan_order_ids(negative: Tensor, behind: Tensor, has_azimuth: Tensor, sweep
         step_at = torch.nonzero(valid_negative[:-1] & ~valid_negative[1:]).squeeze(1)
         crossing, previous = with_azimuth[step_at + 1], with_azimuth[step_at]
     in_back = has_azimuth & behind
-    back_seen = torch.cat([in_back.new_zeros(1, dtype=torch.int32), in_back.cumsum(0, dtype=torch.int32)])
+    back_seen = torch.empty(num + 1, dtype=torch.int32, device=device)  # back-half points before index i
+    back_seen[0] = 0
+    torch.cumsum(in_back, 0, dtype=torch.int32, out=back_seen[1:])
     # The rule is sequential over the few crossings (tens to hundreds per sweep): decide them on the host.
     sweep_of = (torch.searchsorted(sweep_starts, crossing, right=True) - 1).tolist()
     # a step from the last point of one sweep to the first of the next is no crossing
@@ -123,10 +125,9 @@ def _scan_order_ids(negative: Tensor, behind: Tensor, has_azimuth: Tensor, sweep
         if seen - last_seen > 0:
             opened.append(c)
             last_seen = seen
-    step = torch.zeros(num, dtype=torch.int64, device=device)
-    if opened:
-        step[torch.tensor(opened, dtype=torch.int64, device=device)] = 1
-    ids = step.cumsum(0)
+    # Beam b runs from its opening crossing to the next one: one repeat of the beam numbers, no (N,) cumsum.
+    bounds = torch.tensor([0, *opened, num], dtype=torch.int64, device=device)
+    ids = torch.repeat_interleave(torch.arange(len(opened) + 1, device=device), torch.diff(bounds), output_size=num)
     if len(starts_host) > 1:
         lengths = torch.diff(sweep_starts, append=sweep_starts.new_tensor([num]))
         at_start = torch.cat([ids, ids[-1:]])[sweep_starts]  # an empty last sweep starts at N

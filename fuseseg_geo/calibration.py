@@ -178,7 +178,9 @@ class LidarCameraCalibration:
         if not points.is_floating_point():
             points = points.to(torch.float64)
         proj = self.projection.to(device=points.device, dtype=points.dtype)
-        homo = points @ proj[:, :3].T + proj[:, 3]
+        # (3, 3) @ (..., 3, N): the long axis as BLAS's wide one; an (N, 3) @ (3, 3) product with its inner size
+        # of 3 is several times slower on CPU.
+        homo = (proj[:, :3] @ points.transpose(-1, -2) + proj[:, 3:]).transpose(-1, -2)
         depth = homo[..., 2]
         return homo[..., :2] / depth[..., None], depth
 

@@ -74,9 +74,12 @@ def range_image_correspondences(
         raise ValueError(
             f"Invalid shape for range_image.data, expected 5xHxW (one range image). Got {tuple(range_image.data.shape)}"
         )
-    rows, cols = torch.nonzero(range_image.mask, as_tuple=True)
+    # Flat pixel indices (row-major, as nonzero of the mask) gather with one index_select per channel block.
+    range_width = int(range_image.mask.shape[1])
+    pixels = torch.nonzero(range_image.mask.reshape(-1)).squeeze(1)
+    rows, cols = pixels // range_width, pixels % range_width
     range_xy = torch.stack([cols, rows], 1).to(torch.float32) + 0.5
-    xyz = range_image.data[:3, rows, cols].T.to(torch.float64)
+    xyz = range_image.data[:3].reshape(3, -1).index_select(1, pixels).T.to(torch.float64)
     uv, depth = project(xyz)
     image_xy = uv + 0.5
     in_front = depth > 0

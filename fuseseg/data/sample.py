@@ -404,14 +404,15 @@ def build_sample(
             index = torch.where(mask, kept[ri.index.clamp(min=0)], torch.full_like(ri.index, -1))
             point_pixel[kept] = ri.pixel
         found = calibration.correspondences(ri, image_size=(int(image.shape[1]), int(image.shape[2])))
-        valid = found.valid
+        keep = torch.nonzero(found.valid).squeeze(1)  # one search, then gathers (boolean indexing searches each time)
+        # The correspondences are the valid range pixels in row-major order, as nonzero of the mask lists them.
+        shown = torch.nonzero(mask.reshape(-1)).squeeze(1)
         corr = {
-            "corr_range_xy": found.range_xy[valid].to(torch.float32),
-            "corr_image_xy": found.image_xy[valid].to(torch.float32),
-            "corr_mask": torch.ones(int(valid.sum()), dtype=torch.bool),
-            "corr_depth": found.depth[valid].to(torch.float32),
-            # The correspondences are the valid range pixels in row-major order, as data[3][mask] is.
-            "corr_range": data[3][mask][valid],
+            "corr_range_xy": found.range_xy.index_select(0, keep).to(torch.float32),
+            "corr_image_xy": found.image_xy.index_select(0, keep).to(torch.float32),
+            "corr_mask": torch.ones(keep.shape[0], dtype=torch.bool),
+            "corr_depth": found.depth.index_select(0, keep).to(torch.float32),
+            "corr_range": data[3].reshape(-1).index_select(0, shown.index_select(0, keep)),
             "focal_px": calibration.p_rect[0, 0].to(torch.float32),
         }
 
