@@ -705,19 +705,12 @@ class PolyharmonicSpline:
         return torch.cat(blocks, 1) if len(blocks) > 1 else blocks[0]
 
     def _radial_traceable(self, normalised: Tensor, centers: Tensor) -> Tensor:
-        """:meth:`_radial_fast`'s arithmetic as one out-of-place expression, for graphs that ``torch.compile`` /
-        ``torch.export`` trace: the same distances (so an exported graph matches eager to float rounding), without
-        the reused buffers and ``out=`` views, which a compiler fuses away and which break its graph."""
-        if self.num_centers <= MATMUL_DISTANCE_MAX_CENTERS:
-            centers_aug = torch.cat(
-                [-2.0 * centers, torch.ones_like(centers[..., :1]), centers.square().sum(-1, keepdim=True)], -1
-            )
-            query_aug = torch.cat(
-                [normalised, normalised.square().sum(-1, keepdim=True), torch.ones_like(normalised[..., :1])], -1
-            )
-            squared = torch.bmm(query_aug, centers_aug.transpose(1, 2))
-        else:
-            squared = _pairwise_squared(normalised, centers)
+        """The kernel part as one out-of-place expression, for graphs that ``torch.compile`` / ``torch.export``
+        trace, without the reused buffers and ``out=`` views, which a compiler fuses away and which break its
+        graph. Squared distances from explicit differences at every ``N``: the rounding of the grid evaluation
+        (:meth:`_evaluate_lattice`, each square rounded once, then one add), so an exported model's level
+        positions match eager's to float rounding."""
+        squared = _pairwise_squared(normalised, centers)
         kernel = polyharmonic_kernel(squared, self.order)
         return torch.bmm(self.weights.transpose(1, 2), kernel.transpose(1, 2)).transpose(1, 2)
 
