@@ -491,7 +491,8 @@ class PolyharmonicSpline:
         frame = c if regularization > 0 else c.detach()
         if normalize:
             offset = (frame * weight).sum(1, keepdim=True) / count[:, None, None]  # (B, 1, C)
-            radius = ((frame - offset).norm(dim=-1) * valid).amax(1).reshape(batch, 1, 1)
+            distance = (frame - offset).norm(dim=-1) * valid
+            radius = (distance.amax(1) if num else distance.new_zeros(batch)).reshape(batch, 1, 1)  # amax refuses N = 0
             scale = torch.where(radius > 0, radius, torch.ones_like(radius))
         else:
             offset = c.new_zeros(batch, 1, space)

@@ -195,15 +195,12 @@ class TestPolyharmonicSpline:
             alone = PolyharmonicSpline.fit(centers[b : b + 1, keep], values[b : b + 1, keep])
             torch.testing.assert_close(out[b], alone(query[b : b + 1])[0])
 
-    @pytest.mark.xfail(
-        strict=True,
-        reason="fit with N = 0 centres raises IndexError from amax over an empty dimension (spline.py, the "
-        "normalisation radius) instead of the documented invalid spline (fewer than C + 1 valid centres)",
-    )
     def test_cardinality_no_centres(self, device: torch.device) -> None:
         spline = PolyharmonicSpline.fit(torch.zeros(2, 0, 2, device=device), torch.zeros(2, 0, 3, device=device))
         assert spline.valid.tolist() == [False, False]
         assert torch.equal(spline(torch.rand(2, 4, 2, device=device)), torch.zeros(2, 4, 3, device=device))
+        # the grid evaluation too (no kernel entries at all)
+        assert torch.equal(spline.level_positions((3, 5), (6, 10)), torch.zeros(2, 15, 3, device=device))
 
     @pytest.mark.parametrize("order", [1, 2])
     def test_feature_against_scipy(
