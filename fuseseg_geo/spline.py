@@ -617,7 +617,7 @@ class PolyharmonicSpline:
         batch, num, _ = self.centers.shape
         height, width = grid.shape[:2]
         dims = self.weights.shape[-1]
-        centers = torch.nan_to_num((self.centers - self.offset) / self.scale, nan=0.0, posinf=0.0, neginf=0.0)
+        centers = self._normalised_centers()
         # The normalised grid coordinates per sample, the values _evaluate's (q - offset) / scale gives them.
         xs = (grid[0, :, 0][None] - self.offset[:, :, 0]) / self.scale[:, :, 0]  # (B, w)
         ys = (grid[:, 0, 1][None] - self.offset[:, :, 1]) / self.scale[:, :, 0]  # (B, h)
@@ -653,6 +653,16 @@ class PolyharmonicSpline:
         out.add_(affine[:, 0]).addcmul_(xs[:, None, None, :], affine[:, 1]).addcmul_(ys[:, None, :, None], affine[:, 2])
         return flat
 
+    def _normalised_centers(self) -> Tensor:
+        """The centres ``(B, N, C)`` in the normalised frame, non-finite (masked padding) ones at the origin.
+
+        Masked centres carry zero weight, but their coordinates may be NaN padding. They are replaced before the
+        arithmetic: cleaning the normalised result instead (``nan_to_num``) would leave the NaN in the graph, and
+        its zero gradient times NaN reaches ``offset`` / ``scale``, which carry gradients under regularisation.
+        """
+        centers = torch.where(torch.isfinite(self.centers), self.centers, self.offset)
+        return (centers - self.offset) / self.scale
+
     def _evaluate(self, queries: Tensor, name: str = "queries") -> Tensor:
         """The spline at ``queries`` (:meth:`__call__`; subclasses that redefine calling keep this)."""
         check_shape(queries, name, (self.centers.shape[0], "Q", self.centers.shape[-1]))
@@ -662,8 +672,7 @@ class PolyharmonicSpline:
             queries = queries.to(self.weights.dtype)
         if queries.device != self.weights.device:
             raise ValueError(f"{name} is on {queries.device}, the spline on {self.weights.device}")
-        # Masked centres carry zero weight, but their coordinates may be NaN padding: neutralise them.
-        centers = torch.nan_to_num((self.centers - self.offset) / self.scale, nan=0.0, posinf=0.0, neginf=0.0)
+        centers = self._normalised_centers()
         normalised = (queries - self.offset) / self.scale
         track = self._tracks_gradients(queries)
         if track or centers.dtype == torch.float64:

@@ -288,12 +288,6 @@ class TestPolyharmonicSpline:
         for grad in (centers.grad, values.grad):
             assert torch.equal(grad[1, 5:], torch.zeros_like(grad[1, 5:]))
 
-    @pytest.mark.xfail(
-        strict=True,
-        reason="with regularization > 0 the offset / scale carry gradients, and _evaluate's "
-        "nan_to_num((centers - offset) / scale) (spline.py) multiplies its zero gradient at the NaN padding by "
-        "the NaN padding: NaN gradients for every centre of a NaN-padded sample",
-    )
     def test_gradient_with_regularization_and_nan_padding(self, device: torch.device) -> None:
         # NaN behind the mask is documented padding; the gradients of the valid centres must not see it
         centers, values, query = (t.to(device) for t in _problem(batch=2, num=7, queries=4, seed=2))
