@@ -118,9 +118,10 @@ class SplineWarp(nn.Module):
         occlusion_radius_px: int | tuple[int, int] = DEFAULT_OCCLUSION_RADIUS_PX,
     ) -> None:
         super().__init__()
-        if not isinstance(num_control_points, int) or num_control_points < 1:
+        # bool is an int subclass: True would be taken as 1
+        if not isinstance(num_control_points, int) or isinstance(num_control_points, bool) or num_control_points < 1:
             raise ValueError(f"num_control_points must be a positive int, got {num_control_points!r}")
-        if not isinstance(order, int) or order < 1:
+        if not isinstance(order, int) or isinstance(order, bool) or order < 1:
             raise ValueError(f"order must be an int >= 1, got {order!r}")
         if not float(regularization) >= 0.0:
             raise ValueError(f"regularization must be >= 0, got {regularization!r}")

@@ -75,7 +75,10 @@ def _forward(source: torch.Tensor = _FEATURES, **sizes: object) -> torch.Tensor:
 EXCEPTIONS: dict[str, tuple[Callable[[], object], type[Exception], str]] = {
     "num_control_points 0": (lambda: SplineWarp(0), ValueError, "num_control_points"),
     "num_control_points float": (lambda: SplineWarp(6.0), ValueError, "num_control_points"),
+    # bool is an int subclass: True must not pass for 1
+    "num_control_points bool": (lambda: SplineWarp(True), ValueError, "num_control_points"),
     "order 0": (lambda: SplineWarp(6, order=0), ValueError, "order"),
+    "order bool": (lambda: SplineWarp(6, order=True), ValueError, "order"),
     "regularization negative": (lambda: SplineWarp(6, regularization=-1.0), ValueError, "regularization"),
     "sampler unknown": (lambda: SplineWarp(6, sampler="random"), ValueError, "sampler"),
     "occlusion unknown": (lambda: SplineWarp(6, occlusion="hide"), ValueError, "occlusion"),
@@ -124,19 +127,6 @@ EXCEPTIONS: dict[str, tuple[Callable[[], object], type[Exception], str]] = {
 
 # The same, for what fails today with a message that does not name the argument (see the reasons).
 EXCEPTIONS_XFAIL: dict[str, tuple[Callable[[], object], type[Exception], str, str]] = {
-    "num_control_points bool": (
-        lambda: SplineWarp(True),
-        ValueError,
-        "num_control_points",
-        "SplineWarp.__init__ accepts a bool num_control_points (True is taken as 1 control point): the "
-        "isinstance(num_control_points, int) test lets bools through, unlike PolyharmonicSpline.fit's order check",
-    ),
-    "order bool": (
-        lambda: SplineWarp(6, order=True),
-        ValueError,
-        "order",
-        "SplineWarp.__init__ accepts order=True (taken as order 1); PolyharmonicSpline.fit refuses a bool order",
-    ),
     "forward source integer": (
         lambda: _forward(_FEATURES.long()),
         TypeError,
