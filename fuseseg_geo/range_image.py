@@ -47,6 +47,8 @@ CHANNELS = ("x", "y", "z", "range", "intensity")
 
 PointsInput = Tensor | np.ndarray | Sequence[Tensor | np.ndarray]
 
+_CHECK_STRIDE = 4  # the scan-order check's median elevations use every 4th point (RangeProjector._check_scan_order)
+
 
 @dataclass
 class RangeImage:
@@ -492,12 +494,17 @@ class RangeProjector:
         # which nanmedian skips; a point at infinity gives what it gives, one value among a beam's thousands.
         # Scan-order ids never decrease within a sweep, so the groups are contiguous runs: a padded
         # (groups, longest run) table and one nanmedian, no sort of the sweep.
-        xyz = pts[:, :3] if pts.dtype in (torch.float32, torch.float64) else pts[:, :3].float()
+        # The medians are taken over every _CHECK_STRIDE-th point: a KITTI beam holds ~2000, and a quarter of them
+        # orders the beams as surely at a quarter of the cost (the step is a plausibility test, not a measurement).
+        xyz = pts[::_CHECK_STRIDE, :3]
+        if xyz.dtype not in (torch.float32, torch.float64):
+            xyz = xyz.float()
         x, y, z = xyz.unbind(1)
         slope = z * z.abs() / (x * x + y * y)
         group = ids.clone() if batch > 1 else ids
         for b, (start, stop) in enumerate(spans[1:], 1):
             group[start:stop] += b * height
+        group = group[::_CHECK_STRIDE]
         sizes = torch.bincount(group, minlength=batch * height).tolist()
         table = torch.nn.utils.rnn.pad_sequence(list(slope.split(sizes)), batch_first=True, padding_value=math.nan)
         medians = table.nanmedian(dim=1).values.reshape(batch, height)

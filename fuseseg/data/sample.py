@@ -387,7 +387,8 @@ def build_sample(
     if not every:
         assert finite is not None
         labels_out[~finite] = IGNORE_INDEX
-    point_pixel = torch.full((n, 2), -1, dtype=torch.int64)
+    # -1 for the points left out of the projection; the usual sweep takes the projection's own map instead.
+    point_pixel = torch.full((n, 2), -1, dtype=torch.int64) if not every else None
     if kept.numel() == 0:
         # The projector cannot recover beams from nothing: an empty sweep is an all-empty frame.
         data = torch.zeros(5, height, width)
@@ -402,6 +403,7 @@ def build_sample(
             index, point_pixel = ri.index, ri.pixel
         else:  # indices of the projected subset -> indices of the full sweep
             index = torch.where(mask, kept[ri.index.clamp(min=0)], torch.full_like(ri.index, -1))
+            assert point_pixel is not None
             point_pixel[kept] = ri.pixel
         found = calibration.correspondences(ri, image_size=(int(image.shape[1]), int(image.shape[2])))
         keep = torch.nonzero(found.valid).squeeze(1)  # one search, then gathers (boolean indexing searches each time)
@@ -429,7 +431,7 @@ def build_sample(
         **corr,  # type: ignore[typeddict-item]
         points=points,
         point_labels=labels_out,
-        point_pixel=point_pixel,
+        point_pixel=point_pixel,  # type: ignore[arg-type]  # set on every path above
         calibration=calibration.projection.to(torch.float64),
         name=name,
     )
