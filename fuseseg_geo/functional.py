@@ -61,16 +61,28 @@ def warp_image_polyharmonic(
         >>> torch.allclose(out, torch.nn.functional.avg_pool2d(image, 2), atol=1e-5)
         True
     """
-    check_shape(image, "image", (field.centers.shape[0], None, None, None))
-    check_floating(image, "image")
+    return _warp_image(image, field, output_size, target_frame_size, source_frame_size, "image")
+
+
+def _warp_image(
+    image: Tensor,
+    field: PolyharmonicSpline,
+    output_size: tuple[int, int],
+    target_frame_size: tuple[int, int] | None,
+    source_frame_size: tuple[int, int] | None,
+    image_name: str,
+) -> Tensor:
+    """:func:`warp_image_polyharmonic`, its errors naming the image ``image_name`` (the caller's argument)."""
+    check_shape(image, image_name, (field.centers.shape[0], None, None, None))
+    check_floating(image, image_name)
     if image.device != field.device:
         raise ValueError(
-            f"image is on {image.device} but the field on {field.device}: move one (field.to(device)) first"
+            f"{image_name} is on {image.device} but the field on {field.device}: move one (field.to(device)) first"
         )
     output_size = check_size(output_size, "output_size")
     target_frame = output_size if target_frame_size is None else check_size(target_frame_size, "target_frame_size")
     source_frame = (
-        check_size(tuple(image.shape[-2:]), "image size")
+        check_size(tuple(image.shape[-2:]), f"{image_name} size")
         if source_frame_size is None
         else check_size(source_frame_size, "source_frame_size")
     )

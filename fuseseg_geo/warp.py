@@ -48,7 +48,7 @@ from fuseseg_geo._checks import (
 )
 from fuseseg_geo.edge_sampling import _edge_aware_sampling, edge_aware_sampling
 from fuseseg_geo.frames import visibility_mask
-from fuseseg_geo.functional import warp_image_polyharmonic
+from fuseseg_geo.functional import _warp_image
 from fuseseg_geo.hybrid import HybridField
 from fuseseg_geo.occlusion import DEFAULT_OCCLUSION_RADIUS_PX, camera_occlusion_mask, occlusion_radius
 from fuseseg_geo.sampling import _checked_farthest_point_sampling, farthest_point_sampling
@@ -368,11 +368,12 @@ class SplineWarp(nn.Module):
                 raise TypeError(f"SplineWarp.forward needs {name} (H, W) as a keyword argument")
         check_size(target_size, "target_size")  # type: ignore[arg-type]
         check_size(target_frame_size, "target_frame_size")  # type: ignore[arg-type]
-        check_shape(source, "source", (field.centers.shape[0], None, None, None))
-        return warp_image_polyharmonic(
+        # the functional form's checks, its errors naming this method's argument (source, not image)
+        return _warp_image(
             source,
             field,
             target_size,  # type: ignore[arg-type]
-            target_frame_size=target_frame_size,
-            source_frame_size=source_frame_size,
+            target_frame_size,
+            source_frame_size,
+            "source",
         )

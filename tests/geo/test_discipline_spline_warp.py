@@ -118,28 +118,13 @@ EXCEPTIONS: dict[str, tuple[Callable[[], object], type[Exception], str]] = {
     "forward source_frame_size short": (lambda: _forward(source_frame_size=(32,)), ValueError, "source_frame_size"),
     "forward source 3-d": (lambda: _forward(_FEATURES[0]), ValueError, "source"),
     "forward source other batch": (lambda: _forward(_FEATURES.expand(2, -1, -1, -1)), ValueError, "source"),
+    # the features are forward's `source`: the functional form's checks must not call them `image`
+    "forward source integer": (lambda: _forward(_FEATURES.long()), TypeError, "source must be a floating"),
+    "forward source other device": (lambda: _forward(_FEATURES.to("meta")), ValueError, "source is on meta"),
     "positions query_xy 3 columns": (
         lambda: SplineWarp(6).positions(SplineWarp(6).fit(_T, _S), torch.rand(1, 4, 3)),
         ValueError,
         "query_xy",
-    ),
-}
-
-# The same, for what fails today with a message that does not name the argument (see the reasons).
-EXCEPTIONS_XFAIL: dict[str, tuple[Callable[[], object], type[Exception], str, str]] = {
-    "forward source integer": (
-        lambda: _forward(_FEATURES.long()),
-        TypeError,
-        "source",
-        "SplineWarp.forward's features are `source`, but the dtype error comes from warp_image_polyharmonic and "
-        "names `image` ('image must be a floating point tensor')",
-    ),
-    "forward source other device": (
-        lambda: _forward(_FEATURES.to("meta")),
-        ValueError,
-        "source",
-        "SplineWarp.forward's features are `source`, but the device error names `image` ('image is on meta but "
-        "the field on cpu')",
     ),
 }
 
@@ -160,15 +145,6 @@ class TestSplineWarp:
     @pytest.mark.parametrize("case", list(EXCEPTIONS))
     def test_exception(self, case: str) -> None:
         call, error, name = EXCEPTIONS[case]
-        with pytest.raises(error, match=name):
-            call()
-
-    @pytest.mark.parametrize(
-        "case",
-        [pytest.param(k, marks=pytest.mark.xfail(strict=True, reason=v[3])) for k, v in EXCEPTIONS_XFAIL.items()],
-    )
-    def test_exception_names_the_argument(self, case: str) -> None:
-        call, error, name, _ = EXCEPTIONS_XFAIL[case]
         with pytest.raises(error, match=name):
             call()
 

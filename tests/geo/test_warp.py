@@ -225,7 +225,7 @@ class TestBadInput:
             warp(torch.rand(1, 3, 8, 8), field, target_size=(8, 8), target_frame_size=(8, 8))
         with pytest.raises(TypeError, match="as keywords"):
             warp(torch.rand(1, 3, 8, 8), field, (8, 8), (8, 8), target_frame_size=(8, 8))
-        with pytest.raises(ValueError, match="features on another device|image is on meta"):
+        with pytest.raises(ValueError, match="source is on meta"):
             warp(torch.empty(1, 3, 8, 8, device="meta"), field, target_size=(8, 8), target_frame_size=(8, 8),
                  source_frame_size=(8, 8))  # fmt: skip
 
