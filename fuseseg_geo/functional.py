@@ -73,6 +73,11 @@ def _warp_image(
     image_name: str,
 ) -> Tensor:
     """:func:`warp_image_polyharmonic`, its errors naming the image ``image_name`` (the caller's argument)."""
+    if not isinstance(field, PolyharmonicSpline):
+        raise TypeError(
+            f"field must be a PolyharmonicSpline (or a HybridField), got {type(field).__name__}; for kornia's "
+            "(kernel_centers, kernel_weights, affine_weights) pass PolyharmonicSpline.from_kornia(...)"
+        )
     check_shape(image, image_name, (field.centers.shape[0], None, None, None))
     check_floating(image, image_name)
     if image.device != field.device:

@@ -121,6 +121,11 @@ EXCEPTIONS: dict[str, tuple[Callable[[], object], type[Exception], str]] = {
     # the features are forward's `source`: the functional form's checks must not call them `image`
     "forward source integer": (lambda: _forward(_FEATURES.long()), TypeError, "source must be a floating"),
     "forward source other device": (lambda: _forward(_FEATURES.to("meta")), ValueError, "source is on meta"),
+    "forward field kornia tuple": (
+        lambda: SplineWarp(6)(_FEATURES, (_T, _S, _S[:, :3]), target_size=(4, 6), **SIZES),
+        TypeError,
+        "field must be a PolyharmonicSpline",
+    ),
     "positions query_xy 3 columns": (
         lambda: SplineWarp(6).positions(SplineWarp(6).fit(_T, _S), torch.rand(1, 4, 3)),
         ValueError,

@@ -91,15 +91,11 @@ class TestWarpImagePolyharmonic:
         with pytest.raises(error, match=name):
             call()
 
-    @pytest.mark.xfail(
-        strict=True,
-        reason="a field that is not a PolyharmonicSpline (here kornia's (kernel_centers, kernel_weights, "
-        "affine_weights), what warp_image_tps takes) fails with AttributeError: 'tuple' object has no attribute "
-        "'centers' (functional.py, the first check_shape on field.centers) instead of an error naming field",
-    )
     def test_exception_field_not_a_spline(self) -> None:
+        # kornia's (kernel_centers, kernel_weights, affine_weights), what warp_image_tps takes: the error says what
+        # field must be and how to convert kornia's triple
         centers, values = _correspondences(1, 8, 8)
-        with pytest.raises(TypeError, match="field"):
+        with pytest.raises(TypeError, match=r"field must be a PolyharmonicSpline.*from_kornia"):
             warp_image_polyharmonic(_IMAGE.double(), (centers, *_kornia_fit(centers, values)), (4, 4))
 
     @pytest.mark.parametrize(
