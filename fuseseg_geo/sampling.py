@@ -44,7 +44,8 @@ def farthest_point_sampling(points: Tensor, k: int, mask: Tensor | None = None) 
     point farthest (Euclidean) from all points taken so far, the lowest index winning ties.
 
     On CPU, large inputs (``k >= 40`` and ``M >= 2048``) run a grid-accelerated form of the same rule that updates
-    only the cells a pick can change (module docstring); the picks are identical.
+    only the cells a pick can change (module docstring); the picks are identical. Float16 / bfloat16 points are
+    compared in float32: their squared distances overflow float16 past ~256 apart.
 
     Degenerate cases:
         - a sample with fewer than ``k`` valid points returns all its valid points first (in sampling order) and
@@ -91,13 +92,18 @@ def _checked_farthest_point_sampling(points: Tensor, k: int, valid: Tensor, meth
 def _farthest_point_sampling(points: Tensor, k: int, valid: Tensor, method: str = "auto") -> tuple[Tensor, Tensor]:
     """The FPS loop on checked input: raw picks ``(B, k)`` and the final state ``(B, M)``.
 
-    The state holds each point's squared distance to its nearest pick, -1 for taken and masked points; samplers
-    that continue FPS under other rules (:mod:`fuseseg_geo.edge_sampling`) start from it. After a sample's valid
-    points are exhausted its raw picks are 0. ``method``: ``"dense"``, ``"grid"`` (falls back to dense where the
+    The state (float32 for half-precision points) holds each point's squared distance to its nearest pick, -1 for
+    taken and masked points; samplers that continue FPS under other rules (:mod:`fuseseg_geo.edge_sampling`) start
+    from it. After a sample's valid points are exhausted its raw picks are 0. ``method``: ``"dense"``, ``"grid"`` (falls back to dense where the
     grid cannot help: no coordinates, a very uneven spread) or ``"auto"`` (grid on CPU for large inputs).
     """
     _, num, dims = points.shape
+    # Half precision overflows the squared distances (float16 past 65504: points ~256 px apart, as in a 64 x 512
+    # range frame; inf ties hand the pick to the lowest index) and rounds them coarsely: the loop runs in float32,
+    # exact on pixel coordinates, and its state is float32 (the picks are indices either way).
+    work = torch.float32 if points.dtype in (torch.float16, torch.bfloat16) else points.dtype
     coords = torch.where(valid[..., None], points.detach(), torch.zeros((), dtype=points.dtype, device=points.device))
+    coords = coords.to(work)
     if method == "auto":
         large = k >= _GRID_MIN_K and num >= _GRID_MIN_POINTS
         method = "grid" if points.device.type == "cpu" and large else "dense"

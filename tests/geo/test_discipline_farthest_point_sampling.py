@@ -170,12 +170,8 @@ class TestFarthestPointSampling:
         out = farthest_point_sampling(target, 48, mask)
         assert out[0].tolist() == _reference(target[0].numpy(), 48, mask[0].numpy())
 
-    @pytest.mark.xfail(
-        strict=True,
-        reason="float16 squared distances overflow (65504) for coordinates more than ~256 apart, as in a 64 x 512 "
-        "range frame: the distances saturate to inf and the lowest index wins instead of the farthest point",
-    )
     def test_feature_float16_range_frame(self) -> None:
+        # squared distances of points ~256 px apart overflow float16 (65504): the picks must still be the farthest
         points = _lattice(1, 300, seed=6)  # pixel centres below 512 are exact in float16
         out = farthest_point_sampling(points.half(), 16)
         assert out[0].tolist() == _reference(points[0].numpy(), 16)
