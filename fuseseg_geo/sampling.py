@@ -94,8 +94,9 @@ def _farthest_point_sampling(points: Tensor, k: int, valid: Tensor, method: str 
 
     The state (float32 for half-precision points) holds each point's squared distance to its nearest pick, -1 for
     taken and masked points; samplers that continue FPS under other rules (:mod:`fuseseg_geo.edge_sampling`) start
-    from it. After a sample's valid points are exhausted its raw picks are 0. ``method``: ``"dense"``, ``"grid"`` (falls back to dense where the
-    grid cannot help: no coordinates, a very uneven spread) or ``"auto"`` (grid on CPU for large inputs).
+    from it. After a sample's valid points are exhausted its raw picks are 0. ``method``: ``"dense"``, ``"grid"``
+    (falls back to dense where the grid cannot help: no coordinates, a very uneven spread) or ``"auto"`` (grid on
+    CPU for large inputs).
     """
     _, num, dims = points.shape
     # Half precision overflows the squared distances (float16 past 65504: points ~256 px apart, as in a 64 x 512
