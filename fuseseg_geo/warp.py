@@ -25,7 +25,8 @@ where the correspondences are, so that a model can zero the features elsewhere.
 for any ``M``; value checks are skipped while tracing, :mod:`fuseseg_geo._checks`). In a compiled graph farthest
 point sampling and ``grid_sample`` are opaque custom ops (``fuseseg_geo::farthest_point_sampling``,
 ``fuseseg_geo::grid_sample_bilinear_border``) that call the eager kernels: the CPU FPS runs in numpy, and
-inductor's CPU decomposition of ``grid_sample`` is several times slower on wide feature maps.
+inductor's CPU decomposition of ``grid_sample`` is several times slower on wide feature maps. So is the occlusion
+test of ``occlusion="drop"`` (``fuseseg_geo::spline_warp_occluded``): its z-buffer is sized by the data.
 
 Measured on the bundled KITTI frames by cross-validation in ``experiments/warp_cross_validation.md``.
 """
@@ -71,6 +72,31 @@ def _fps_op(points: Tensor, k: int, valid: Tensor) -> Tensor:
 @_fps_op.register_fake
 def _(points: Tensor, k: int, valid: Tensor) -> Tensor:
     return points.new_empty(points.shape[0], k, dtype=torch.int64)
+
+
+def _occluded(
+    source_xy: Tensor, depth: Tensor, valid: Tensor, radius_px: tuple[int, int], pixel_scale: float | Tensor
+) -> Tensor:
+    """:meth:`SplineWarp.occluded` on a checked ``(B, M)`` mask."""
+    batch, num, _ = source_xy.shape
+    valid = valid & torch.isfinite(source_xy).all(-1) & (source_xy >= 0).all(-1)
+    if not bool(valid.any()):
+        return torch.zeros(batch, num, dtype=torch.bool, device=source_xy.device)
+    extent = torch.where(valid[..., None], source_xy.detach(), 0.0).amax((0, 1)).floor()
+    size = (int(extent[1]) + 1, int(extent[0]) + 1)
+    return camera_occlusion_mask(source_xy, depth, size, valid, radius_px=radius_px, pixel_scale=pixel_scale)
+
+
+@torch.library.custom_op("fuseseg_geo::spline_warp_occluded", mutates_args=())
+def _occluded_op(source_xy: Tensor, depth: Tensor, valid: Tensor, pixel_scale: Tensor, rx: int, ry: int) -> Tensor:
+    """:func:`_occluded` as an opaque op for ``torch.compile``: the z-buffer is sized by the data (the bounding box
+    of the points), which a graph cannot trace without breaking; the mask carries no gradient."""
+    return _occluded(source_xy, depth, valid, (rx, ry), pixel_scale)
+
+
+@_occluded_op.register_fake
+def _(source_xy: Tensor, depth: Tensor, valid: Tensor, pixel_scale: Tensor, rx: int, ry: int) -> Tensor:
+    return valid.new_empty(source_xy.shape[:2], dtype=torch.bool)
 
 
 class SplineWarp(nn.Module):
@@ -188,14 +214,12 @@ class SplineWarp(nn.Module):
         the valid, finite source positions; ``pixel_scale`` as :func:`~fuseseg_geo.camera_occlusion_mask`'s)."""
         batch, num, _ = source_xy.shape
         valid = check_mask(mask, "mask", (batch, num), source_xy.device)
-        valid = valid & torch.isfinite(source_xy).all(-1) & (source_xy >= 0).all(-1)
-        if not bool(valid.any()):
-            return torch.zeros(batch, num, dtype=torch.bool, device=source_xy.device)
-        extent = torch.where(valid[..., None], source_xy.detach(), 0.0).amax((0, 1)).floor()
-        size = (int(extent[1]) + 1, int(extent[0]) + 1)
-        return camera_occlusion_mask(
-            source_xy, depth, size, valid, radius_px=self.occlusion_radius_px, pixel_scale=pixel_scale
-        )
+        if torch.compiler.is_compiling() and not torch.compiler.is_exporting():
+            if not isinstance(pixel_scale, Tensor):
+                pixel_scale = source_xy.new_full((), float(pixel_scale))
+            rx, ry = self.occlusion_radius_px
+            return _occluded_op(source_xy.detach(), depth.detach(), valid, pixel_scale.detach(), rx, ry)
+        return _occluded(source_xy, depth, valid, self.occlusion_radius_px, pixel_scale)
 
     def fit(
         self,

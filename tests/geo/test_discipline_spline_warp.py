@@ -320,13 +320,8 @@ class TestSplineWarp:
             torch.testing.assert_close(compiled(target, source, mask, features), expected, rtol=1e-5, atol=1e-5)
         assert counter.frame_count == 1
 
-    @pytest.mark.xfail(
-        strict=True,
-        reason="occlusion='drop' sizes its z-buffer from the data (SplineWarp.occluded: bool(valid.any()) and "
-        "int(extent)), a data-dependent shape that fullgraph cannot trace, although the module docstring says fit "
-        "and forward compile with fullgraph=True",
-    )
     def test_dynamo_occlusion_drop(self) -> None:
+        # the z-buffer is sized by the data: the occlusion test is an opaque op, so fullgraph still traces
         torch._dynamo.reset()
         warp = SplineWarp(6, occlusion="drop")
         target, source = (t.float() for t in _correspondences(num=20))
