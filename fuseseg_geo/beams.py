@@ -80,8 +80,9 @@ def scan_order_ids_from_xy(x: Tensor, y: Tensor, sweep_starts: Tensor | None = N
         ``(N,)`` int64 beam ids, counted from 0 in each sweep, on ``x``'s device.
     """
     has_azimuth = ~(torch.isnan(x) | torch.isnan(y)) & ((x != 0) | (y != 0))
-    negative = (y < 0) | (torch.signbit(y) & (x < 0))
-    return _scan_order_ids(negative, x < 0, has_azimuth, sweep_starts)
+    behind = x < 0
+    negative = (y < 0) | (torch.signbit(y) & behind)
+    return _scan_order_ids(negative, behind, has_azimuth, sweep_starts)
 
 
 def _scan_order_ids(negative: Tensor, behind: Tensor, has_azimuth: Tensor, sweep_starts: Tensor | None) -> Tensor:

@@ -407,20 +407,21 @@ class RangeProjector:
         """Indices of the points that can fall into a field of view narrower than a half turn, in order: a
         cheap, conservative test in the points' own precision (a margin of 1e-3 rad around the field of view,
         far beyond float32 rounding), before the float64 projection decides. ``None`` for wider fields of view.
-        Non-finite points are left out here (they get no pixel anyway); points on the z axis are kept, since
-        their azimuth is a convention of atan2."""
+        Non-finite points are left out here (they get no pixel anyway)."""
         low, high = (math.radians(v) for v in self.fov_deg)
         half = (high - low) / 2 + 1e-3
         if half >= math.pi / 2 - 1e-2:
             return None
         xy = pts[:, :2] if pts.dtype in (torch.float32, torch.float64) else pts[:, :2].float()
         mid = (low + high) / 2 + math.radians(self.azimuth_origin_deg)
-        cos_mid, sin_mid = math.cos(mid), math.sin(mid)
         x, y = xy.unbind(1)
-        forward = x * cos_mid + y * sin_mid if sin_mid else x * cos_mid
-        across = y * cos_mid - x * sin_mid if sin_mid else y * cos_mid
-        keep = (forward > 0) & (across.abs() <= forward * math.tan(half))
-        keep |= (x == 0) & (y == 0)  # on the z axis: atan2 gives the azimuth 0 (or 180 deg for x = -0.0)
+        if mid == 0.0:  # KITTI's front view: the frame is the sensor's
+            forward, across = x, y
+        else:
+            cos_mid, sin_mid = math.cos(mid), math.sin(mid)
+            forward, across = x * cos_mid + y * sin_mid, y * cos_mid - x * sin_mid
+        # >= keeps the points on the z axis (forward = across = 0), whose azimuth is a convention of atan2
+        keep = (forward >= 0) & (across.abs() <= forward * math.tan(half))
         return torch.nonzero(keep).squeeze(1)
 
     def _project_each(self, sweeps: list[Tensor], beam_ids: list[Tensor] | None) -> RangeImage:

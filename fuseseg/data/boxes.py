@@ -332,14 +332,19 @@ class Boxes3D:
         last = ((high - origin) / _CELL_M).floor().long() + 1
         for (x0, y0), (x1, y1) in zip(first.tolist(), last.tolist()):
             table[y0 : y1 + 1, x0 : x1 + 1] = True
+        # Four comparisons against the boxes' joint bound first (NaN fails them): most of a sweep lies far from
+        # every box, and only the points inside the bound are binned.
+        (x_low, y_low), (x_high, y_high) = low.amin(0).tolist(), high.amax(0).tolist()
+        x, y = points[:, 0], points[:, 1]
+        near = torch.nonzero((x >= x_low) & (x <= x_high) & (y >= y_low) & (y <= y_high)).squeeze(1)
         dtype = torch.float64 if points.dtype == torch.float64 else torch.float32
         axes = []
         for axis in range(2):
-            coordinate = points[:, axis].to(dtype)
+            coordinate = points[:, axis].index_select(0, near).to(dtype)
             axes.append(coordinate.sub(float(origin[axis])).mul_(1.0 / _CELL_M).floor_())
             axes[-1].clamp_(-1, int(cells[axis])).add_(1)
         flat = torch.nan_to_num_(axes[1].mul_(width).add_(axes[0]), nan=0.0).long()
-        return torch.nonzero(table.view(-1)[flat]).squeeze(1)
+        return near[table.view(-1)[flat]]
 
     def volume(self) -> Tensor:
         """(K,) float64 box volumes."""
