@@ -31,6 +31,7 @@ __all__ = [
     "check_size",
     "checks_enabled",
     "numpy_xyz",
+    "opaque_ops",
     "set_checks_enabled",
 ]
 
@@ -42,6 +43,13 @@ def checks_enabled() -> bool:
     """Whether value checks run (module docstring): ``FUSESEG_GEO_CHECKS`` / :func:`set_checks_enabled`, and not
     while ``torch.compile`` traces."""
     return _CHECKS and not torch.compiler.is_compiling()
+
+
+def opaque_ops() -> bool:
+    """Whether ``torch.compile`` is tracing, not ``torch.export``: where the library calls its eager kernels as
+    opaque custom ops (farthest point sampling, ``grid_sample``, the level positions, the occlusion test), which
+    run faster than inductor's versions of them; an exported graph keeps the plain ops, so it runs without them."""
+    return torch.compiler.is_compiling() and not torch.compiler.is_exporting()
 
 
 @contextmanager

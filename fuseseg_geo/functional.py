@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from fuseseg_geo._checks import check_floating, check_shape, check_size
+from fuseseg_geo._checks import check_floating, check_shape, check_size, opaque_ops
 from fuseseg_geo.frames import frame_to_grid
 from fuseseg_geo.spline import PolyharmonicSpline
 
@@ -174,7 +174,7 @@ def _sample_at_positions(
     # "border" keeps the half-pixel rim of the frame at full strength; outside the frame the mask gives zeros.
     scale = inside.to(work) if weight is None else inside * weight.to(work)
     scale = scale.reshape(batch, 1, height, width)
-    if torch.compiler.is_compiling() and not torch.compiler.is_exporting():
+    if opaque_ops():
         sampled = _grid_sample_op(image.to(work), grid, scale)
     else:
         sampled = _sample_scaled(image.to(work), grid, scale)

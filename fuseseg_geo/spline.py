@@ -59,7 +59,15 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from fuseseg_geo._checks import check_finite, check_floating, check_mask, check_same_device, check_shape, check_size
+from fuseseg_geo._checks import (
+    check_finite,
+    check_floating,
+    check_mask,
+    check_same_device,
+    check_shape,
+    check_size,
+    opaque_ops,
+)
 from fuseseg_geo.frames import feature_pixel_centres
 
 __all__ = ["PolyharmonicSpline", "polyharmonic_kernel"]
@@ -595,7 +603,7 @@ class PolyharmonicSpline:
             grid = queries.view(*level_size, 2)
             if not torch.compiler.is_compiling():
                 return self._evaluate_lattice(grid).transpose(1, 2)
-            if not torch.compiler.is_exporting():  # an exported graph keeps plain ops
+            if opaque_ops():  # an exported graph keeps plain ops
                 tensors = (self.centers, self.weights, self.affine, self.offset, self.scale)
                 return _lattice_op(*tensors, grid, self.order).transpose(1, 2)
         return self._evaluate(queries.expand(self.centers.shape[0], -1, -1))

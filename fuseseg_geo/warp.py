@@ -46,6 +46,7 @@ from fuseseg_geo._checks import (
     check_same_device,
     check_shape,
     check_size,
+    opaque_ops,
 )
 from fuseseg_geo.edge_sampling import _edge_aware_sampling, edge_aware_sampling
 from fuseseg_geo.frames import visibility_mask
@@ -198,7 +199,7 @@ class SplineWarp(nn.Module):
                 )
             sample = _edge_aware_sampling if checked else edge_aware_sampling
             index = sample(target_xy, k, target_range, valid, self.edge_fraction, self.jump_m)
-        elif checked and torch.compiler.is_compiling() and not torch.compiler.is_exporting():
+        elif checked and opaque_ops():
             index = _fps_op(target_xy.detach(), k, valid)
         elif checked:
             index = _checked_farthest_point_sampling(target_xy, k, valid)
@@ -214,7 +215,7 @@ class SplineWarp(nn.Module):
         the valid, finite source positions; ``pixel_scale`` as :func:`~fuseseg_geo.camera_occlusion_mask`'s)."""
         batch, num, _ = source_xy.shape
         valid = check_mask(mask, "mask", (batch, num), source_xy.device)
-        if torch.compiler.is_compiling() and not torch.compiler.is_exporting():
+        if opaque_ops():
             if not isinstance(pixel_scale, Tensor):
                 pixel_scale = source_xy.new_full((), float(pixel_scale))
             rx, ry = self.occlusion_radius_px
