@@ -466,6 +466,9 @@ class PolyharmonicSpline:
         # in place (rounded as _pairwise_squared's).
         size = num + space + 1
         in_place = not track and not torch.compiler.is_compiling()  # a traced graph does not take out= views
+        # Eager on CPU a host read is free: it skips work that has nothing to do (traced, it would break the graph;
+        # on an accelerator it would synchronise).
+        host_reads = not torch.compiler.is_compiling() and c.device.type == "cpu"
         system = torch.empty(batch, size, size, dtype=work, device=c.device) if in_place else None
         # Later duplicates of a valid centre are dropped: identical rows would make the system singular.
         with torch.no_grad():
@@ -489,7 +492,7 @@ class PolyharmonicSpline:
             coincide = squared == 0
             # In eager mode on CPU one host read skips the rest where only the diagonal coincides (the usual case;
             # masked centres sit at the origin together, so a masked batch takes the full test).
-            if not (in_place and c.device.type == "cpu" and int(coincide.sum()) <= batch * num):
+            if not (in_place and host_reads and int(coincide.sum()) <= batch * num):
                 earlier = torch.ones(num, num, dtype=torch.bool, device=c.device).tril_(-1)
                 valid = valid & ~(coincide & earlier & valid[:, None, :]).any(-1)
         count = valid.sum(1).clamp_min(1).to(work)  # (B,)
@@ -526,7 +529,7 @@ class PolyharmonicSpline:
         else:
             # the rows, then the columns of the masked centres: two broadcast fills, no (B, N, N) mask
             kernel = _polyharmonic_kernel_(squared.div_(scale.square()), order)
-            if not (in_place and c.device.type == "cpu" and bool(valid.all())):  # eager CPU: skip when all valid
+            if not (host_reads and bool(valid.all())):  # skipped when every centre is valid
                 kernel.masked_fill_(~valid[:, :, None], 0.0).masked_fill_(~valid[:, None, :], 0.0)
             kernel.diagonal(dim1=1, dim2=2).copy_(diagonal)  # phi(0) = 0, so this adds sigma * lambda
             if not in_place:
@@ -535,11 +538,10 @@ class PolyharmonicSpline:
         system[:, :num, num + 1 :] = normalised * weight
         system[:, num:, :num] = system[:, :num, num:].transpose(1, 2)
         rhs = torch.cat([v * weight, torch.zeros(batch, space + 1, dims, dtype=work, device=c.device)], 1)
-        # A degenerate sample solves the identity system for zeros. Traced or on an accelerator without a
-        # data-dependent branch (a graph break, a host synchronisation): one select over the systems; in eager
-        # mode on CPU the host read is free and the full (B, n, n) select is not.
+        # A degenerate sample solves the identity system for zeros: traced or on an accelerator one select over
+        # the systems, without a data-dependent branch; eager on CPU only the degenerate ones are overwritten.
         eye = torch.eye(num + space + 1, dtype=work, device=c.device)
-        if torch.compiler.is_compiling() or c.device.type != "cpu":
+        if not host_reads:
             system = torch.where(sample_ok[:, None, None], system, eye)
             rhs = torch.where(sample_ok[:, None, None], rhs, 0.0)
         else:
