@@ -11,13 +11,14 @@ Convention:
 from __future__ import annotations
 
 import struct
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from fuseseg_geo.lzf import lzf_decompress
 
-__all__ = ["read_point_cloud"]
+__all__ = ["read_float32_rows", "read_point_cloud"]
 
 # Float32 rows of the two raw formats: KITTI Velodyne (.bin) and nuScenes LIDAR_TOP (.pcd.bin).
 _KITTI_FIELDS = ("x", "y", "z", "intensity")
@@ -78,16 +79,26 @@ def read_point_cloud(path: str | Path) -> dict[str, np.ndarray]:
     raise ValueError(f"{path}: unknown point cloud format; expected a .bin (KITTI), .pcd.bin (nuScenes) or .pcd file")
 
 
-def _read_float_rows(path: Path, fields: tuple[str, ...]) -> dict[str, np.ndarray]:
-    # Checked on the file's size, not on the array: np.fromfile drops a trailing partial float32 without a word.
+def read_float32_rows(path: str | Path, fields: Sequence[str]) -> np.ndarray:
+    """The ``(N, F)`` rows of a headerless file of little-endian float32 records with ``fields`` (KITTI's ``.bin``,
+    nuScenes' ``.pcd.bin``), as a fresh writable array.
+
+    Raises:
+        ValueError: the file's size is not a whole number of records, naming the file, its size and the record.
+            Checked on the size, not on the array: ``np.fromfile`` drops a trailing partial float32 without a word.
+    """
     record = 4 * len(fields)
-    size = path.stat().st_size
+    size = Path(path).stat().st_size
     if size % record:
         raise ValueError(
             f"{path}: {size} bytes is not a multiple of {record}, so not whole rows of {len(fields)} float32 "
             f"({', '.join(fields)}) of {record} bytes each; the file is truncated or not in this format"
         )
-    rows = np.fromfile(path, dtype="<f4").reshape(-1, len(fields))
+    return np.fromfile(path, dtype="<f4").reshape(-1, len(fields))
+
+
+def _read_float_rows(path: Path, fields: tuple[str, ...]) -> dict[str, np.ndarray]:
+    rows = read_float32_rows(path, fields)
     return {field: rows[:, i].copy() for i, field in enumerate(fields)}
 
 

@@ -24,9 +24,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from fuseseg_geo.pointcloud import read_float32_rows
+
 __all__ = ["check_image_size", "read_image", "read_velodyne"]
 
-_POINT_BYTES = 16  # float32 x, y, z, reflectance
+_FIELDS = ("x", "y", "z", "reflectance")  # float32 each, 16 bytes a point
 
 
 def read_velodyne(path: str | Path) -> Tensor:
@@ -48,14 +50,7 @@ def read_velodyne(path: str | Path) -> Tensor:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"Velodyne sweep not found: {path} (expected float32 x, y, z, reflectance)")
-    size = path.stat().st_size
-    if size % _POINT_BYTES:
-        raise ValueError(
-            f"{path}: {size} bytes is not a multiple of {_POINT_BYTES}; expected rows of float32 "
-            f"(x, y, z, reflectance), {_POINT_BYTES} bytes each (the file is truncated or not a KITTI sweep)"
-        )
-    points = np.fromfile(path, dtype="<f4").reshape(-1, 4)  # a fresh, writable array: no copy needed
-    return torch.from_numpy(points)
+    return torch.from_numpy(read_float32_rows(path, _FIELDS))  # a fresh, writable array: no copy needed
 
 
 def read_image(path: str | Path) -> Tensor:
