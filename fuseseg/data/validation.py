@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import torch
+import numpy as np
 from torch import Tensor
 
 from fuseseg.data.kitti_io import check_image_size
@@ -32,11 +32,17 @@ __all__ = ["ROTATION_TOLERANCE", "check_calibration", "check_frame"]
 ROTATION_TOLERANCE = 1e-3
 
 
-def _rotation_problem(r: Tensor) -> str | None:
-    error = float((r @ r.T - torch.eye(3, dtype=r.dtype)).abs().max())
-    det = float(torch.linalg.det(r))
+# The checks run once per frame on 3 x 3 / 3 x 4 matrices: numpy, whose small-array operations cost about a tenth of
+# torch's per-operation dispatch (the matrices are float64 on the host, so .numpy() is a view).
+def _host(matrix: Tensor) -> np.ndarray:
+    return matrix.detach().cpu().numpy()
+
+
+def _rotation_problem(r: np.ndarray) -> str | None:
+    error = float(np.abs(r @ r.T - np.eye(3)).max())
+    det = float(np.linalg.det(r))
     if error > ROTATION_TOLERANCE or det <= 0:
-        zeros = " (all zeros)" if not bool(r.abs().sum() > 0) else ""
+        zeros = " (all zeros)" if not np.abs(r).sum() > 0 else ""
         return f"is not a rotation{zeros}: |R R^T - I| = {error:.3g}, det = {det:.3g}"
     return None
 
@@ -51,16 +57,16 @@ def check_calibration(calib: LidarCameraCalibration, source: str | Path) -> None
     Raises:
         ValueError: naming the file, the matrix and what is wrong with it.
     """
-    p = calib.p_rect
+    p = _host(calib.p_rect)
     fx, fy = float(p[0, 0]), float(p[1, 1])
-    if not (fx > 0 and fy > 0) or abs(float(torch.linalg.det(p[:, :3]))) < 1e-12:
-        zeros = " (all zeros)" if not bool(p.abs().sum() > 0) else ""
+    if not (fx > 0 and fy > 0) or abs(float(np.linalg.det(p[:, :3]))) < 1e-12:
+        zeros = " (all zeros)" if not np.abs(p).sum() > 0 else ""
         raise ValueError(
             f"{source}: the rectified projection P_rect (KITTI P2) is degenerate{zeros}: focal lengths "
             f"fx = {fx:g}, fy = {fy:g}; expected positive focal lengths and an invertible left 3 x 3"
         )
-    for name, matrix in (("rectifying rotation R_rect (KITTI R0_rect)", calib.r_rect),
-                         ("rotation of Tr_velo_to_cam", calib.velo_to_cam[:, :3])):  # fmt: skip
+    for name, matrix in (("rectifying rotation R_rect (KITTI R0_rect)", _host(calib.r_rect)),
+                         ("rotation of Tr_velo_to_cam", _host(calib.velo_to_cam)[:, :3])):  # fmt: skip
         problem = _rotation_problem(matrix)
         if problem is not None:
             raise ValueError(f"{source}: the {name} {problem}")
