@@ -489,12 +489,18 @@ class PolyharmonicSpline:
                     squared.zero_()
             else:
                 squared = _pairwise_squared(c, c)
-            coincide = squared == 0
-            # In eager mode on CPU one host read skips the rest where only the diagonal coincides (the usual case;
-            # masked centres sit at the origin together, so a masked batch takes the full test).
-            if not (in_place and host_reads and int(coincide.sum()) <= batch * num):
+            # In eager mode on CPU one host read skips the rest where no two centres coincide (the usual case;
+            # masked centres sit at the origin together, so a masked batch takes the full test): the smallest
+            # off-diagonal squared distance, one pass where counting the zeros takes two. The diagonal is
+            # overwritten with the regularisation below.
+            if in_place and host_reads:
+                squared.diagonal(dim1=1, dim2=2).fill_(float("inf"))
+                distinct = squared.numel() == 0 or bool(squared.amin() > 0)
+            else:
+                distinct = False
+            if not distinct:
                 earlier = torch.ones(num, num, dtype=torch.bool, device=c.device).tril_(-1)
-                valid = valid & ~(coincide & earlier & valid[:, None, :]).any(-1)
+                valid = valid & ~((squared == 0) & earlier & valid[:, None, :]).any(-1)
         count = valid.sum(1).clamp_min(1).to(work)  # (B,)
         weight = valid.to(work)[..., None]
         # The interpolant depends on the normalisation only through the regularisation (which acts in the
@@ -528,7 +534,9 @@ class PolyharmonicSpline:
             system[:, :num, :num] = torch.where(pair, kernel, 0.0) + torch.diag_embed(diagonal)
         else:
             # the rows, then the columns of the masked centres: two broadcast fills, no (B, N, N) mask
-            kernel = _polyharmonic_kernel_(squared.div_(scale.square()), order)
+            squared.div_(scale.square())
+            # explicit differences are never negative: order 1 needs no clamp before the square root
+            kernel = squared.sqrt_() if order == 1 else _polyharmonic_kernel_(squared, order)
             if not (host_reads and bool(valid.all())):  # skipped when every centre is valid
                 kernel.masked_fill_(~valid[:, :, None], 0.0).masked_fill_(~valid[:, None, :], 0.0)
             kernel.diagonal(dim1=1, dim2=2).copy_(diagonal)  # phi(0) = 0, so this adds sigma * lambda

@@ -125,6 +125,17 @@ class TestMasksAndDegenerateInput:
             PolyharmonicSpline.fit(dup_c, dup_v)(query), PolyharmonicSpline.fit(centers, values)(query)
         )
 
+    def test_duplicates_in_one_sample_of_a_batch(self):
+        # One sample repeats a centre, the other has none: each fit equals its own duplicate-free fit.
+        centers, values, query = _problem(batch=2, num=12)
+        dup_c, dup_v = centers.clone(), values.clone()
+        dup_c[1, 7], dup_v[1, 7] = dup_c[1, 2], dup_v[1, 2] + 3.0
+        batched = PolyharmonicSpline.fit(dup_c, dup_v)(query)
+        torch.testing.assert_close(batched[:1], PolyharmonicSpline.fit(centers[:1], values[:1])(query[:1]))
+        keep = [i for i in range(12) if i != 7]
+        alone = PolyharmonicSpline.fit(centers[1:, keep], values[1:, keep])(query[1:])
+        torch.testing.assert_close(batched[1:], alone)
+
     @pytest.mark.parametrize(
         "centers",
         [
