@@ -405,16 +405,26 @@ class HybridField(PolyharmonicSpline):
         cache[level_size] = pooled
         return pooled
 
-    def _level(self, level_size: tuple[int, int], frame_size: tuple[int, int]) -> tuple[Tensor, Tensor]:
-        """Spline ``S`` at the level's pixel centres and the hybrid residual ``P - S``, both ``(B, 2, h, w)``."""
+    def _level(
+        self, level_size: tuple[int, int], frame_size: tuple[int, int], lattice: bool = True
+    ) -> tuple[Tensor, Tensor]:
+        """Spline ``S`` at the level's pixel centres and the hybrid residual ``P - S``, both ``(B, 2, h, w)``.
+
+        ``lattice``: ``S`` from the spline's grid evaluation (separable distances; the feature maps), else from its
+        general evaluation, which :meth:`positions` adds back at arbitrary points: the two round differently, and
+        the residual must cancel the very ``S`` it is added to for the positions to be exact where known.
+        """
         height, width = level_size
         batch = self.centers.shape[0]
         dtype, device = self.weights.dtype, self.weights.device
         pooled = self._pooled(level_size, frame_size, dtype)  # a X and a; exact is 0 where uncovered
         own_sum, share = pooled[:, :2], pooled[:, 2:]  # a X and a of the module docstring
-        queries = feature_pixel_centres(level_size, frame_size, device, dtype).expand(batch, -1, -1)
+        if lattice:
+            spline = PolyharmonicSpline._level_positions(self, level_size, frame_size)
+        else:
+            spline = self._evaluate(feature_pixel_centres(level_size, frame_size, device, dtype).expand(batch, -1, -1))
         # (B, Q, 2) to (B, 2, h, w): without autograd a free view of the evaluation's (B, 2, Q) buffer
-        spline = self._evaluate(queries).transpose(1, 2).reshape(batch, 2, height, width)
+        spline = spline.transpose(1, 2).reshape(batch, 2, height, width)
         own = torch.addcmul(own_sum, share, spline, value=-1.0)  # a (X - S)
         support = _fill_sums(torch.cat([own, share], 1))
         # (1 - a) b R_nbr with b = min(1, s / (FILL_TRUST sum(K))) and R_nbr = support / s (s: the support's share
@@ -449,7 +459,7 @@ class HybridField(PolyharmonicSpline):
         # The fill reaches half a kernel beyond the last correspondence: extend the grid by that much.
         grid_h, grid_w = self._extent()
         height, width = grid_h + len(FILL_KERNEL) // 2, grid_w + len(FILL_KERNEL[0]) // 2
-        _, residual = self._level((height, width), (height, width))  # (B, 2, H, W)
+        _, residual = self._level((height, width), (height, width), lattice=False)  # (B, 2, H, W)
         spline = self._evaluate(query_xy, "query_xy")
         cell = query_xy.detach().floor()
         inside = (cell[..., 0] >= 0) & (cell[..., 0] < width) & (cell[..., 1] >= 0) & (cell[..., 1] < height)
