@@ -13,6 +13,7 @@ use :meth:`fuseseg_geo.SensorSpec.assign_beams` there.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import torch
@@ -79,22 +80,44 @@ def scan_order_ids_from_xy(x: Tensor, y: Tensor, sweep_starts: Tensor | None = N
     Returns:
         ``(N,)`` int64 beam ids, counted from 0 in each sweep, on ``x``'s device.
     """
-    has_azimuth = ~(torch.isnan(x) | torch.isnan(y)) & ((x != 0) | (y != 0))
+    if _on_host(x):  # numpy has no half types: those are widened (exactly) to float32
+        xs, ys = (_host_floats(v) for v in (x, y))
+        starts = None if sweep_starts is None else sweep_starts.numpy()
+        return torch.from_numpy(_scan_order_ids_host(*_sides(xs, ys, np), starts))
+    return _scan_order_ids(*_sides(x, y, torch), sweep_starts)
+
+
+def _on_host(tensor: Tensor) -> bool:
+    """Whether the rule runs in numpy: on the CPU, where its comparisons and scans of a 120k-point sweep cost a
+    quarter to a fifth of torch's on one thread (the arrays are views of the tensors)."""
+    return tensor.device.type == "cpu"
+
+
+def _host_floats(values: Tensor) -> np.ndarray:
+    values = values.detach()
+    return (values.float() if values.dtype in (torch.float16, torch.bfloat16) else values).numpy()
+
+
+def _sides(x: Any, y: Any, xp: Any) -> tuple[Any, Any, Any]:
+    """``(negative, behind, has_azimuth)`` bools of the module's rule, for numpy arrays (``xp = np``) or tensors
+    (``xp = torch``): the two spell these operations alike."""
     behind = x < 0
-    negative = (y < 0) | (torch.signbit(y) & behind)
-    return _scan_order_ids(negative, behind, has_azimuth, sweep_starts)
+    negative = (y < 0) | (xp.signbit(y) & behind)
+    # |x| + |y| > 0 is false exactly for NaN and for x = y = 0 (two non-negative terms cannot cancel, and a
+    # subnormal one cannot round the sum to zero): the test of isnan(x), isnan(y), x != 0 and y != 0 in 4 passes.
+    has_azimuth = (xp.abs(x) + xp.abs(y)) > 0
+    return negative, behind, has_azimuth
 
 
 def _scan_order_ids(negative: Tensor, behind: Tensor, has_azimuth: Tensor, sweep_starts: Tensor | None) -> Tensor:
     """The rule of the module docstring on ``(N,)`` bools: azimuth negative, azimuth in the back half, azimuth
-    defined."""
+    defined. Tensors on any device; :func:`_scan_order_ids_host` is its numpy twin, step for step."""
     num = negative.shape[0]
     device = negative.device
     if num == 0:
         return torch.zeros(0, dtype=torch.int64, device=device)
     if sweep_starts is None:
         sweep_starts = torch.zeros(1, dtype=torch.int64, device=device)
-    starts_host = sweep_starts.tolist()
     # A crossing is a step from a negative to a non-negative azimuth between two consecutive points that have an
     # azimuth (points without one in between are skipped: they neither open nor hide a crossing).
     if bool(has_azimuth.all()):  # the usual sweep: no subset to gather
@@ -105,35 +128,77 @@ def _scan_order_ids(negative: Tensor, behind: Tensor, has_azimuth: Tensor, sweep
         valid_negative = negative[with_azimuth]
         step_at = torch.nonzero(valid_negative[:-1] & ~valid_negative[1:]).squeeze(1)
         crossing, previous = with_azimuth[step_at + 1], with_azimuth[step_at]
-    in_back = has_azimuth & behind
     back_seen = torch.empty(num + 1, dtype=torch.int32, device=device)  # back-half points before index i
     back_seen[0] = 0
-    torch.cumsum(in_back, 0, dtype=torch.int32, out=back_seen[1:])
-    # The rule is sequential over the few crossings (tens to hundreds per sweep): decide them on the host.
-    sweep_of = (torch.searchsorted(sweep_starts, crossing, right=True) - 1).tolist()
-    # a step from the last point of one sweep to the first of the next is no crossing
-    same_sweep = (torch.searchsorted(sweep_starts, previous, right=True) - 1).tolist()
-    crossing_host = crossing.tolist()
-    seen_at = back_seen[crossing].tolist()
-    seen_at_start = back_seen[sweep_starts].tolist()
-    opened = []
-    sweep, last_seen = -1, 0
-    for c, b, b_previous, seen in zip(crossing_host, sweep_of, same_sweep, seen_at):
-        if b != sweep:
-            sweep, last_seen = b, seen_at_start[b]
-        if b_previous != b:
-            continue
-        if seen - last_seen > 0:
-            opened.append(c)
-            last_seen = seen
+    torch.cumsum(has_azimuth & behind, 0, dtype=torch.int32, out=back_seen[1:])
+    opened = _open_beams(
+        crossing.tolist(),
+        (torch.searchsorted(sweep_starts, crossing, right=True) - 1).tolist(),
+        (torch.searchsorted(sweep_starts, previous, right=True) - 1).tolist(),
+        back_seen[crossing].tolist(),
+        back_seen[sweep_starts].tolist(),
+    )
     # Beam b runs from its opening crossing to the next one: one repeat of the beam numbers, no (N,) cumsum.
     bounds = torch.tensor([0, *opened, num], dtype=torch.int64, device=device)
     ids = torch.repeat_interleave(torch.arange(len(opened) + 1, device=device), torch.diff(bounds), output_size=num)
-    if len(starts_host) > 1:
+    if sweep_starts.shape[0] > 1:
         lengths = torch.diff(sweep_starts, append=sweep_starts.new_tensor([num]))
         at_start = torch.cat([ids, ids[-1:]])[sweep_starts]  # an empty last sweep starts at N
         ids = ids - torch.repeat_interleave(at_start, lengths)
     return ids
+
+
+def _scan_order_ids_host(
+    negative: np.ndarray, behind: np.ndarray, has_azimuth: np.ndarray, sweep_starts: np.ndarray | None
+) -> np.ndarray:
+    """:func:`_scan_order_ids` on numpy arrays: the same steps, in the same order."""
+    num = negative.shape[0]
+    if num == 0:
+        return np.zeros(0, np.int64)
+    if sweep_starts is None:
+        sweep_starts = np.zeros(1, np.int64)
+    if has_azimuth.all():
+        step_at = np.flatnonzero(negative[:-1] & ~negative[1:])
+        crossing, previous = step_at + 1, step_at
+    else:
+        with_azimuth = np.flatnonzero(has_azimuth)
+        valid_negative = negative[with_azimuth]
+        step_at = np.flatnonzero(valid_negative[:-1] & ~valid_negative[1:])
+        crossing, previous = with_azimuth[step_at + 1], with_azimuth[step_at]
+    back_seen = np.zeros(num + 1, np.int32)
+    np.cumsum(has_azimuth & behind, dtype=np.int32, out=back_seen[1:])
+    opened = _open_beams(
+        crossing.tolist(),
+        (np.searchsorted(sweep_starts, crossing, side="right") - 1).tolist(),
+        (np.searchsorted(sweep_starts, previous, side="right") - 1).tolist(),
+        back_seen[crossing].tolist(),
+        back_seen[sweep_starts].tolist(),
+    )
+    ids = np.repeat(np.arange(len(opened) + 1, dtype=np.int64), np.diff(np.array([0, *opened, num])))
+    if sweep_starts.shape[0] > 1:
+        lengths = np.diff(sweep_starts, append=num)
+        at_start = np.append(ids, ids[-1:])[sweep_starts]  # an empty last sweep starts at N
+        ids = ids - np.repeat(at_start, lengths)
+    return ids
+
+
+def _open_beams(
+    crossing: list[int], sweep_of: list[int], same_sweep: list[int], seen_at: list[int], seen_at_start: list[int]
+) -> list[int]:
+    """The crossings that open a beam, from each crossing's sweep, its predecessor's sweep and the back-half
+    points seen before it. The rule is sequential over the few crossings (tens to hundreds per sweep): it runs on
+    the host."""
+    opened = []
+    sweep, last_seen = -1, 0
+    for c, b, b_previous, seen in zip(crossing, sweep_of, same_sweep, seen_at):
+        if b != sweep:
+            sweep, last_seen = b, seen_at_start[b]
+        if b_previous != b:  # a step from the last point of one sweep to the first of the next is no crossing
+            continue
+        if seen - last_seen > 0:
+            opened.append(c)
+            last_seen = seen
+    return opened
 
 
 def median_beam_elevations(points: Tensor | np.ndarray, beam_ids: Tensor | np.ndarray) -> np.ndarray:

@@ -28,6 +28,7 @@ Convention:
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -308,8 +309,9 @@ class RangeProjector:
         # the rest is computed on the points that can fall into the field of view: a quarter of a sweep for
         # KITTI's front 90 deg.
         with torch.no_grad():  # rows and candidates are integer-valued: no graph for a sweep that requires grad
-            all_rows = self._all_rows(pts, starts, spans, beam_ids) if self.mode == "beam" else None
-            candidates = self._fov_candidates(pts)  # (K,) indices into pts, None for all
+            xy = _xy_planes(pts)
+            all_rows = self._all_rows(pts, xy, starts, spans, beam_ids) if self.mode == "beam" else None
+            candidates = self._fov_candidates(xy)  # (K,) indices into pts, None for all
         sub = pts if candidates is None else pts.index_select(0, candidates)
         num = int(sub.shape[0])
         if candidates is None:
@@ -320,7 +322,6 @@ class RangeProjector:
 
         xyz = sub[:, :3].to(torch.float64)
         x, y, z = xyz.unbind(1)
-        rho = torch.hypot(x, y)
         rng = xyz.norm(dim=1)
         usable = torch.isfinite(rng) & (rng > 0)
         azimuth = torch.atan2(y, x)
@@ -340,7 +341,7 @@ class RangeProjector:
             else:
                 row = all_rows if candidates is None else all_rows.index_select(0, candidates)
         else:
-            elevation = torch.atan2(z, rho)
+            elevation = torch.atan2(z, torch.hypot(x, y))
             vlow, vhigh = (math.radians(v) for v in self.vertical_fov_deg)
             row = torch.floor((vhigh - elevation) / (vhigh - vlow) * height).to(torch.int64)
         inside &= (row >= 0) & (row < height)
@@ -403,26 +404,26 @@ class RangeProjector:
             pixel.fill_(-1).index_copy_(0, candidates, found)
         return RangeImage(data=data, mask=mask, index=index, pixel=pixel)
 
-    def _fov_candidates(self, pts: Tensor) -> Tensor | None:
+    def _fov_candidates(self, xy: Tensor) -> Tensor | None:
         """Indices of the points that can fall into a field of view narrower than a half turn, in order: a
-        cheap, conservative test in the points' own precision (a margin of 1e-3 rad around the field of view,
-        far beyond float32 rounding), before the float64 projection decides. ``None`` for wider fields of view.
-        Non-finite points are left out here (they get no pixel anyway)."""
+        cheap, conservative test on the ``(2, T)`` planes x, y of the points (a margin of 1e-3 rad around the field
+        of view, far beyond float32 rounding), before the float64 projection decides. ``None`` for wider fields of
+        view. Non-finite points are left out here (they get no pixel anyway)."""
         low, high = (math.radians(v) for v in self.fov_deg)
         half = (high - low) / 2 + 1e-3
         if half >= math.pi / 2 - 1e-2:
             return None
-        xy = pts[:, :2] if pts.dtype in (torch.float32, torch.float64) else pts[:, :2].float()
         mid = (low + high) / 2 + math.radians(self.azimuth_origin_deg)
-        x, y = xy.unbind(1)
+        on_host = _on_host(xy)
+        x, y = xy.numpy() if on_host else xy.unbind(0)
         if mid == 0.0:  # KITTI's front view: the frame is the sensor's
             forward, across = x, y
         else:
             cos_mid, sin_mid = math.cos(mid), math.sin(mid)
             forward, across = x * cos_mid + y * sin_mid, y * cos_mid - x * sin_mid
         # >= keeps the points on the z axis (forward = across = 0), whose azimuth is a convention of atan2
-        keep = (forward >= 0) & (across.abs() <= forward * math.tan(half))
-        return torch.nonzero(keep).squeeze(1)
+        keep = (forward >= 0) & (abs(across) <= forward * math.tan(half))
+        return torch.from_numpy(np.flatnonzero(keep)) if on_host else torch.nonzero(keep).squeeze(1)
 
     def _project_each(self, sweeps: list[Tensor], beam_ids: list[Tensor] | None) -> RangeImage:
         """A batch projected sweep by sweep into the batch's own buffers: on a CPU the per-sweep working set stays
@@ -448,17 +449,17 @@ class RangeProjector:
         return RangeImage(data, mask, index, pixel, torch.tensor(lengths, dtype=torch.int64, device=device))
 
     def _all_rows(
-        self, pts: Tensor, starts: Tensor, spans: list[tuple[int, int]], beam_ids: Tensor | None
+        self, pts: Tensor, xy: Tensor, starts: Tensor, spans: list[tuple[int, int]], beam_ids: Tensor | None
     ) -> Tensor | None:
-        """``(T,)`` beam rows of every point from ``beam_ids`` or the scan order; ``None`` for the sensor's table
-        (assigned later, to the field of view's points only)."""
+        """``(T,)`` beam rows of every point from ``beam_ids`` or the scan order (from the ``(2, T)`` planes
+        ``xy``); ``None`` for the sensor's table (assigned later, to the field of view's points only)."""
         if beam_ids is not None:
             return self._rows_from_ids(beam_ids)
         if pts.shape[0] == 0:
             return torch.zeros(0, dtype=torch.int64, device=pts.device)
         if self.beam_source == "table":
             return None
-        ids = scan_order_ids_from_xy(pts[:, 0], pts[:, 1], starts)
+        ids = scan_order_ids_from_xy(xy[0], xy[1], starts)
         self._check_scan_order(pts, ids, spans)
         return ids
 
@@ -500,14 +501,17 @@ class RangeProjector:
         xyz = pts[::_CHECK_STRIDE, :3]
         if xyz.dtype not in (torch.float32, torch.float64):
             xyz = xyz.float()
-        x, y, z = xyz.unbind(1)
-        slope = z * z.abs() / (x * x + y * y)
         group = ids.clone() if batch > 1 else ids
         for b, (start, stop) in enumerate(spans[1:], 1):
             group[start:stop] += b * height
         group = group[::_CHECK_STRIDE]
-        sizes = torch.bincount(group, minlength=batch * height).tolist()
-        table = torch.nn.utils.rnn.pad_sequence(list(slope.split(sizes)), batch_first=True, padding_value=math.nan)
+        if _on_host(xyz):
+            table = _run_table_host(xyz.detach().numpy(), group.numpy(), batch * height)
+        else:
+            x, y, z = xyz.unbind(1)
+            slope = z * z.abs() / (x * x + y * y)
+            sizes = torch.bincount(group, minlength=batch * height).tolist()
+            table = torch.nn.utils.rnn.pad_sequence(list(slope.split(sizes)), batch_first=True, padding_value=math.nan)
         medians = table.nanmedian(dim=1).values.reshape(batch, height)
         step = medians[:, 1:] < medians[:, :-1]
         bad = ~(step | torch.isnan(medians[:, 1:]) | torch.isnan(medians[:, :-1])).all(1)
@@ -518,6 +522,41 @@ class RangeProjector:
                 f"{where}points do not look like a sweep in scan order: the median elevations of the recovered beams "
                 "do not decrease from beam 0 (top) down. Pass beam_ids or use sensor=... with beam_source='table'."
             )
+
+
+def _on_host(tensor: Tensor) -> bool:
+    """Whether the whole-sweep integer and boolean passes of a projection run in numpy: on the CPU, where numpy's
+    comparisons, nonzero and scans cost a quarter to a fifth of torch's on one thread (the arrays are views)."""
+    return tensor.device.type == "cpu"
+
+
+def _run_table_host(xyz: np.ndarray, group: np.ndarray, groups: int) -> Tensor:
+    """The scan-order check's ``(groups, longest run)`` table of ``z |z| / (x^2 + y^2)`` on the host, NaN-padded:
+    row g holds the run of points whose non-decreasing ``group`` is g. numpy computes the slopes (a pass over a
+    strided column costs it a fraction of torch's) and fills each row with one slice copy (pad_sequence's per-run
+    tensors cost more than the fill)."""
+    x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):  # 0 / 0 (no return) is the NaN that nanmedian skips
+        slope = z * np.abs(z) / (x * x + y * y)
+    bounds = np.searchsorted(group, np.arange(groups + 1)).tolist()  # group is sorted: each run's first index
+    longest = max(b - a for a, b in itertools.pairwise(bounds))
+    table = np.full((groups, longest), np.nan, dtype=slope.dtype)
+    for g, (a, b) in enumerate(itertools.pairwise(bounds)):
+        table[g, : b - a] = slope[a:b]
+    return torch.from_numpy(table)
+
+
+def _xy_planes(pts: Tensor) -> Tensor:
+    """``(2, T)`` contiguous x and y of ``(T, C)`` points (float32 or float64) for the passes over the whole sweep
+    (scan order, field of view): a column of the row-major points is strided, and each of those passes over it
+    costs several times one over a contiguous plane. On the host numpy makes the copy (half the cost of torch's
+    transposed copy); half types are widened, exactly, to float32 (numpy has no bfloat16)."""
+    xy = pts[:, :2].detach()
+    if xy.dtype not in (torch.float32, torch.float64):
+        xy = xy.float()
+    if _on_host(xy):
+        return torch.from_numpy(np.ascontiguousarray(xy.numpy().T))
+    return xy.T.contiguous()
 
 
 def _flatten_points(
