@@ -4,9 +4,9 @@ Input: the bundled KITTI object frames 000000 and 000001 (range image 64 x 512, 
 as the data pipeline gives them. The variants are timed round-robin (one call of each per round, so that a shared
 machine's load falls on all of them alike): SqueezeSeg; FuseSeg without and with the crop (the default margin,
 64 pixels); the crop with margin 0 (tighter than the features' documented bound allows, to show what the margin
-costs); and FuseSeg with and without the crop with MobileNetV2's BatchNorm run as separate layers instead of folded
-into the convolutions (what eval mode did before the fold). ``extra_info`` holds each variant's median and minimum
-(ms), its ratio to SqueezeSeg (medians), the same from the thread's CPU time, and the crop boxes.
+costs); and FuseSeg with and without the crop with MobileNetV2's layers run on the whole map instead of in row
+strips (``row_strips=()``, see :class:`fuseseg.models.MobileNetV2`). ``extra_info`` holds each variant's median and
+minimum (ms), its ratio to SqueezeSeg (medians), the same from the thread's CPU time, and the crop boxes.
 
     FUSESEG_BENCH_THREADS=1 .venv/bin/python -m pytest benchmarks/test_bench_rgb_crop.py \\
         --benchmark-enable --benchmark-only -q
@@ -19,26 +19,24 @@ import statistics
 import time
 import warnings
 from collections.abc import Callable
-from unittest import mock
 
 import pytest
 import torch
 
 from fuseseg.models import RandomInitWarning, build_model
-from fuseseg.models import mobilenetv2 as mobilenetv2_module
 
 torch.set_num_threads(int(os.environ.get("FUSESEG_BENCH_THREADS", "1")))
 INPUTS = ("range_image", "mask", "image", "corr_range_xy", "corr_image_xy", "corr_mask")
 ROUNDS = int(os.environ.get("FUSESEG_BENCH_ROUNDS", "10"))
 FRAMES = ("000000", "000001")
-# name -> (model, options, BatchNorm folded in eval mode)
+# name -> (model, options, MobileNetV2 in row strips)
 VARIANTS: dict[str, tuple[str, dict, bool]] = {
     "sqseg": ("sqseg", {}, True),
     "fuseseg": ("fuseseg", {}, True),
     "fuseseg_crop": ("fuseseg", {"rgb_crop": True}, True),
     "fuseseg_crop_margin0": ("fuseseg", {"rgb_crop": True, "rgb_crop_margin": 0}, True),
-    "fuseseg_bn_unfolded": ("fuseseg", {}, False),
-    "fuseseg_crop_bn_unfolded": ("fuseseg", {"rgb_crop": True}, False),
+    "fuseseg_no_strips": ("fuseseg", {}, False),
+    "fuseseg_crop_no_strips": ("fuseseg", {"rgb_crop": True}, False),
 }
 
 
@@ -53,23 +51,18 @@ def _frames() -> dict[str, dict[str, torch.Tensor]]:
 FRAME_INPUTS = _frames()
 
 
-def _unfolded_conv_bn(conv: torch.nn.Conv2d, bn: torch.nn.BatchNorm2d, x: torch.Tensor) -> torch.Tensor:
-    return bn(conv(x))
-
-
 def _models() -> dict[str, Callable[[dict[str, torch.Tensor]], object]]:
     built: dict[str, Callable[[dict[str, torch.Tensor]], object]] = {}
-    for key, (name, options, folded) in VARIANTS.items():
+    for key, (name, options, strips) in VARIANTS.items():
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RandomInitWarning)  # latency does not depend on the weights
             torch.manual_seed(0)  # every FuseSeg variant holds the same weights
             net = build_model(name, **options).eval()
+        if not strips:
+            net.rgb_branch.row_strips = ()
 
-        def call(inputs: dict[str, torch.Tensor], net: torch.nn.Module = net, folded: bool = folded) -> object:
-            if folded:
-                return net(**inputs)
-            with mock.patch.object(mobilenetv2_module, "conv_bn", _unfolded_conv_bn):
-                return net(**inputs)
+        def call(inputs: dict[str, torch.Tensor], net: torch.nn.Module = net) -> object:
+            return net(**inputs)
 
         built[key] = call
     return built

@@ -39,12 +39,14 @@ __all__ = [
     "IMAGENET_MEAN",
     "IMAGENET_STD",
     "LAYER_CHANNELS",
+    "ROW_STRIPS",
     "Conv2dNormActivation",
     "InvertedResidual",
     "MobileNetV2",
     "RandomInitWarning",
     "WeightsMismatchError",
     "conv_bn",
+    "fold_conv_bn",
 ]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -54,6 +56,12 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 _SETTING = ((1, 16, 1, 1), (6, 24, 2, 2), (6, 32, 3, 2), (6, 64, 4, 2), (6, 96, 3, 1), (6, 160, 3, 2), (6, 320, 1, 1))
 # Indices of the five layers with stride 2 in torchvision's tree.
 _STRIDED_LAYERS = (0, 2, 4, 7, 14)
+
+#: ``(first, stop, rows)``: ``features[first:stop]`` run ``rows`` output rows at a time in eval mode on the CPU (see
+#: :class:`MobileNetV2`). The first layers' maps are the widest (96 x 188 x 621 floats inside ``features[2]`` on a
+#: KITTI image, 45 MB): written whole and read back they cost ~5x their arithmetic at batch 1 on one thread;
+#: the rows per strip were measured best on KITTI-sized images (``benchmarks/test_bench_rgb_crop.py``).
+ROW_STRIPS: tuple[tuple[int, int, int], ...] = ((0, 4, 16), (4, 7, 8))
 
 #: Output channels of every ``features[i]``.
 LAYER_CHANNELS: tuple[int, ...] = (32, *(c for _, c, n, _ in _SETTING for _ in range(n)), 1280)
@@ -67,19 +75,18 @@ class WeightsMismatchError(ValueError):
     """A weights file does not hold a torchvision ``mobilenet_v2`` state dict."""
 
 
-def conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d, x: Tensor) -> Tensor:
-    """``bn(conv(x))``; one convolution with the folded weights where ``bn`` uses its running statistics.
+def fold_conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> tuple[Tensor, Tensor] | None:
+    """``(weight, bias)`` of the one convolution that computes ``bn(conv(x))``, or ``None`` where ``bn`` normalises
+    by the batch (training, or ``track_running_stats=False``).
 
     In eval mode BatchNorm is an affine map per channel, so it folds into the convolution before it:
-    ``w' = w * gamma / sqrt(var + eps)``, ``b' = beta + (b - mean) * gamma / sqrt(var + eps)``. The result is the
-    same function up to float rounding; on the CPU at batch 1 the separate BatchNorm pass over the NHWC map costs
-    about as much as the convolutions. The folded weights are recomputed at each call (a few small elementwise ops
-    on the parameters), so nothing is cached that a weight update or ``load_state_dict`` could leave stale, and the
-    fold is differentiable. In training (or with ``track_running_stats=False``) this is ``bn(conv(x))``.
+    ``w' = w * gamma / sqrt(var + eps)``, ``b' = beta + (b - mean) * gamma / sqrt(var + eps)``, in float32 whatever
+    the parameters' dtype (a half-precision model's BatchNorm also normalises in float32). A few small elementwise
+    ops on the parameters, differentiable; nothing is cached that a weight update or ``load_state_dict`` could
+    leave stale.
     """
     if bn.training or bn.running_mean is None or bn.running_var is None:
-        return bn(conv(x))
-    # In float32 whatever the parameters' dtype: a half-precision model's BatchNorm also normalises in float32.
+        return None
     scale = torch.rsqrt(bn.running_var.float() + bn.eps)
     if bn.weight is not None:
         scale = scale * bn.weight.float()
@@ -88,7 +95,41 @@ def conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d, x: Tensor) -> Tensor:
     if bn.bias is not None:
         shift = shift + bn.bias.float()
     weight = (conv.weight.float() * scale.view(-1, 1, 1, 1)).to(conv.weight.dtype)
-    return F.conv2d(x, weight, shift.to(weight.dtype), conv.stride, conv.padding, conv.dilation, conv.groups)
+    return weight, shift.to(weight.dtype)
+
+
+def conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d, x: Tensor) -> Tensor:
+    """``bn(conv(x))``; one convolution with the folded weights (:func:`fold_conv_bn`) where ``bn`` uses its running
+    statistics: on the CPU at batch 1 the separate BatchNorm pass over the NHWC map costs about as much as the
+    convolutions. The same function up to float rounding; in training it is ``bn(conv(x))``.
+    """
+    folded = fold_conv_bn(conv, bn)
+    if folded is None:
+        return bn(conv(x))
+    return F.conv2d(x, folded[0], folded[1], conv.stride, conv.padding, conv.dilation, conv.groups)
+
+
+def _input_rows(conv: nn.Conv2d, start: int, stop: int, height: int) -> tuple[int, int, int, int]:
+    """Input rows ``[lo, hi)`` that output rows ``[start, stop)`` of ``conv`` read (on an input ``height`` rows
+    high), and the zero rows ``(top, bottom)`` of its padding they also read."""
+    k, s, p = conv.kernel_size[0], conv.stride[0], conv.padding[0]
+    first, end = start * s - p, (stop - 1) * s - p + conv.dilation[0] * (k - 1) + 1
+    lo, hi = max(0, first), min(height, end)
+    return lo, hi, lo - first, end - hi
+
+
+def _output_height(conv: nn.Conv2d, height: int) -> int:
+    k, s, p, d = conv.kernel_size[0], conv.stride[0], conv.padding[0], conv.dilation[0]
+    return (height + 2 * p - d * (k - 1) - 1) // s + 1
+
+
+def _conv_rows(conv: nn.Conv2d, folded: tuple[Tensor, Tensor], x: Tensor, pad: tuple[int, int]) -> Tensor:
+    """``conv`` (folded) on a strip of rows, its row padding ``pad`` given explicitly (zero rows at the map's
+    border only, the strip's other rows are real neighbours)."""
+    if pad != (0, 0):
+        x = F.pad(x, (0, 0, *pad))
+    padding = (0, conv.padding[1])
+    return F.conv2d(x, folded[0], folded[1], conv.stride, padding, conv.dilation, conv.groups)
 
 
 class Conv2dNormActivation(nn.Sequential):
@@ -115,6 +156,27 @@ class Conv2dNormActivation(nn.Sequential):
 
     def forward(self, x: Tensor) -> Tensor:
         return self[2](conv_bn(self[0], self[1], x))
+
+    def input_rows(self, start: int, stop: int, height: int) -> tuple[int, int, int, int]:
+        """Input rows ``[lo, hi)`` and zero padding rows ``(top, bottom)`` that output rows ``[start, stop)`` read."""
+        return _input_rows(self[0], start, stop, height)
+
+    def output_height(self, height: int) -> int:
+        """Output rows for an input ``height`` rows high."""
+        return _output_height(self[0], height)
+
+    def folded(self) -> list[tuple[Tensor, Tensor]]:
+        """The folded ``(weight, bias)`` of the convolution (eval mode only: see :func:`fold_conv_bn`)."""
+        folded = fold_conv_bn(self[0], self[1])
+        assert folded is not None, "row strips need BatchNorm's running statistics (eval mode)"
+        return [folded]
+
+    def forward_rows(
+        self, x: Tensor, rows: tuple[int, int, int, int], start: int, folded: list[tuple[Tensor, Tensor]]
+    ) -> Tensor:
+        """The layer's output rows ``[start, ...)`` from the strip ``x`` of input rows ``rows`` (see
+        :meth:`input_rows`); ``folded`` from :meth:`folded`."""
+        return F.relu6(_conv_rows(self[0], folded[0], x, rows[2:]), inplace=True)
 
 
 class InvertedResidual(nn.Module):
@@ -148,6 +210,40 @@ class InvertedResidual(nn.Module):
         y = conv_bn(project, bn, y)
         return x + y if self.use_res_connect else y
 
+    def input_rows(self, start: int, stop: int, height: int) -> tuple[int, int, int, int]:
+        """Input rows ``[lo, hi)`` and zero padding rows ``(top, bottom)`` that output rows ``[start, stop)`` read
+        (those of the depthwise convolution; the 1x1 convolutions and the residual read no other rows)."""
+        return _input_rows(self.conv[-3][0], start, stop, height)
+
+    def output_height(self, height: int) -> int:
+        """Output rows for an input ``height`` rows high."""
+        return _output_height(self.conv[-3][0], height)
+
+    def folded(self) -> list[tuple[Tensor, Tensor]]:
+        """The folded ``(weight, bias)`` of each convolution (eval mode only: see :func:`fold_conv_bn`)."""
+        *blocks, project, bn = self.conv
+        pairs = [(block[0], block[1]) for block in blocks] + [(project, bn)]
+        folded = [fold_conv_bn(conv, norm) for conv, norm in pairs]
+        assert all(f is not None for f in folded), "row strips need BatchNorm's running statistics (eval mode)"
+        return folded  # type: ignore[return-value]
+
+    def forward_rows(
+        self, x: Tensor, rows: tuple[int, int, int, int], start: int, folded: list[tuple[Tensor, Tensor]]
+    ) -> Tensor:
+        """The block's output rows ``[start, ...)`` from the strip ``x`` of input rows ``rows`` (see
+        :meth:`input_rows`); ``folded`` from :meth:`folded`. The zero padding rows are those of the depthwise
+        convolution's input, the expanded map: the expansion runs on the strip's real rows only."""
+        blocks = self.conv[:-2]
+        y = x
+        if len(blocks) == 2:  # the 1x1 expansion: row-wise, no padding
+            y = F.relu6(F.conv2d(y, *folded[0]), inplace=True)
+        y = F.relu6(_conv_rows(blocks[-1][0], folded[-2], y, rows[2:]), inplace=True)
+        y = F.conv2d(y, *folded[-1])
+        if self.use_res_connect:  # stride 1: output row r is input row r
+            skip = start - rows[0]
+            y = y + x[:, :, skip : skip + y.shape[-2]]
+        return y
+
 
 class MobileNetV2(nn.Module):
     """MobileNetV2 returning intermediate feature maps, with torchvision's state dict layout.
@@ -163,6 +259,13 @@ class MobileNetV2(nn.Module):
         num_classes: outputs of the classifier (ImageNet: 1000).
         strides: stride of each of the five stride-2 layers (``features[0, 2, 4, 7, 14]``), as ints or
             ``(height, width)`` pairs. Strides change no parameter: FuseSeg R-RGB uses ``(1, 2)``-style strides.
+
+    Row strips: in eval mode on the CPU, the layers of each :data:`ROW_STRIPS` entry (attribute ``row_strips``;
+    ``()`` runs every layer on the whole map) run a strip of output rows at a time, each strip on the input rows it
+    reads, so that the 6x expanded maps of the first blocks are never materialised whole (standard for inverted
+    residuals: the expansion, the depthwise convolution and the projection of one strip stay in cache). Only the
+    halo rows of each strip's receptive field are computed twice. The result is the same function, and in
+    practice the same floats (every output pixel is the same sum); gradients flow through it as usual.
 
     Shape:
         - Input: ``(B, 3, H, W)`` RGB in [0, 1], ``H, W >= 32`` with the default strides
@@ -195,6 +298,7 @@ class MobileNetV2(nn.Module):
         if len(strides) != len(_STRIDED_LAYERS):
             raise ValueError(f"strides needs one entry per stride-2 layer {_STRIDED_LAYERS}. Got {tuple(strides)}")
         self.return_layers = layers_idx
+        self.row_strips = ROW_STRIPS
         self.strides = tuple((s, s) if isinstance(s, int) else tuple(s) for s in strides)
         stride_of = dict(zip(_STRIDED_LAYERS, self.strides))
         self.register_buffer("image_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
@@ -329,14 +433,51 @@ class MobileNetV2(nn.Module):
         # NHWC lets oneDNN pick its faster depthwise kernels (docs/models.md, "Latency"); same values.
         x = self.normalize(image).contiguous(memory_format=torch.channels_last)
         wanted = set(self.return_layers)
+        last = max(wanted)  # later layers would be computed for nothing
+        strips = {first: (stop, rows) for first, stop, rows in self.row_strips} if self._strips_apply(x) else {}
         found: dict[int, Tensor] = {}
-        for i, layer in enumerate(self.features):
-            x = layer(x)
-            if i in wanted:
-                found[i] = x
-                if len(found) == len(wanted):
-                    break  # later layers would be computed for nothing
+        i = 0
+        while i <= last:
+            stop, rows = strips.get(i, (i + 1, 0))
+            if rows and stop - 1 <= last and not wanted.intersection(range(i, stop - 1)):
+                x = self._forward_strips(self.features[i:stop], x, rows)
+            else:
+                stop = i + 1
+                x = self.features[i](x)
+            if stop - 1 in wanted:
+                found[stop - 1] = x
+            i = stop
         return [found[i] for i in self.return_layers]
+
+    def _strips_apply(self, x: Tensor) -> bool:
+        # Strips pay on the CPU (the wide maps stay in cache), in eval mode (BatchNorm's batch statistics need the
+        # whole map); a compiled or exported graph gets the plain layers (the same function, without a loop).
+        if not self.row_strips or x.device.type != "cpu" or torch.compiler.is_compiling() or torch.jit.is_tracing():
+            return False
+        return not any(m.training for m in self.features.modules() if isinstance(m, nn.BatchNorm2d))
+
+    @staticmethod
+    def _forward_strips(layers: nn.Sequential, x: Tensor, rows: int) -> Tensor:
+        """``layers(x)``, computed ``rows`` output rows at a time: each strip runs the layers on the input rows
+        it reads (its receptive field, padding rows only at the map's border), so no map wider than a strip is
+        materialised. The same values as ``layers(x)`` (every output pixel is the same sum of the same terms)."""
+        heights = [int(x.shape[-2])]
+        for layer in layers:
+            heights.append(layer.output_height(heights[-1]))
+        folded = [layer.folded() for layer in layers]
+        strips = []
+        for start in range(0, heights[-1], rows):
+            # The rows each layer's strip reads, from the last layer back to the input.
+            plan, span = [], (start, min(start + rows, heights[-1]))
+            for layer, height in zip(reversed(layers), reversed(heights[:-1])):
+                needed = layer.input_rows(*span, height)
+                plan.append((needed, span[0]))
+                span = needed[:2]
+            y = x[:, :, span[0] : span[1]]
+            for layer, weights, (needed, first) in zip(layers, folded, reversed(plan)):
+                y = layer.forward_rows(y, needed, first, weights)
+            strips.append(y)
+        return torch.cat(strips, dim=2) if len(strips) > 1 else strips[0]
 
     def classify(self, image: Tensor) -> Tensor:
         """torchvision's ``forward``: ImageNet logits ``(B, num_classes)`` (needs ``include_classifier``)."""

@@ -183,6 +183,49 @@ class TestMobileNetV2:
         torch.testing.assert_close(bn.running_mean, bn_ref.running_mean)
         assert not torch.equal(bn.running_mean, net.features[5].conv[3].running_mean)  # it did update
 
+    @pytest.mark.parametrize(
+        ("strides", "size", "return_layers"),
+        [
+            ((2, 2, 2, 2, 2), (375, 1242), (6, 13, 18)),  # KITTI
+            ((2, 2, 2, 2, 2), (97, 131), (6, 13, 18)),  # odd sizes: ceil(n / 2) rows, a last strip shorter
+            (RANGE_VIEW_STRIDES, (64, 512), (6, 13, 18)),  # R-RGB: rows kept by the first stages
+            ((2, 2, 2, 2, 2), (70, 90), (5, 13)),  # features[5] inside a chain: that chain runs whole
+        ],
+    )
+    def test_row_strips_equal_the_whole_map(
+        self, randomised_state: Path, strides: tuple, size: tuple[int, int], return_layers: tuple[int, ...]
+    ) -> None:
+        from unittest import mock
+
+        from fuseseg.models.mobilenetv2 import ROW_STRIPS, InvertedResidual
+
+        net = MobileNetV2(weights=randomised_state, strides=strides, return_layers=return_layers).eval()
+        image = torch.rand(1, 3, *size, requires_grad=True)
+        assert net.row_strips == ROW_STRIPS
+        with mock.patch.object(
+            InvertedResidual, "forward_rows", autospec=True, side_effect=InvertedResidual.forward_rows
+        ) as spy:
+            strips = net(image)
+        assert spy.call_count > 0  # the strips did run
+        net.row_strips = ()
+        whole, plain = net(image), self._unfolded(net, image)
+        for a, b, c in zip(strips, whole, plain):
+            assert a.shape == b.shape and a.is_contiguous(memory_format=torch.channels_last)
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5 * float(b.detach().abs().max()))
+            torch.testing.assert_close(a, c, rtol=1e-4, atol=1e-4 * float(c.detach().abs().max()))
+        grads = [torch.autograd.grad(sum((f * f).sum() for f in out), image)[0] for out in (strips, whole)]
+        torch.testing.assert_close(grads[0], grads[1], rtol=1e-4, atol=1e-4 * float(grads[1].abs().max()))
+
+    def test_row_strips_only_in_eval_mode(self, randomised_state: Path) -> None:
+        from unittest import mock
+
+        from fuseseg.models.mobilenetv2 import InvertedResidual
+
+        net = MobileNetV2(weights=randomised_state).train()  # BatchNorm normalises by the whole map's statistics
+        refuse = mock.patch.object(InvertedResidual, "forward_rows", side_effect=AssertionError("strips in training"))
+        with refuse, torch.no_grad():
+            net(torch.rand(2, 3, 96, 160))
+
     def test_exceptions(self) -> None:
         net = MobileNetV2()
         with pytest.raises(ValueError, match="too small for MobileNetV2's strides"):
