@@ -180,9 +180,12 @@ class LidarCameraCalibration:
         proj = self.projection.to(device=points.device, dtype=points.dtype)
         # (3, 3) @ (..., 3, N): the long axis as BLAS's wide one; an (N, 3) @ (3, 3) product with its inner size
         # of 3 is several times slower on CPU.
-        homo = (proj[:, :3] @ points.transpose(-1, -2) + proj[:, 3:]).transpose(-1, -2)
-        depth = homo[..., 2]
-        return homo[..., :2] / depth[..., None], depth
+        homo = proj[:, :3] @ points.transpose(-1, -2) + proj[:, 3:]  # (..., 3, N)
+        depth = homo[..., 2, :]
+        # uv is returned row-major, (..., N, 2) with (u, v) adjacent: callers gather and mask it by point, and
+        # torch's row gathers from the (2, N)-strided transpose are an order of magnitude slower.
+        uv = (homo[..., :2, :] / depth[..., None, :]).transpose(-1, -2).contiguous()
+        return uv, depth
 
     def correspondences(self, range_image: RangeImage, image_size: tuple[int, int]) -> Correspondences:
         """Correspondences between the valid pixels of ``range_image`` and the camera image.

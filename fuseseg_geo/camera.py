@@ -88,7 +88,9 @@ def range_image_correspondences(
     )
     placed = in_front & torch.isfinite(image_xy).all(1)
     image_xy = torch.where(placed[:, None], image_xy, torch.zeros_like(image_xy))
-    return Correspondences(range_xy, image_xy.to(torch.float32), inside, depth.to(torch.float32))
+    # row-major whatever layout project returned: the correspondences are gathered by row downstream
+    image_xy = image_xy.to(torch.float32, memory_format=torch.contiguous_format)
+    return Correspondences(range_xy, image_xy, inside, depth.to(torch.float32))
 
 
 def lidar_points(xyz: Tensor | np.ndarray, device: torch.device, owner: str) -> Tensor:
