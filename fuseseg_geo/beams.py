@@ -83,7 +83,9 @@ def scan_order_ids_from_xy(x: Tensor, y: Tensor, sweep_starts: Tensor | None = N
     if _on_host(x):  # numpy has no half types: those are widened (exactly) to float32
         xs, ys = (_host_floats(v) for v in (x, y))
         starts = None if sweep_starts is None else sweep_starts.numpy()
-        return torch.from_numpy(_scan_order_ids_host(*_sides(xs, ys, np), starts))
+        with np.errstate(all="ignore"):  # |x| + |y| of absurd coordinates overflows to inf silently, as in torch
+            sides = _sides(xs, ys, np)
+        return torch.from_numpy(_scan_order_ids_host(*sides, starts))
     return _scan_order_ids(*_sides(x, y, torch), sweep_starts)
 
 

@@ -32,7 +32,7 @@ import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -414,16 +414,10 @@ class RangeProjector:
         if half >= math.pi / 2 - 1e-2:
             return None
         mid = (low + high) / 2 + math.radians(self.azimuth_origin_deg)
-        on_host = _on_host(xy)
-        x, y = xy.numpy() if on_host else xy.unbind(0)
-        if mid == 0.0:  # KITTI's front view: the frame is the sensor's
-            forward, across = x, y
-        else:
-            cos_mid, sin_mid = math.cos(mid), math.sin(mid)
-            forward, across = x * cos_mid + y * sin_mid, y * cos_mid - x * sin_mid
-        # >= keeps the points on the z axis (forward = across = 0), whose azimuth is a convention of atan2
-        keep = (forward >= 0) & (abs(across) <= forward * math.tan(half))
-        return torch.from_numpy(np.flatnonzero(keep)) if on_host else torch.nonzero(keep).squeeze(1)
+        if _on_host(xy):
+            with np.errstate(all="ignore"):  # inf and NaN coordinates fail the test silently, as in torch
+                return torch.from_numpy(np.flatnonzero(_in_view(*xy.numpy(), mid, half)))
+        return torch.nonzero(_in_view(*xy.unbind(0), mid, half)).squeeze(1)
 
     def _project_each(self, sweeps: list[Tensor], beam_ids: list[Tensor] | None) -> RangeImage:
         """A batch projected sweep by sweep into the batch's own buffers: on a CPU the per-sweep working set stays
@@ -524,6 +518,17 @@ class RangeProjector:
             )
 
 
+def _in_view(x: Any, y: Any, mid: float, half: float) -> Any:
+    """Whether points (x, y arrays or tensors alike) lie within ``half`` of the azimuth ``mid`` (radians, < 90 deg)."""
+    if mid == 0.0:  # KITTI's front view: the frame is the sensor's
+        forward, across = x, y
+    else:
+        cos_mid, sin_mid = math.cos(mid), math.sin(mid)
+        forward, across = x * cos_mid + y * sin_mid, y * cos_mid - x * sin_mid
+    # >= keeps the points on the z axis (forward = across = 0), whose azimuth is a convention of atan2
+    return (forward >= 0) & (abs(across) <= forward * math.tan(half))
+
+
 def _on_host(tensor: Tensor) -> bool:
     """Whether the whole-sweep integer and boolean passes of a projection run in numpy: on the CPU, where numpy's
     comparisons, nonzero and scans cost a quarter to a fifth of torch's on one thread (the arrays are views)."""
@@ -536,7 +541,9 @@ def _run_table_host(xyz: np.ndarray, group: np.ndarray, groups: int) -> Tensor:
     strided column costs it a fraction of torch's) and fills each row with one slice copy (pad_sequence's per-run
     tensors cost more than the fill)."""
     x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):  # 0 / 0 (no return) is the NaN that nanmedian skips
+    # IEEE results without warnings, as torch gives them: 0 / 0 (no return) is the NaN that nanmedian skips, and an
+    # absurd coordinate overflows to inf
+    with np.errstate(all="ignore"):
         slope = z * np.abs(z) / (x * x + y * y)
     bounds = np.searchsorted(group, np.arange(groups + 1)).tolist()  # group is sorted: each run's first index
     longest = max(b - a for a, b in itertools.pairwise(bounds))

@@ -36,6 +36,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -65,13 +66,13 @@ KITTI_CLASS_MAP: Mapping[str, int] = {
 }
 """KITTI object types -> class ids of :data:`fuseseg.data.CLASS_NAMES` (SqueezeSeg's mapping)."""
 
-# Box frame (x along l, y along w, z up) -> KITTI camera-object frame (x along l, y down, z along w).
 # The points-in-box prefilter: ground cells of 2 m (a car covers a few), a 1 mm margin around each box's bound
 # (far above float64 rounding), and past a million cells (boxes kilometres apart) every point is a candidate.
 _CELL_M = 2.0
 _MARGIN_M = 1e-3
 _MAX_CELLS = 1_000_000
 
+# Box frame (x along l, y along w, z up) -> KITTI camera-object frame (x along l, y down, z along w).
 _BOX_TO_CAMERA_OBJECT = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]], dtype=torch.float64)
 
 
@@ -311,40 +312,47 @@ class Boxes3D:
         """Indices of the points in a ground cell (``_CELL_M``) that some box's axis-aligned bound touches.
 
         One pass over the points bins x, y into a grid spanning the boxes' bounds (plus a rim of unmarked cells
-        that everything outside clamps to; NaN lands there too); the boxes mark their cells in a small table.
+        that everything outside clamps to); the boxes mark their cells in a small table.
         Deliberately not ``torch.bucketize``: its binary search costs several times these few arithmetic passes.
+        In numpy: a sweep's comparisons and nonzero cost it a fraction of torch's, and the dozens of operations on
+        the K boxes' bounds cost it a microsecond each instead of torch's several (the arrays are views).
         """
         num = points.shape[0]
         if num == 0 or len(self) == 0:
             return torch.zeros(0, dtype=torch.int64)
-        corners = self.corners()
-        low, high = corners.amin(1)[:, :2], corners.amax(1)[:, :2]  # (K, 2)
+        # The boxes' x-y bounds, the extremes of their corners c + R (+-l/2, +-w/2, 0..h) taken axis by axis.
+        rotation, size = self.rotation.numpy()[:, :2], self.size.numpy()  # (K, 2, 3), (K, 3)
+        reach = np.abs(rotation[..., 0]) * (size[:, None, 0] / 2) + np.abs(rotation[..., 1]) * (size[:, None, 1] / 2)
+        lift = rotation[..., 2] * size[:, None, 2]  # the top face's offset from the bottom one
+        centre = self.center.numpy()[:, :2]
+        low, high = centre - reach + np.minimum(lift, 0.0), centre + reach + np.maximum(lift, 0.0)  # (K, 2)
         # float32 binning of float32 points rounds by a few ulps of the coordinates: the margin grows with them.
-        margin = _MARGIN_M + 1e-6 * float(torch.maximum(low.abs().amax(), high.abs().amax()))
+        margin = _MARGIN_M + 1e-6 * float(max(np.abs(low).max(), np.abs(high).max()))
         low, high = low - margin, high + margin
-        origin = low.amin(0)
-        cells = ((high.amax(0) - origin) / _CELL_M).floor().long() + 1  # (2,) cells along x, y
+        origin = low.min(0)
+        cells = np.floor((high.max(0) - origin) / _CELL_M).astype(np.int64) + 1  # (2,) cells along x, y
         if int(cells.prod()) > _MAX_CELLS:  # boxes kilometres apart: a dense table would not pay, test all points
             return torch.arange(num)
         width = int(cells[0]) + 2  # with the rim
-        table = torch.zeros(int(cells[1]) + 2, width, dtype=torch.bool)
-        first = ((low - origin) / _CELL_M).floor().long() + 1
-        last = ((high - origin) / _CELL_M).floor().long() + 1
+        table = np.zeros((int(cells[1]) + 2, width), dtype=bool)
+        first = np.floor((low - origin) / _CELL_M).astype(np.int64) + 1
+        last = np.floor((high - origin) / _CELL_M).astype(np.int64) + 1
         for (x0, y0), (x1, y1) in zip(first.tolist(), last.tolist()):
             table[y0 : y1 + 1, x0 : x1 + 1] = True
         # Four comparisons against the boxes' joint bound first (NaN fails them): most of a sweep lies far from
         # every box, and only the points inside the bound are binned.
-        (x_low, y_low), (x_high, y_high) = low.amin(0).tolist(), high.amax(0).tolist()
-        x, y = points[:, 0], points[:, 1]
-        near = torch.nonzero((x >= x_low) & (x <= x_high) & (y >= y_low) & (y <= y_high)).squeeze(1)
-        dtype = torch.float64 if points.dtype == torch.float64 else torch.float32
+        (x_low, y_low), (x_high, y_high) = low.min(0).tolist(), high.max(0).tolist()
+        xy = points[:, :2].detach()
+        xy = (xy if xy.dtype == torch.float64 else xy.to(torch.float32)).numpy()
+        x, y = np.ascontiguousarray(xy.T)  # contiguous planes: the passes over a strided column cost several times
+        near = np.flatnonzero((x >= x_low) & (x <= x_high) & (y >= y_low) & (y <= y_high))
         axes = []
-        for axis in range(2):
-            coordinate = points[:, axis].index_select(0, near).to(dtype)
-            axes.append(coordinate.sub(float(origin[axis])).mul_(1.0 / _CELL_M).floor_())
-            axes[-1].clamp_(-1, int(cells[axis])).add_(1)
-        flat = torch.nan_to_num_(axes[1].mul_(width).add_(axes[0]), nan=0.0).long()
-        return near[table.view(-1)[flat]]
+        for axis, coordinate in enumerate((x[near], y[near])):
+            step = coordinate.dtype.type(1.0 / _CELL_M)
+            cell = np.floor((coordinate - origin[axis].astype(coordinate.dtype)) * step)
+            axes.append(np.clip(cell, -1, int(cells[axis])) + 1)
+        flat = (axes[1] * width + axes[0]).astype(np.int64)
+        return torch.from_numpy(near[table.reshape(-1)[flat]])
 
     def volume(self) -> Tensor:
         """(K,) float64 box volumes."""
