@@ -27,7 +27,7 @@ Convention:
 from __future__ import annotations
 
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from os import PathLike
 from pathlib import Path
 
@@ -430,24 +430,27 @@ class MobileNetV2(nn.Module):
             ``[(B, LAYER_CHANNELS[i], H_i, W_i), ...]`` in the order of ``return_layers``.
         """
         self.check_image(image)
-        # NHWC lets oneDNN pick its faster depthwise kernels (docs/models.md, "Latency"); same values.
-        x = self.normalize(image).contiguous(memory_format=torch.channels_last)
         wanted = set(self.return_layers)
         last = max(wanted)  # later layers would be computed for nothing
-        strips = {first: (stop, rows) for first, stop, rows in self.row_strips} if self._strips_apply(x) else {}
+        strips = {first: (stop, rows) for first, stop, rows in self.row_strips} if self._strips_apply(image) else {}
         found: dict[int, Tensor] = {}
-        i = 0
+        x, i = image, 0
         while i <= last:
             stop, rows = strips.get(i, (i + 1, 0))
+            prepare = self._prepare if i == 0 else None  # strips of the first layer normalise their own rows
             if rows and stop - 1 <= last and not wanted.intersection(range(i, stop - 1)):
-                x = self._forward_strips(self.features[i:stop], x, rows)
+                x = self._forward_strips(self.features[i:stop], x, rows, prepare)
             else:
                 stop = i + 1
-                x = self.features[i](x)
+                x = self.features[i](x if prepare is None else prepare(x))
             if stop - 1 in wanted:
                 found[stop - 1] = x
             i = stop
         return [found[i] for i in self.return_layers]
+
+    def _prepare(self, image: Tensor) -> Tensor:
+        # NHWC lets oneDNN pick its faster depthwise kernels (docs/models.md, "Latency"); same values.
+        return self.normalize(image.contiguous(memory_format=torch.channels_last))
 
     def _strips_apply(self, x: Tensor) -> bool:
         # Strips pay on the CPU (the wide maps stay in cache), in eval mode (BatchNorm's batch statistics need the
@@ -457,10 +460,13 @@ class MobileNetV2(nn.Module):
         return not any(m.training for m in self.features.modules() if isinstance(m, nn.BatchNorm2d))
 
     @staticmethod
-    def _forward_strips(layers: nn.Sequential, x: Tensor, rows: int) -> Tensor:
-        """``layers(x)``, computed ``rows`` output rows at a time: each strip runs the layers on the input rows
-        it reads (its receptive field, padding rows only at the map's border), so no map wider than a strip is
-        materialised. The same values as ``layers(x)`` (every output pixel is the same sum of the same terms)."""
+    def _forward_strips(
+        layers: nn.Sequential, x: Tensor, rows: int, prepare: Callable[[Tensor], Tensor] | None = None
+    ) -> Tensor:
+        """``layers(prepare(x))``, computed ``rows`` output rows at a time: each strip runs the layers on the input
+        rows it reads (its receptive field, padding rows only at the map's border), so no map wider than a strip
+        is materialised. The same values as ``layers(prepare(x))`` (every output pixel is the same sum of the same
+        terms). ``prepare``: a row-wise map applied to each strip's input rows (the image's normalisation)."""
         heights = [int(x.shape[-2])]
         for layer in layers:
             heights.append(layer.output_height(heights[-1]))
@@ -474,6 +480,8 @@ class MobileNetV2(nn.Module):
                 plan.append((needed, span[0]))
                 span = needed[:2]
             y = x[:, :, span[0] : span[1]]
+            if prepare is not None:
+                y = prepare(y)
             for layer, weights, (needed, first) in zip(layers, folded, reversed(plan)):
                 y = layer.forward_rows(y, needed, first, weights)
             strips.append(y)
@@ -484,6 +492,6 @@ class MobileNetV2(nn.Module):
         if self.classifier is None:
             raise RuntimeError("This MobileNetV2 was built with include_classifier=False")
         self.check_image(image)
-        x = self.features(self.normalize(image).contiguous(memory_format=torch.channels_last))
+        x = self.features(self._prepare(image))
         x = torch.flatten(nn.functional.adaptive_avg_pool2d(x, (1, 1)), 1)
         return self.classifier(x)
