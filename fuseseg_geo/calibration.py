@@ -183,8 +183,9 @@ class LidarCameraCalibration:
         homo = proj[:, :3] @ points.transpose(-1, -2) + proj[:, 3:]  # (..., 3, N)
         depth = homo[..., 2, :]
         # uv is returned row-major, (..., N, 2) with (u, v) adjacent: callers gather and mask it by point, and
-        # torch's row gathers from the (2, N)-strided transpose are an order of magnitude slower.
-        uv = (homo[..., :2, :] / depth[..., None, :]).transpose(-1, -2).contiguous()
+        # torch's row gathers from the (2, N)-strided transpose are an order of magnitude slower (as is its
+        # transposed copy; stacking the two divided rows costs a third less).
+        uv = torch.stack((homo[..., 0, :] / depth, homo[..., 1, :] / depth), -1)
         return uv, depth
 
     def correspondences(self, range_image: RangeImage, image_size: tuple[int, int]) -> Correspondences:

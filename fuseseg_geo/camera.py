@@ -74,22 +74,25 @@ def range_image_correspondences(
         raise ValueError(
             f"Invalid shape for range_image.data, expected 5xHxW (one range image). Got {tuple(range_image.data.shape)}"
         )
-    # Flat pixel indices (row-major, as nonzero of the mask) gather with one index_select per channel block.
+    # The valid pixels in row-major order, as (row, col) pairs: their flat indices gather the points with one
+    # index_select (a multiply-add; the division and modulo of flat indices cost twice as much).
     range_width = int(range_image.mask.shape[1])
-    pixels = torch.nonzero(range_image.mask.reshape(-1)).squeeze(1)
-    rows, cols = pixels // range_width, pixels % range_width
-    range_xy = torch.stack([cols, rows], 1).to(torch.float32) + 0.5
+    shown = torch.nonzero(range_image.mask)
+    pixels = shown[:, 0] * range_width + shown[:, 1]
+    range_xy = shown.flip(1).to(torch.float32) + 0.5
     xyz = range_image.data[:3].reshape(3, -1).index_select(1, pixels).T.to(torch.float64)
     uv, depth = project(xyz)
-    image_xy = uv + 0.5
     in_front = depth > 0
-    inside = (
-        in_front & (image_xy[:, 0] >= 0) & (image_xy[:, 0] < width) & (image_xy[:, 1] >= 0) & (image_xy[:, 1] < height)
-    )
-    placed = in_front & torch.isfinite(image_xy).all(1)
-    image_xy = torch.where(placed[:, None], image_xy, torch.zeros_like(image_xy))
-    # row-major whatever layout project returned: the correspondences are gathered by row downstream
-    image_xy = image_xy.to(torch.float32, memory_format=torch.contiguous_format)
+    inside, placed = in_front.clone(), in_front.clone()
+    # Column by column: torch's passes over (M, 2) with a broadcast (M, 1) mask, or a reduction over its 2, cost
+    # several times two passes over the columns. NaN and inf positions fail the inside test by themselves.
+    positions = []
+    for axis, size in enumerate((width, height)):
+        position = uv[:, axis] + 0.5
+        inside &= (position >= 0) & (position < size)
+        placed &= torch.isfinite(position)
+        positions.append(position)
+    image_xy = torch.stack([torch.where(placed, position, 0.0) for position in positions], 1).to(torch.float32)
     return Correspondences(range_xy, image_xy, inside, depth.to(torch.float32))
 
 
