@@ -381,7 +381,7 @@ def build_sample(
     if not every:
         finite = torch.isfinite(points).all(dim=1)
         every = n > 0 and bool(finite.all())
-    kept = torch.arange(n) if every else torch.nonzero(finite).squeeze(1)  # (K,) indices into the sweep
+    kept = None if every else torch.nonzero(finite).squeeze(1)  # (K,) indices into the sweep; None for all of it
 
     labels_out = point_labels.to(torch.int64).clone()
     if not every:
@@ -389,17 +389,17 @@ def build_sample(
         labels_out[~finite] = IGNORE_INDEX
     # -1 for the points left out of the projection; the usual sweep takes the projection's own map instead.
     point_pixel = torch.full((n, 2), -1, dtype=torch.int64) if not every else None
-    if kept.numel() == 0:
+    if kept is not None and kept.numel() == 0:
         # The projector cannot recover beams from nothing: an empty sweep is an all-empty frame.
         data = torch.zeros(5, height, width)
         mask = torch.zeros(height, width, dtype=torch.bool)
         index = torch.full((height, width), -1, dtype=torch.int64)
         corr = no_camera()
     else:
-        sweep = points if every else points[kept]
-        ri = projector(sweep, beam_ids=beam_ids if every or beam_ids is None else beam_ids[kept])
+        sweep = points if kept is None else points[kept]
+        ri = projector(sweep, beam_ids=beam_ids if kept is None or beam_ids is None else beam_ids[kept])
         data, mask = ri.data.to(torch.float32), ri.mask
-        if every:  # the projected points are the sweep: its maps are the sample's (index is -1 where empty)
+        if kept is None:  # the projected points are the sweep: its maps are the sample's (index is -1 where empty)
             index, point_pixel = ri.index, ri.pixel
         else:  # indices of the projected subset -> indices of the full sweep
             index = torch.where(mask, kept[ri.index.clamp(min=0)], torch.full_like(ri.index, -1))
@@ -418,10 +418,14 @@ def build_sample(
             "focal_px": calibration.p_rect[0, 0].to(torch.float32),
         }
 
-    # A gather of every pixel and one select: cheaper than boolean-mask indexing, which finds the pixels first.
-    labels = (
-        torch.where(mask, labels_out[index.clamp(min=0)], IGNORE_INDEX) if n else torch.full_like(index, IGNORE_INDEX)
-    )
+    # A gather of every pixel, then the empty ones set: cheaper than boolean-mask indexing, which finds the pixels
+    # first. In numpy, a third of torch's cost (CPU tensors, so the arrays are views); -1 gathers the last point,
+    # which the mask then overwrites.
+    if n:
+        labels = torch.from_numpy(labels_out.numpy()[index.numpy()])
+        labels.numpy()[~mask.numpy()] = IGNORE_INDEX
+    else:
+        labels = torch.full_like(index, IGNORE_INDEX)
     return Sample(
         range_image=data,
         mask=mask,
