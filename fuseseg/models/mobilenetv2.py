@@ -26,6 +26,7 @@ Convention:
 
 from __future__ import annotations
 
+import itertools
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from os import PathLike
@@ -98,6 +99,34 @@ def fold_conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> tuple[Tensor, Tensor] |
     return weight, shift.to(weight.dtype)
 
 
+def fold_conv_bns(pairs: Sequence[tuple[nn.Conv2d, nn.BatchNorm2d]]) -> list[tuple[Tensor, Tensor]] | None:
+    """:func:`fold_conv_bn` of every pair, or ``None`` if any BatchNorm normalises by the batch.
+
+    Without gradients (inference) the float32 folds run as a handful of multi-tensor ``torch._foreach_*`` ops, the
+    same arithmetic in the same order: one at a time they are ~400 tiny ops for MobileNetV2's 52 pairs, whose call
+    overhead alone costs ~5 % of the branch at batch 1 on the CPU.
+    """
+    if any(bn.training or bn.running_mean is None or bn.running_var is None for _, bn in pairs):
+        return None
+    convs, bns = [c for c, _ in pairs], [b for _, b in pairs]
+    fast = (
+        not torch.is_grad_enabled()
+        and not (torch.compiler.is_compiling() or torch.jit.is_tracing())
+        and all(c.bias is None and c.weight.dtype == torch.float32 for c in convs)
+        and all(b.weight is not None and b.bias is not None and b.weight.dtype == torch.float32 for b in bns)
+        and all(b.running_var.dtype == torch.float32 and b.running_mean.dtype == torch.float32 for b in bns)  # type: ignore[union-attr]
+    )
+    if not fast:
+        return [fold_conv_bn(conv, bn) for conv, bn in pairs]  # type: ignore[misc]
+    scale = torch._foreach_add([b.running_var for b in bns], [b.eps for b in bns])  # type: ignore[misc]
+    torch._foreach_rsqrt_(scale)
+    torch._foreach_mul_(scale, [b.weight for b in bns])  # type: ignore[misc]
+    shift = torch._foreach_mul(torch._foreach_neg([b.running_mean for b in bns]), scale)  # type: ignore[misc]
+    torch._foreach_add_(shift, [b.bias for b in bns])  # type: ignore[misc]
+    weights = torch._foreach_mul([c.weight for c in convs], [v.view(-1, 1, 1, 1) for v in scale])
+    return list(zip(weights, shift))
+
+
 def conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d, x: Tensor) -> Tensor:
     """``bn(conv(x))``; one convolution with the folded weights (:func:`fold_conv_bn`) where ``bn`` uses its running
     statistics: on the CPU at batch 1 the separate BatchNorm pass over the NHWC map costs about as much as the
@@ -154,8 +183,16 @@ class Conv2dNormActivation(nn.Sequential):
         )
         self.out_channels = out_channels
 
-    def forward(self, x: Tensor) -> Tensor:
-        return self[2](conv_bn(self[0], self[1], x))
+    def forward(self, x: Tensor, folded: list[tuple[Tensor, Tensor]] | None = None) -> Tensor:
+        """``x`` through the layer; ``folded``: its :meth:`conv_bn_pairs` folded beforehand (:func:`fold_conv_bns`)."""
+        if folded is None:
+            return self[2](conv_bn(self[0], self[1], x))
+        conv = self[0]
+        return self[2](F.conv2d(x, *folded[0], conv.stride, conv.padding, conv.dilation, conv.groups))
+
+    def conv_bn_pairs(self) -> list[tuple[nn.Conv2d, nn.BatchNorm2d]]:
+        """The convolution and its BatchNorm."""
+        return [(self[0], self[1])]
 
     def input_rows(self, start: int, stop: int, height: int) -> tuple[int, int, int, int]:
         """Input rows ``[lo, hi)`` and zero padding rows ``(top, bottom)`` that output rows ``[start, stop)`` read."""
@@ -165,17 +202,11 @@ class Conv2dNormActivation(nn.Sequential):
         """Output rows for an input ``height`` rows high."""
         return _output_height(self[0], height)
 
-    def folded(self) -> list[tuple[Tensor, Tensor]]:
-        """The folded ``(weight, bias)`` of the convolution (eval mode only: see :func:`fold_conv_bn`)."""
-        folded = fold_conv_bn(self[0], self[1])
-        assert folded is not None, "row strips need BatchNorm's running statistics (eval mode)"
-        return [folded]
-
     def forward_rows(
         self, x: Tensor, rows: tuple[int, int, int, int], start: int, folded: list[tuple[Tensor, Tensor]]
     ) -> Tensor:
         """The layer's output rows ``[start, ...)`` from the strip ``x`` of input rows ``rows`` (see
-        :meth:`input_rows`); ``folded`` from :meth:`folded`."""
+        :meth:`input_rows`); ``folded``: its :meth:`conv_bn_pairs` folded (:func:`fold_conv_bns`)."""
         return F.relu6(_conv_rows(self[0], folded[0], x, rows[2:]), inplace=True)
 
 
@@ -202,13 +233,19 @@ class InvertedResidual(nn.Module):
         self.conv = nn.Sequential(*layers)
         self.out_channels = oup
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward(self, x: Tensor, folded: list[tuple[Tensor, Tensor]] | None = None) -> Tensor:
+        """``x`` through the block; ``folded``: its :meth:`conv_bn_pairs` folded beforehand (:func:`fold_conv_bns`)."""
         *blocks, project, bn = self.conv  # the Conv2dNormActivation blocks, then the linear projection and its BN
         y = x
-        for block in blocks:
-            y = block(y)
-        y = conv_bn(project, bn, y)
+        for j, block in enumerate(blocks):
+            y = block(y, None if folded is None else folded[j : j + 1])
+        y = conv_bn(project, bn, y) if folded is None else F.conv2d(y, *folded[-1])
         return x + y if self.use_res_connect else y
+
+    def conv_bn_pairs(self) -> list[tuple[nn.Conv2d, nn.BatchNorm2d]]:
+        """Each convolution and its BatchNorm: the expansion (if any), the depthwise one, the projection."""
+        *blocks, project, bn = self.conv
+        return [(block[0], block[1]) for block in blocks] + [(project, bn)]
 
     def input_rows(self, start: int, stop: int, height: int) -> tuple[int, int, int, int]:
         """Input rows ``[lo, hi)`` and zero padding rows ``(top, bottom)`` that output rows ``[start, stop)`` read
@@ -219,20 +256,13 @@ class InvertedResidual(nn.Module):
         """Output rows for an input ``height`` rows high."""
         return _output_height(self.conv[-3][0], height)
 
-    def folded(self) -> list[tuple[Tensor, Tensor]]:
-        """The folded ``(weight, bias)`` of each convolution (eval mode only: see :func:`fold_conv_bn`)."""
-        *blocks, project, bn = self.conv
-        pairs = [(block[0], block[1]) for block in blocks] + [(project, bn)]
-        folded = [fold_conv_bn(conv, norm) for conv, norm in pairs]
-        assert all(f is not None for f in folded), "row strips need BatchNorm's running statistics (eval mode)"
-        return folded  # type: ignore[return-value]
-
     def forward_rows(
         self, x: Tensor, rows: tuple[int, int, int, int], start: int, folded: list[tuple[Tensor, Tensor]]
     ) -> Tensor:
         """The block's output rows ``[start, ...)`` from the strip ``x`` of input rows ``rows`` (see
-        :meth:`input_rows`); ``folded`` from :meth:`folded`. The zero padding rows are those of the depthwise
-        convolution's input, the expanded map: the expansion runs on the strip's real rows only."""
+        :meth:`input_rows`); ``folded``: its :meth:`conv_bn_pairs` folded (:func:`fold_conv_bns`). The zero
+        padding rows are those of the depthwise convolution's input, the expanded map: the expansion runs on the
+        strip's real rows only."""
         blocks = self.conv[:-2]
         y = x
         if len(blocks) == 2:  # the 1x1 expansion: row-wise, no padding
@@ -432,17 +462,26 @@ class MobileNetV2(nn.Module):
         self.check_image(image)
         wanted = set(self.return_layers)
         last = max(wanted)  # later layers would be computed for nothing
-        strips = {first: (stop, rows) for first, stop, rows in self.row_strips} if self._strips_apply(image) else {}
+        layers = self.features[: last + 1]
+        # Eval mode: every Conv-BN pair as one convolution, folded once per call (None: BatchNorm in training).
+        pairs = [layer.conv_bn_pairs() for layer in layers]
+        flat = fold_conv_bns([p for group in pairs for p in group])
+        folded: list[list[tuple[Tensor, Tensor]] | None] = [None] * len(layers)
+        if flat is not None:
+            ends = [0, *itertools.accumulate(len(group) for group in pairs)]
+            folded = [flat[a:b] for a, b in itertools.pairwise(ends)]
+        use_strips = flat is not None and self._strips_apply(image)
+        strips = {first: (stop, rows) for first, stop, rows in self.row_strips} if use_strips else {}
         found: dict[int, Tensor] = {}
         x, i = image, 0
         while i <= last:
             stop, rows = strips.get(i, (i + 1, 0))
             prepare = self._prepare if i == 0 else None  # strips of the first layer normalise their own rows
             if rows and stop - 1 <= last and not wanted.intersection(range(i, stop - 1)):
-                x = self._forward_strips(self.features[i:stop], x, rows, prepare)
+                x = self._forward_strips(layers[i:stop], folded[i:stop], x, rows, prepare)  # type: ignore[arg-type]
             else:
                 stop = i + 1
-                x = self.features[i](x if prepare is None else prepare(x))
+                x = layers[i](x if prepare is None else prepare(x), folded[i])
             if stop - 1 in wanted:
                 found[stop - 1] = x
             i = stop
@@ -453,24 +492,28 @@ class MobileNetV2(nn.Module):
         return self.normalize(image.contiguous(memory_format=torch.channels_last))
 
     def _strips_apply(self, x: Tensor) -> bool:
-        # Strips pay on the CPU (the wide maps stay in cache), in eval mode (BatchNorm's batch statistics need the
-        # whole map); a compiled or exported graph gets the plain layers (the same function, without a loop).
-        if not self.row_strips or x.device.type != "cpu" or torch.compiler.is_compiling() or torch.jit.is_tracing():
-            return False
-        return not any(m.training for m in self.features.modules() if isinstance(m, nn.BatchNorm2d))
+        # Strips pay on the CPU (the wide maps stay in cache), in eval mode only (the caller's check: BatchNorm's
+        # batch statistics need the whole map); a compiled or exported graph gets the plain layers (the same
+        # function, without a loop).
+        compiling = torch.compiler.is_compiling() or torch.jit.is_tracing()
+        return bool(self.row_strips) and x.device.type == "cpu" and not compiling
 
     @staticmethod
     def _forward_strips(
-        layers: nn.Sequential, x: Tensor, rows: int, prepare: Callable[[Tensor], Tensor] | None = None
+        layers: nn.Sequential,
+        folded: list[list[tuple[Tensor, Tensor]]],
+        x: Tensor,
+        rows: int,
+        prepare: Callable[[Tensor], Tensor] | None = None,
     ) -> Tensor:
         """``layers(prepare(x))``, computed ``rows`` output rows at a time: each strip runs the layers on the input
         rows it reads (its receptive field, padding rows only at the map's border), so no map wider than a strip
         is materialised. The same values as ``layers(prepare(x))`` (every output pixel is the same sum of the same
-        terms). ``prepare``: a row-wise map applied to each strip's input rows (the image's normalisation)."""
+        terms). ``folded``: each layer's folded weights; ``prepare``: a row-wise map applied to each strip's input
+        rows (the image's normalisation)."""
         heights = [int(x.shape[-2])]
         for layer in layers:
             heights.append(layer.output_height(heights[-1]))
-        folded = [layer.folded() for layer in layers]
         strips = []
         for start in range(0, heights[-1], rows):
             # The rows each layer's strip reads, from the last layer back to the input.

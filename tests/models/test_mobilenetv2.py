@@ -183,6 +183,24 @@ class TestMobileNetV2:
         torch.testing.assert_close(bn.running_mean, bn_ref.running_mean)
         assert not torch.equal(bn.running_mean, net.features[5].conv[3].running_mean)  # it did update
 
+    def test_batched_fold_equals_batchnorm(self, randomised_state: Path) -> None:
+        from fuseseg.models.mobilenetv2 import fold_conv_bn, fold_conv_bns
+
+        net = MobileNetV2(weights=randomised_state).eval()
+        pairs = [pair for layer in net.features for pair in layer.conv_bn_pairs()]
+        assert len(pairs) == 52
+        with torch.no_grad():
+            batched = fold_conv_bns(pairs)
+            assert batched is not None and len(batched) == len(pairs)
+            for (conv, bn), (weight, bias), one in zip(pairs, batched, (fold_conv_bn(c, b) for c, b in pairs)):
+                assert torch.equal(weight, one[0]) and torch.equal(bias, one[1])  # the same ops in the same order
+                x = torch.randn(1, conv.in_channels, 9, 11)
+                ref = bn(conv(x))  # torch's BatchNorm on the convolution's output
+                got = torch.nn.functional.conv2d(x, weight, bias, conv.stride, conv.padding, 1, conv.groups)
+                torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-4 * float(ref.abs().max()))
+        net.features[4].conv[1][1].train()  # one BatchNorm normalising by the batch: nothing folds
+        assert fold_conv_bns(pairs) is None
+
     @pytest.mark.parametrize(
         ("strides", "size", "return_layers"),
         [
