@@ -75,11 +75,12 @@ def range_image_correspondences(
             f"Invalid shape for range_image.data, expected 5xHxW (one range image). Got {tuple(range_image.data.shape)}"
         )
     # The valid pixels in row-major order, as (row, col) pairs: their flat indices gather the points with one
-    # index_select (a multiply-add; the division and modulo of flat indices cost twice as much).
+    # index_select (a multiply-add; the division and modulo of flat indices cost twice as much). nonzero returns
+    # its pairs column-major, (1, M)-strided: range_xy is stacked row-major, since it is gathered by row downstream.
     range_width = int(range_image.mask.shape[1])
-    shown = torch.nonzero(range_image.mask)
-    pixels = shown[:, 0] * range_width + shown[:, 1]
-    range_xy = shown.flip(1).to(torch.float32) + 0.5
+    rows, cols = torch.nonzero(range_image.mask).unbind(1)
+    pixels = rows * range_width + cols
+    range_xy = torch.stack([cols, rows], 1).to(torch.float32) + 0.5
     xyz = range_image.data[:3].reshape(3, -1).index_select(1, pixels).T.to(torch.float64)
     uv, depth = project(xyz)
     in_front = depth > 0
