@@ -212,10 +212,14 @@ class Boxes3D:
             value = getattr(self, name)
             if tuple(value.shape) != shape:
                 raise ValueError(f"Invalid shape for {name}, expected {shape}. Got {tuple(value.shape)}")
-        bad = ~(torch.isfinite(self.size).all(1) & (self.size > 0).all(1))
-        bad |= ~(torch.isfinite(self.center).all(1) & torch.isfinite(self.rotation).flatten(1).all(1))
-        if bool(bad.any()):
-            k = int(torch.nonzero(bad)[0, 0])
+        # numpy on host copies of the K boxes: the checks' dozen operations cost it a microsecond each, torch several
+        size, center, rotation = (
+            v.detach().cpu().to(torch.float64).numpy() for v in (self.size, self.center, self.rotation)
+        )
+        bad = ~(np.isfinite(size).all(1) & (size > 0).all(1))
+        bad |= ~(np.isfinite(center).all(1) & np.isfinite(rotation).reshape(k, 9).all(1))
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
             raise ValueError(
                 f"box {k} ({self.types[k]}) must have a finite size > 0 and a finite centre and rotation, got size "
                 f"{self.size[k].tolist()}, centre {self.center[k].tolist()}"
@@ -252,14 +256,14 @@ class Boxes3D:
         if not boxed:
             return cls.empty()
         rect_to_lidar = torch.linalg.inv(lidar_to_rect.to(torch.float64))
-        location = torch.tensor([lab.location for lab in boxed], dtype=torch.float64)  # (K, 3)
-        hwl = torch.tensor([lab.dimensions for lab in boxed], dtype=torch.float64)  # (K, 3)
-        ry = torch.tensor([lab.rotation_y for lab in boxed], dtype=torch.float64)  # (K,)
+        # one (K, 7) table of location, h w l, rotation_y: a tensor per field costs a few microseconds more each
+        fields = torch.tensor([(*lab.location, *lab.dimensions, lab.rotation_y) for lab in boxed], dtype=torch.float64)
+        location, hwl, ry = fields[:, :3], fields[:, 3:6], fields[:, 6]
         center = location @ rect_to_lidar[:3, :3].T + rect_to_lidar[:3, 3]
         # KITTI's rotation_y turns the object about the camera's (downward) y axis.
         rot_cam = _rot_y(ry)
         rotation = _orthonormalise(rect_to_lidar[:3, :3] @ rot_cam @ _BOX_TO_CAMERA_OBJECT)
-        size = hwl[:, [2, 1, 0]]  # (length, width, height)
+        size = hwl.flip(1)  # (length, width, height)
         return cls(center, size, rotation, tuple(lab.type for lab in boxed))
 
     @classmethod
@@ -387,8 +391,8 @@ def label_points(
 
 
 def _matrices(rows: list[list[Tensor]]) -> Tensor:
-    """(K, 3, 3) matrices from a 3 x 3 nested list of (K,) entries."""
-    return torch.stack([torch.stack(row, dim=-1) for row in rows], dim=-2)
+    """(K, 3, 3) matrices from a 3 x 3 nested list of (K,) entries (one stack of the 9: tiny ops cost their call)."""
+    return torch.stack([entry for row in rows for entry in row], dim=-1).unflatten(-1, (3, 3))
 
 
 def _rot_x(angle: Tensor) -> Tensor:
