@@ -20,7 +20,7 @@ import json
 import math
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import torch
@@ -75,26 +75,48 @@ def range_image_correspondences(
             f"Invalid shape for range_image.data, expected 5xHxW (one range image). Got {tuple(range_image.data.shape)}"
         )
     # The valid pixels in row-major order, as (row, col) pairs: their flat indices gather the points with one
-    # index_select (a multiply-add; the division and modulo of flat indices cost twice as much). nonzero returns
-    # its pairs column-major, (1, M)-strided: range_xy is stacked row-major, since it is gathered by row downstream.
+    # index_select (a multiply-add; the division and modulo of flat indices cost twice as much). range_xy is
+    # built row-major (torch.nonzero returns its pairs (1, M)-strided): it is gathered by row downstream.
+    # On the CPU the index and position arithmetic runs in numpy, a third to a fifth of torch's per-pass cost
+    # (the arrays are views); the points themselves are gathered and projected in torch, differentiably.
     range_width = int(range_image.mask.shape[1])
-    rows, cols = torch.nonzero(range_image.mask).unbind(1)
+    host = range_image.mask.device.type == "cpu"
+    rows, cols = np.nonzero(range_image.mask.numpy()) if host else torch.nonzero(range_image.mask).unbind(1)
     pixels = rows * range_width + cols
-    range_xy = torch.stack([cols, rows], 1).to(torch.float32) + 0.5
+    if host:
+        range_xy = torch.from_numpy(np.stack([cols, rows], 1).astype(np.float32) + np.float32(0.5))
+        pixels = torch.from_numpy(pixels)
+    else:
+        range_xy = torch.stack([cols, rows], 1).to(torch.float32) + 0.5
     xyz = range_image.data[:3].reshape(3, -1).index_select(1, pixels).T.to(torch.float64)
     uv, depth = project(xyz)
+    if host and uv.dtype in (torch.float32, torch.float64) and not (uv.requires_grad or depth.requires_grad):
+        with np.errstate(all="ignore"):  # NaN / inf compare false and a far position casts to inf silently, as in torch
+            inside, image_xy = _visible_positions(uv.numpy(), depth.numpy(), width, height, np)
+            inside, image_xy = torch.from_numpy(inside), torch.from_numpy(image_xy.astype(np.float32))
+    else:
+        inside, image_xy = _visible_positions(uv, depth, width, height, torch)
+        image_xy = image_xy.to(torch.float32)
+    return Correspondences(range_xy, image_xy, inside, depth.to(torch.float32))
+
+
+def _visible_positions(uv: Any, depth: Any, width: int, height: int, xp: Any) -> tuple[Any, Any]:
+    """``(inside (M,), image_xy (M, 2))`` of projected points ``uv (M, 2)``, ``depth (M,)``: in front and in the
+    image; corner-convention positions, zero where not placed (behind the camera or not finite). Numpy arrays
+    (``xp = np``) or tensors (``xp = torch``): the two spell these operations alike.
+
+    Column by column: torch's passes over (M, 2) with a broadcast (M, 1) mask, or a reduction over its 2, cost
+    several times two passes over the columns. NaN and inf positions fail the inside test by themselves.
+    """
     in_front = depth > 0
-    inside, placed = in_front.clone(), in_front.clone()
-    # Column by column: torch's passes over (M, 2) with a broadcast (M, 1) mask, or a reduction over its 2, cost
-    # several times two passes over the columns. NaN and inf positions fail the inside test by themselves.
+    inside, placed = in_front, in_front
     positions = []
     for axis, size in enumerate((width, height)):
         position = uv[:, axis] + 0.5
-        inside &= (position >= 0) & (position < size)
-        placed &= torch.isfinite(position)
+        inside = inside & (position >= 0) & (position < size)
+        placed = placed & xp.isfinite(position)
         positions.append(position)
-    image_xy = torch.stack([torch.where(placed, position, 0.0) for position in positions], 1).to(torch.float32)
-    return Correspondences(range_xy, image_xy, inside, depth.to(torch.float32))
+    return inside, xp.stack([xp.where(placed, position, 0.0) for position in positions], 1)
 
 
 def lidar_points(xyz: Tensor | np.ndarray, device: torch.device, owner: str) -> Tensor:
