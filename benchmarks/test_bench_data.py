@@ -7,7 +7,10 @@ The I/O floor of a KITTI object frame is what no loader can skip: reading its ``
 decoding its PNG (``cv2.imread``). Groups:
 
 - ``kitti object <frame>``: the floor, then ``KittiObjectDataset[i]`` (read, labels from the boxes, range
-  projection, correspondences); ``extra_info["ratio_to_io_floor"]`` is the ratio of the medians;
+  projection, correspondences); ``extra_info["ratio_to_io_floor"]`` is the ratio of the sample's median to the
+  median of the floor re-read before each of its rounds (untimed by the benchmark, timed by the test): floor and
+  sample alternate, so a machine shared with other jobs loads both alike and the ratio holds where the absolute
+  times drift (``ratio_to_floor_test`` is the ratio to the separate floor test, measured before);
 - ``kitti object stages``: each stage of frame 000001 alone (sweep, image, box labels, ``build_sample``), with its
   ratio to that frame's floor;
 - ``synthetic``: one ``SyntheticScenes`` sample (a new index every round, nothing cached but the per-camera pixel
@@ -19,6 +22,7 @@ Run the file in order (the default): the ratios read the floors measured before 
 from __future__ import annotations
 
 import itertools
+import time
 
 import cv2
 import numpy as np
@@ -55,15 +59,16 @@ def _paths(frame: str) -> tuple[str, str]:
     return str(base / "velodyne" / f"{frame}.bin"), str(base / "image_2" / f"{frame}.png")
 
 
+def _floor_reader(frame: str):
+    """What no loader can skip: the sweep's float32 rows and the decoded PNG."""
+    sweep, image = _paths(frame)
+    return lambda: (np.fromfile(sweep, dtype=np.float32), cv2.imread(image, cv2.IMREAD_UNCHANGED))
+
+
 @pytest.mark.parametrize("frame", FRAMES)
 def test_io_floor(benchmark, frame):
     benchmark.group = f"kitti object {frame}"
-    sweep, image = _paths(frame)
-
-    def read():
-        return np.fromfile(sweep, dtype=np.float32), cv2.imread(image, cv2.IMREAD_UNCHANGED)
-
-    points, pixels = benchmark.pedantic(read, rounds=20, warmup_rounds=2)
+    points, pixels = benchmark.pedantic(_floor_reader(frame), rounds=20, warmup_rounds=2)
     assert points.size % 4 == 0 and pixels.ndim == 3
     median = _median(benchmark)
     if median is not None:
@@ -75,9 +80,23 @@ def test_io_floor(benchmark, frame):
 def test_kitti_object_sample(benchmark, frame):
     benchmark.group = f"kitti object {frame}"
     data = KittiObjectDataset(ROOT, [frame])
-    sample = benchmark.pedantic(lambda: data[0], rounds=20, warmup_rounds=2)
+    read_floor, floors = _floor_reader(frame), []
+
+    def floor_before_round():  # pedantic's setup: run before every round, outside the sample's timing
+        start = time.perf_counter()
+        read_floor()
+        floors.append(time.perf_counter() - start)
+
+    rounds, warmup = 30, 2
+    sample = benchmark.pedantic(lambda: data[0], setup=floor_before_round, rounds=rounds, warmup_rounds=warmup)
     assert sample["range_image"].shape == (5, 64, 512)
-    _ratio(benchmark, FLOORS.get(frame))
+    median = _median(benchmark)
+    if median is not None:
+        floor = float(np.median(floors[warmup : warmup + rounds]))
+        _ratio(benchmark, floor)
+        benchmark.extra_info["io_floor_ms"] = round(floor * 1e3, 2)
+        if FLOORS.get(frame):
+            benchmark.extra_info["ratio_to_floor_test"] = round(median / FLOORS[frame], 3)
 
 
 @pytest.mark.parametrize("stage", ["sweep", "image", "box labels", "build_sample"])

@@ -113,7 +113,9 @@ class LidarCameraCalibration:
         ):
             if tuple(matrix.shape) != shape:
                 raise ValueError(f"Invalid shape for {name}, expected {shape}. Got {tuple(matrix.shape)}")
-            if not bool(torch.isfinite(matrix).all()):
+            # numpy on the host (a view): a dozen numbers, where a torch reduction costs its dispatch many times over
+            host = matrix.device.type == "cpu"
+            if not (np.isfinite(matrix.detach().numpy()).all() if host else bool(torch.isfinite(matrix).all())):
                 raise ValueError(f"{name} holds non-finite values")
 
     def __repr__(self) -> str:
