@@ -541,10 +541,10 @@ def _on_host(tensor: Tensor) -> bool:
 
 def _run_table_host(xyz: np.ndarray, group: np.ndarray, groups: int) -> Tensor:
     """The scan-order check's ``(groups, longest run)`` table of ``z |z| / (x^2 + y^2)`` on the host, NaN-padded:
-    row g holds the run of points whose non-decreasing ``group`` is g. numpy computes the slopes (a pass over a
-    strided column costs it a fraction of torch's) and fills each row with one slice copy (pad_sequence's per-run
-    tensors cost more than the fill)."""
-    x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    row g holds the run of points whose non-decreasing ``group`` is g. numpy computes the slopes on contiguous
+    planes (one transposed copy; each pass over a strided column would cost several times a contiguous one) and
+    fills each row with one slice copy (pad_sequence's per-run tensors cost more than the fill)."""
+    x, y, z = np.ascontiguousarray(xyz.T)
     # IEEE results without warnings, as torch gives them: 0 / 0 (no return) is the NaN that nanmedian skips, and an
     # absurd coordinate overflows to inf
     with np.errstate(all="ignore"):
