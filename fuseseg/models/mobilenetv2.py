@@ -154,11 +154,26 @@ def _output_height(conv: nn.Conv2d, height: int) -> int:
 
 def _conv_rows(conv: nn.Conv2d, folded: tuple[Tensor, Tensor], x: Tensor, pad: tuple[int, int]) -> Tensor:
     """``conv`` (folded) on a strip of rows, its row padding ``pad`` given explicitly (zero rows at the map's
-    border only, the strip's other rows are real neighbours)."""
-    if pad != (0, 0):
-        x = F.pad(x, (0, 0, *pad))
-    padding = (0, conv.padding[1])
-    return F.conv2d(x, folded[0], folded[1], conv.stride, padding, conv.dilation, conv.groups)
+    border only, the strip's other rows are real neighbours).
+
+    A strip at one border lets the convolution pad both ends itself (no padded copy of the strip) and drops the
+    output rows that the padding added at the other end; that lines up unless the stride skips the padding row
+    (a bottom strip of a stride-2 layer: padded explicitly).
+    """
+    top, bottom = pad
+    p, s = conv.padding[0], conv.stride[0]
+    rows = (x.shape[-2] + top + bottom - conv.dilation[0] * (conv.kernel_size[0] - 1) - 1) // s + 1
+    first = None
+    if (top, bottom) == (0, 0):
+        padding = (0, conv.padding[1])
+    elif top == p and bottom <= p:
+        padding, first = conv.padding, 0
+    elif top == 0 and bottom == p and p % s == 0:
+        padding, first = conv.padding, p // s
+    else:
+        x, padding = F.pad(x, (0, 0, top, bottom)), (0, conv.padding[1])
+    y = F.conv2d(x, folded[0], folded[1], conv.stride, padding, conv.dilation, conv.groups)
+    return y if first is None or y.shape[-2] == rows else y[:, :, first : first + rows]
 
 
 class Conv2dNormActivation(nn.Sequential):
