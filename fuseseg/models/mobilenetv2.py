@@ -254,8 +254,11 @@ class InvertedResidual(nn.Module):
         y = x
         for j, block in enumerate(blocks):
             y = block(y, None if folded is None else folded[j : j + 1])
-        y = conv_bn(project, bn, y) if folded is None else F.conv2d(y, *folded[-1])
-        return x + y if self.use_res_connect else y
+        if folded is None:
+            y = conv_bn(project, bn, y)
+            return x + y if self.use_res_connect else y
+        y = F.conv2d(y, *folded[-1])  # a fresh map that nothing else holds: the residual adds in place
+        return y.add_(x) if self.use_res_connect else y
 
     def conv_bn_pairs(self) -> list[tuple[nn.Conv2d, nn.BatchNorm2d]]:
         """Each convolution and its BatchNorm: the expansion (if any), the depthwise one, the projection."""
@@ -286,7 +289,7 @@ class InvertedResidual(nn.Module):
         y = F.conv2d(y, *folded[-1])
         if self.use_res_connect:  # stride 1: output row r is input row r
             skip = start - rows[0]
-            y = y + x[:, :, skip : skip + y.shape[-2]]
+            y = y.add_(x[:, :, skip : skip + y.shape[-2]])
         return y
 
 
@@ -504,7 +507,7 @@ class MobileNetV2(nn.Module):
 
     def _prepare(self, image: Tensor) -> Tensor:
         # NHWC lets oneDNN pick its faster depthwise kernels (docs/models.md, "Latency"); same values.
-        return self.normalize(image.contiguous(memory_format=torch.channels_last))
+        return self.normalize(image).contiguous(memory_format=torch.channels_last)
 
     def _strips_apply(self, x: Tensor) -> bool:
         # Strips pay on the CPU (the wide maps stay in cache), in eval mode only (the caller's check: BatchNorm's
