@@ -478,7 +478,8 @@ class RangeProjector:
     def _check_scan_order(self, pts: Tensor, ids: Tensor, spans: list[tuple[int, int]]) -> None:
         batch, height = len(spans), self.height
         # Scan-order ids never decrease within a sweep: a sweep's beam count is its last id + 1.
-        last = ids[torch.tensor([max(stop - 1, 0) for _, stop in spans], device=ids.device)].tolist()
+        ends = [max(stop - 1, 0) for _, stop in spans]
+        last = ids.numpy()[ends].tolist() if _on_host(ids) else ids[torch.tensor(ends, device=ids.device)].tolist()
         for b, ((start, stop), top) in enumerate(zip(spans, last)):
             beams = top + 1
             if stop > start and beams != height:
@@ -510,11 +511,13 @@ class RangeProjector:
             slope = z * z.abs() / (x * x + y * y)
             sizes = torch.bincount(group, minlength=batch * height).tolist()
             table = torch.nn.utils.rnn.pad_sequence(list(slope.split(sizes)), batch_first=True, padding_value=math.nan)
-        medians = table.nanmedian(dim=1).values.reshape(batch, height)
+        # The (B, height) medians go to the host for the verdict (read there anyway): numpy's ops on them cost a
+        # microsecond each, torch's several.
+        medians = table.nanmedian(dim=1).values.reshape(batch, height).cpu().numpy()
         step = medians[:, 1:] < medians[:, :-1]
-        bad = ~(step | torch.isnan(medians[:, 1:]) | torch.isnan(medians[:, :-1])).all(1)
-        if bool(bad.any()):
-            b = int(torch.nonzero(bad)[0])
+        bad = ~(step | np.isnan(medians[:, 1:]) | np.isnan(medians[:, :-1])).all(1)
+        if bad.any():
+            b = int(np.flatnonzero(bad)[0])
             where = f"sweep {b}: " if batch > 1 else ""
             raise ValueError(
                 f"{where}points do not look like a sweep in scan order: the median elevations of the recovered beams "
