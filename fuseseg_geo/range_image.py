@@ -309,9 +309,11 @@ class RangeProjector:
         # the rest is computed on the points that can fall into the field of view: a quarter of a sweep for
         # KITTI's front 90 deg.
         with torch.no_grad():  # rows and candidates are integer-valued: no graph for a sweep that requires grad
-            xy = _xy_planes(pts)
+            scan_rows = self.mode == "beam" and beam_ids is None and self.beam_source == "scan_order"
+            narrow = self._narrow_view()
+            xy = _xy_planes(pts) if scan_rows or narrow else None  # what both whole-sweep passes read
             all_rows = self._all_rows(pts, xy, starts, spans, beam_ids) if self.mode == "beam" else None
-            candidates = self._fov_candidates(xy)  # (K,) indices into pts, None for all
+            candidates = self._fov_candidates(xy) if narrow and xy is not None else None  # (K,) indices, None: all
         sub = pts if candidates is None else pts.index_select(0, candidates)
         num = int(sub.shape[0])
         if candidates is None:
@@ -408,15 +410,18 @@ class RangeProjector:
             pixel.fill_(-1).index_copy_(0, candidates, torch.stack([row, col_id], 1).masked_fill_(~inside[:, None], -1))
         return RangeImage(data=data, mask=mask, index=index, pixel=pixel)
 
-    def _fov_candidates(self, xy: Tensor) -> Tensor | None:
-        """Indices of the points that can fall into a field of view narrower than a half turn, in order: a
-        cheap, conservative test on the ``(2, T)`` planes x, y of the points (a margin of 1e-3 rad around the field
-        of view, far beyond float32 rounding), before the float64 projection decides. ``None`` for wider fields of
-        view. Non-finite points are left out here (they get no pixel anyway)."""
+    def _narrow_view(self) -> bool:
+        """Whether the field of view is narrower than a half turn (with :meth:`_fov_candidates`' margin)."""
+        low, high = (math.radians(v) for v in self.fov_deg)
+        return (high - low) / 2 + 1e-3 < math.pi / 2 - 1e-2
+
+    def _fov_candidates(self, xy: Tensor) -> Tensor:
+        """Indices of the points that can fall into a field of view narrower than a half turn
+        (:meth:`_narrow_view`), in order: a cheap, conservative test on the ``(2, T)`` planes x, y of the points (a
+        margin of 1e-3 rad around the field of view, far beyond float32 rounding), before the float64 projection
+        decides. Non-finite points are left out here (they get no pixel anyway)."""
         low, high = (math.radians(v) for v in self.fov_deg)
         half = (high - low) / 2 + 1e-3
-        if half >= math.pi / 2 - 1e-2:
-            return None
         mid = (low + high) / 2 + math.radians(self.azimuth_origin_deg)
         if _on_host(xy):
             with np.errstate(all="ignore"):  # inf and NaN coordinates fail the test silently, as in torch
@@ -447,7 +452,7 @@ class RangeProjector:
         return RangeImage(data, mask, index, pixel, torch.tensor(lengths, dtype=torch.int64, device=device))
 
     def _all_rows(
-        self, pts: Tensor, xy: Tensor, starts: Tensor, spans: list[tuple[int, int]], beam_ids: Tensor | None
+        self, pts: Tensor, xy: Tensor | None, starts: Tensor, spans: list[tuple[int, int]], beam_ids: Tensor | None
     ) -> Tensor | None:
         """``(T,)`` beam rows of every point from ``beam_ids`` or the scan order (from the ``(2, T)`` planes
         ``xy``); ``None`` for the sensor's table (assigned later, to the field of view's points only)."""
@@ -457,6 +462,7 @@ class RangeProjector:
             return torch.zeros(0, dtype=torch.int64, device=pts.device)
         if self.beam_source == "table":
             return None
+        assert xy is not None  # computed for the scan order by _project
         ids = scan_order_ids_from_xy(xy[0], xy[1], starts)
         self._check_scan_order(pts, ids, spans)
         return ids
