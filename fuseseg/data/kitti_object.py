@@ -75,6 +75,7 @@ class KittiObjectDataset(Dataset[Sample]):
                 + (", label_2)" if split == "training" else ")")
             )
         self.with_labels = split == "training"
+        self._folders = {folder: self.base / folder for folder in ("velodyne", "image_2", "calib", "label_2")}
         self.class_map = dict(KITTI_CLASS_MAP if class_map is None else class_map)
         self.projector = projector or RangeProjector(64, 512, (-45.0, 45.0), mode="beam")
         self.transform = transform
@@ -93,13 +94,15 @@ class KittiObjectDataset(Dataset[Sample]):
         return len(self.frames)
 
     def _paths(self, frame: str) -> dict[str, Path]:
+        # One join per file onto the folders (a sample asks three times; pathlib's joins cost ~10 us each)
+        folders = self._folders
         paths = {
-            "velodyne": self.base / "velodyne" / f"{frame}.bin",
-            "image_2": self.base / "image_2" / f"{frame}.png",
-            "calib": self.base / "calib" / f"{frame}.txt",
+            "velodyne": folders["velodyne"] / f"{frame}.bin",
+            "image_2": folders["image_2"] / f"{frame}.png",
+            "calib": folders["calib"] / f"{frame}.txt",
         }
         if self.with_labels:
-            paths["label_2"] = self.base / "label_2" / f"{frame}.txt"
+            paths["label_2"] = folders["label_2"] / f"{frame}.txt"
         return paths
 
     def _check_files(self) -> None:
