@@ -36,6 +36,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from fuseseg.models.row_strips import conv_rows, input_rows, output_height, strips_apply
+
 __all__ = [
     "IMAGENET_MEAN",
     "IMAGENET_STD",
@@ -138,44 +140,6 @@ def conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d, x: Tensor) -> Tensor:
     return F.conv2d(x, folded[0], folded[1], conv.stride, conv.padding, conv.dilation, conv.groups)
 
 
-def _input_rows(conv: nn.Conv2d, start: int, stop: int, height: int) -> tuple[int, int, int, int]:
-    """Input rows ``[lo, hi)`` that output rows ``[start, stop)`` of ``conv`` read (on an input ``height`` rows
-    high), and the zero rows ``(top, bottom)`` of its padding they also read."""
-    k, s, p = conv.kernel_size[0], conv.stride[0], conv.padding[0]
-    first, end = start * s - p, (stop - 1) * s - p + conv.dilation[0] * (k - 1) + 1
-    lo, hi = max(0, first), min(height, end)
-    return lo, hi, lo - first, end - hi
-
-
-def _output_height(conv: nn.Conv2d, height: int) -> int:
-    k, s, p, d = conv.kernel_size[0], conv.stride[0], conv.padding[0], conv.dilation[0]
-    return (height + 2 * p - d * (k - 1) - 1) // s + 1
-
-
-def _conv_rows(conv: nn.Conv2d, folded: tuple[Tensor, Tensor], x: Tensor, pad: tuple[int, int]) -> Tensor:
-    """``conv`` (folded) on a strip of rows, its row padding ``pad`` given explicitly (zero rows at the map's
-    border only, the strip's other rows are real neighbours).
-
-    A strip at one border lets the convolution pad both ends itself (no padded copy of the strip) and drops the
-    output rows that the padding added at the other end; that lines up unless the stride skips the padding row
-    (a bottom strip of a stride-2 layer: padded explicitly).
-    """
-    top, bottom = pad
-    p, s = conv.padding[0], conv.stride[0]
-    rows = (x.shape[-2] + top + bottom - conv.dilation[0] * (conv.kernel_size[0] - 1) - 1) // s + 1
-    first = None
-    if (top, bottom) == (0, 0):
-        padding = (0, conv.padding[1])
-    elif top == p and bottom <= p:
-        padding, first = conv.padding, 0
-    elif top == 0 and bottom == p and p % s == 0:
-        padding, first = conv.padding, p // s
-    else:
-        x, padding = F.pad(x, (0, 0, top, bottom)), (0, conv.padding[1])
-    y = F.conv2d(x, folded[0], folded[1], conv.stride, padding, conv.dilation, conv.groups)
-    return y if first is None or y.shape[-2] == rows else y[:, :, first : first + rows]
-
-
 class Conv2dNormActivation(nn.Sequential):
     """Conv (no bias) - BatchNorm - ReLU6, torchvision's ``Conv2dNormActivation`` (children ``0``, ``1``, ``2``).
 
@@ -211,18 +175,18 @@ class Conv2dNormActivation(nn.Sequential):
 
     def input_rows(self, start: int, stop: int, height: int) -> tuple[int, int, int, int]:
         """Input rows ``[lo, hi)`` and zero padding rows ``(top, bottom)`` that output rows ``[start, stop)`` read."""
-        return _input_rows(self[0], start, stop, height)
+        return input_rows(self[0], start, stop, height)
 
     def output_height(self, height: int) -> int:
         """Output rows for an input ``height`` rows high."""
-        return _output_height(self[0], height)
+        return output_height(self[0], height)
 
     def forward_rows(
         self, x: Tensor, rows: tuple[int, int, int, int], start: int, folded: list[tuple[Tensor, Tensor]]
     ) -> Tensor:
         """The layer's output rows ``[start, ...)`` from the strip ``x`` of input rows ``rows`` (see
         :meth:`input_rows`); ``folded``: its :meth:`conv_bn_pairs` folded (:func:`fold_conv_bns`)."""
-        return F.relu6(_conv_rows(self[0], folded[0], x, rows[2:]), inplace=True)
+        return F.relu6(conv_rows(self[0], folded[0], x, rows[2:]), inplace=True)
 
 
 class InvertedResidual(nn.Module):
@@ -268,11 +232,11 @@ class InvertedResidual(nn.Module):
     def input_rows(self, start: int, stop: int, height: int) -> tuple[int, int, int, int]:
         """Input rows ``[lo, hi)`` and zero padding rows ``(top, bottom)`` that output rows ``[start, stop)`` read
         (those of the depthwise convolution; the 1x1 convolutions and the residual read no other rows)."""
-        return _input_rows(self.conv[-3][0], start, stop, height)
+        return input_rows(self.conv[-3][0], start, stop, height)
 
     def output_height(self, height: int) -> int:
         """Output rows for an input ``height`` rows high."""
-        return _output_height(self.conv[-3][0], height)
+        return output_height(self.conv[-3][0], height)
 
     def forward_rows(
         self, x: Tensor, rows: tuple[int, int, int, int], start: int, folded: list[tuple[Tensor, Tensor]]
@@ -285,7 +249,7 @@ class InvertedResidual(nn.Module):
         y = x
         if len(blocks) == 2:  # the 1x1 expansion: row-wise, no padding
             y = F.relu6(F.conv2d(y, *folded[0]), inplace=True)
-        y = F.relu6(_conv_rows(blocks[-1][0], folded[-2], y, rows[2:]), inplace=True)
+        y = F.relu6(conv_rows(blocks[-1][0], folded[-2], y, rows[2:]), inplace=True)
         y = F.conv2d(y, *folded[-1])
         if self.use_res_connect:  # stride 1: output row r is input row r
             skip = start - rows[0]
@@ -313,7 +277,8 @@ class MobileNetV2(nn.Module):
     reads, so that the 6x expanded maps of the first blocks are never materialised whole (standard for inverted
     residuals: the expansion, the depthwise convolution and the projection of one strip stay in cache). Only the
     halo rows of each strip's receptive field are computed twice. The result is the same function, and in
-    practice the same floats (every output pixel is the same sum); gradients flow through it as usual.
+    practice the same floats (every output pixel is the same sum); gradients flow through it as usual. The layers
+    of a strip chain run through their parameters, not as modules (forward hooks on them see no call).
 
     Shape:
         - Input: ``(B, 3, H, W)`` RGB in [0, 1], ``H, W >= 32`` with the default strides
@@ -513,8 +478,7 @@ class MobileNetV2(nn.Module):
         # Strips pay on the CPU (the wide maps stay in cache), in eval mode only (the caller's check: BatchNorm's
         # batch statistics need the whole map); a compiled or exported graph gets the plain layers (the same
         # function, without a loop).
-        compiling = torch.compiler.is_compiling() or torch.jit.is_tracing()
-        return bool(self.row_strips) and x.device.type == "cpu" and not compiling
+        return bool(self.row_strips) and strips_apply(x)
 
     @staticmethod
     def _forward_strips(

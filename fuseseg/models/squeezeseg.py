@@ -35,12 +35,14 @@ from fuseseg.models.crf import RecurrentCRF
 from fuseseg.models.fire import Fire, FireDeconv, _init_conv
 from fuseseg.models.point_colors import point_colors
 from fuseseg.models.registry import register_model
+from fuseseg.models.row_strips import conv_rows, input_rows, strips_apply
 
 __all__ = [
     "CLASS_NAMES",  # fuseseg.contract's, re-exported beside the normalisation
     "FUSABLE_LAYERS",
     "KITTI_MEAN",
     "KITTI_STD",
+    "TAIL_ROWS",
     "FuseCallback",
     "SqueezeSeg",
 ]
@@ -50,6 +52,11 @@ __all__ = [
 KITTI_MEAN = (10.88, 0.23, -1.04, 12.12, 0.21)
 #: Input std per channel x, y, z, range, intensity (docs/paper.md order: 11.47, 6.91, 0.86, 0.16, 12.32).
 KITTI_STD = (11.47, 6.91, 0.86, 12.32, 0.16)
+
+#: Output rows per strip of SqueezeSeg's full-resolution tail (``fire_deconv13``, the skip, ``conv14``) in eval
+#: mode on the CPU (attribute ``tail_rows``; 0: whole maps), see :meth:`SqueezeSeg.segment`; measured best on
+#: KITTI's 64 x 512 at batch 1 (``benchmarks/test_bench_rgb_crop.py``).
+TAIL_ROWS = 16
 
 #: Fire modules after which features can be concatenated, with the Fire that consumes them and the width
 #: divisor of their resolution (64 x W / divisor).
@@ -91,6 +98,11 @@ class SqueezeSeg(RangeSegmenter):
         - Output: ``(B, num_classes, 64, W)`` logits
 
     The height is free (strides act on the width only), so a 32-beam sensor works as it is.
+
+    In eval mode on the CPU the full-resolution tail runs in strips of :data:`TAIL_ROWS` rows (``tail_rows``):
+    the same values, without the 64-channel full-resolution maps in memory whole. ``fire_deconv13``,
+    ``conv1_skip`` and ``conv14`` then run through their parameters, not as modules (forward hooks on them see no
+    call); ``tail_rows = 0`` runs them whole.
 
     Example:
         >>> model = SqueezeSeg().eval()
@@ -155,6 +167,7 @@ class SqueezeSeg(RangeSegmenter):
         nn.init.normal_(self.conv14.weight, std=0.01)
         nn.init.zeros_(self.conv14.bias)
         self.crf = RecurrentCRF(num_classes, num_iterations=crf_iterations) if crf else None
+        self.tail_rows = TAIL_ROWS
 
     def normalize(self, range_image: Tensor) -> Tensor:
         """``(B, 5, H, W)`` raw -> normalised ``(x - mean) / std`` per channel."""
@@ -184,7 +197,6 @@ class SqueezeSeg(RangeSegmenter):
         # changes no value and no shape.
         x = x.contiguous(memory_format=torch.channels_last)
         c1 = F.relu(self.conv1(x))  # (B, 64, H, W/2)
-        skip = F.relu(self.conv1_skip(x))  # (B, 64, H, W)
         f2 = self.fire2(self.pool1(c1))  # (B, 128, H, W/4)
         f3 = self._fire(self.fire3, f2, "fire2", fuse)  # (B, 128, H, W/4)
         f4 = self.fire4(self.pool3(f3))  # (B, 256, H, W/8)
@@ -196,11 +208,33 @@ class SqueezeSeg(RangeSegmenter):
         d10 = self.fire_deconv10(f9) + f5  # (B, 256, H, W/8)
         d11 = self.fire_deconv11(d10) + f3  # (B, 128, H, W/4)
         d12 = self.fire_deconv12(d11) + c1  # (B, 64, H, W/2)
-        d13 = self.fire_deconv13(d12) + skip  # (B, 64, H, W)
-        logits = self.conv14(self.dropout(d13))  # (B, C, H, W)
+        if self.tail_rows and not self.dropout.training and strips_apply(x):
+            logits = self._tail_strips(d12, x, self.tail_rows)
+        else:
+            skip = F.relu(self.conv1_skip(x))  # (B, 64, H, W)
+            d13 = self.fire_deconv13(d12) + skip  # (B, 64, H, W)
+            logits = self.conv14(self.dropout(d13))  # (B, C, H, W)
         if self.crf is not None:
             logits = self.crf(logits, x[:, :3], mask)
         return logits
+
+    def _tail_strips(self, d12: Tensor, x: Tensor, rows: int) -> Tensor:
+        """``conv14(fire_deconv13(d12) + relu(conv1_skip(x)))`` (dropout inactive), ``rows`` output rows at a time
+        (:mod:`fuseseg.models.row_strips`): the full-resolution maps (the skip, the expansions, their sum: 64
+        channels each) never exist whole. The same values as the whole-map layers."""
+        up, height = self.fire_deconv13, int(x.shape[-2])
+        strips = []
+        for start in range(0, height, rows):
+            # conv14 reads d13 rows [lo, hi); their 3x3 expansion reads the squeezed rows [lo3, hi3) (the squeeze,
+            # the 1 x 4 deconvolution and the 1x1 expansion are row-wise).
+            lo, hi, *pad14 = input_rows(self.conv14, start, min(start + rows, height), height)
+            lo3, hi3, *pad3 = input_rows(up.expand3x3, lo, hi, height)
+            s = F.relu(up.deconv(F.relu(up.squeeze(d12[:, :, lo3:hi3]))))
+            e1 = F.relu(up.expand1x1(s[:, :, lo - lo3 : hi - lo3]))
+            e3 = F.relu(conv_rows(up.expand3x3, (up.expand3x3.weight, up.expand3x3.bias), s, tuple(pad3)))
+            d13 = torch.cat([e1, e3], dim=1).add_(F.relu(self.conv1_skip(x[:, :, lo:hi])))
+            strips.append(conv_rows(self.conv14, (self.conv14.weight, self.conv14.bias), d13, tuple(pad14)))
+        return torch.cat(strips, dim=2) if len(strips) > 1 else strips[0]
 
     def segment_inputs(self, inputs: ModelInputs) -> Tensor:
         """Normalise, append the point colours (``sqseg_rgb``) and run :meth:`segment`."""

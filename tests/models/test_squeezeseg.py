@@ -68,6 +68,7 @@ class TestSqueezeSeg:
 
     def test_intermediate_resolutions(self) -> None:
         model = SqueezeSeg().eval()
+        model.tail_rows = 0  # the whole maps, so that fire_deconv13 runs as a module and its hook sees the output
         seen: dict[str, tuple[int, ...]] = {}
         for name in ("conv1", "fire2", "fire3", "fire5", "fire7", "fire9", "fire_deconv10", "fire_deconv13"):
             getattr(model, name).register_forward_hook(lambda m, i, o, n=name: seen.__setitem__(n, tuple(o.shape)))
@@ -124,6 +125,31 @@ class TestSqueezeSeg:
         assert not torch.equal(model(x, mask), model(x, mask))
         model.eval()
         assert torch.equal(model(x, mask), model(x, mask))
+
+    @pytest.mark.parametrize(("height", "width"), [(64, 512), (37, 64), (8, 32)])
+    def test_tail_strips_equal_the_whole_maps(self, height: int, width: int) -> None:
+        from unittest import mock
+
+        from fuseseg.models.squeezeseg import TAIL_ROWS
+
+        torch.manual_seed(0)
+        model = SqueezeSeg().eval()
+        for p in model.parameters():  # non-zero biases and a non-trivial head, so that every term counts
+            p.data.add_(torch.randn_like(p) * 0.05)
+        x, mask = range_batch(2, height, width)
+        assert model.tail_rows == TAIL_ROWS
+        spy = mock.patch.object(SqueezeSeg, "_tail_strips", autospec=True, side_effect=SqueezeSeg._tail_strips)
+        with spy as tail, torch.no_grad():
+            strips = model(x, mask)
+        assert tail.call_count == 1
+        model.tail_rows = 0
+        with torch.no_grad():
+            whole = model(x, mask)
+        torch.testing.assert_close(strips, whole, rtol=1e-5, atol=1e-5 * float(whole.abs().max()))
+        model.tail_rows = TAIL_ROWS
+        model.train()  # dropout active: the whole maps
+        with mock.patch.object(SqueezeSeg, "_tail_strips", side_effect=AssertionError("strips in training")):
+            model(x, mask)
 
     def test_ignores_rgb_inputs(self) -> None:
         model = SqueezeSeg().eval()
