@@ -419,13 +419,15 @@ def build_sample(
         }
 
     # A gather of every pixel, then the empty ones set: cheaper than boolean-mask indexing, which finds the pixels
-    # first. In numpy, a third of torch's cost (CPU tensors, so the arrays are views); -1 gathers the last point,
-    # which the mask then overwrites.
-    if n:
+    # first. On the CPU in numpy, a third of torch's cost (the arrays are views); -1 gathers the last point, which
+    # the mask then overwrites.
+    if not n:
+        labels = torch.full_like(index, IGNORE_INDEX)
+    elif index.device.type == "cpu" and labels_out.device.type == "cpu":
         labels = torch.from_numpy(labels_out.numpy()[index.numpy()])
         labels.numpy()[~mask.numpy()] = IGNORE_INDEX
     else:
-        labels = torch.full_like(index, IGNORE_INDEX)
+        labels = torch.where(mask, labels_out[index.clamp(min=0)], IGNORE_INDEX)
     return Sample(
         range_image=data,
         mask=mask,
