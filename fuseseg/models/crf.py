@@ -36,11 +36,17 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["RecurrentCRF", "neighbourhood_offsets"]
+from fuseseg.models.row_strips import strips_apply
+
+__all__ = ["CRF_STRIP_ROWS", "RecurrentCRF", "neighbourhood_offsets"]
 
 
 # Floor of the bilateral kernel's exponent (no denormal floats, see forward()).
 _MIN_EXPONENT = -60.0
+
+#: Output rows per strip of :class:`RecurrentCRF` without gradients on the CPU (attribute ``strip_rows``; 0: the
+#: whole map at once); measured best on KITTI's 64 x 512 at batch 1 (``benchmarks/test_bench_rgb_crop.py``).
+CRF_STRIP_ROWS = 32
 
 
 def neighbourhood_offsets(kernel_size: tuple[int, int] = (3, 5)) -> list[tuple[int, int]]:
@@ -72,6 +78,9 @@ class RecurrentCRF(nn.Module):
         theta_r: bilateral bandwidth per class on the normalised x, y, z (paper: 0.015, 0.015, 0.01, 0.01).
         angular_coef: the angular compatibility matrix starts as ``(1 - I) * angular_coef`` (paper: 0.02).
         bilateral_coef: the bilateral compatibility matrix starts as ``(1 - I) * bilateral_coef`` (paper: 0.1).
+
+    Without gradients on the CPU the map is refined in strips of :data:`CRF_STRIP_ROWS` rows (``strip_rows``),
+    each with the halo rows its iterations read: the same values, with the per-neighbour kernels in cache.
 
     Shape:
         - logits: ``(B, C, H, W)``
@@ -118,6 +127,7 @@ class RecurrentCRF(nn.Module):
         # (C_in, C_out) as the release's 1x1 compatibility convolution [1, 1, C, C].
         self.angular_compatibility = nn.Parameter(off_diag * angular_coef)
         self.bilateral_compatibility = nn.Parameter(off_diag * bilateral_coef)
+        self.strip_rows = CRF_STRIP_ROWS
 
     def kernels(self, xyz: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
         """The masked angular and bilateral kernel of every pixel and neighbour.
@@ -151,6 +161,23 @@ class RecurrentCRF(nn.Module):
             raise ValueError(
                 f"Invalid shape for mask, expected Bx{logits.shape[-2]}x{logits.shape[-1]}. Got {tuple(mask.shape)}"
             )
+        height, rows = int(logits.shape[-2]), self.strip_rows
+        if not rows or rows >= height or torch.is_grad_enabled() or not strips_apply(logits):
+            return self._refine(logits, xyz, mask)
+        # Strips (fuseseg.models.row_strips): each iteration reads one neighbour row further, so a strip refined
+        # on its rows and num_iterations * (kernel rows // 2) more on each side is exact on its own rows (the
+        # halo rows, which see the strip's edge as a border, are dropped); the (B, K, C, H, W) kernels and
+        # messages stay in cache. The same values as the whole map.
+        halo = self.num_iterations * (self.kernel_size[0] // 2)
+        strips = []
+        for start in range(0, height, rows):
+            stop = min(start + rows, height)
+            lo, hi = max(0, start - halo), min(height, stop + halo)
+            refined = self._refine(logits[:, :, lo:hi], xyz[:, :, lo:hi], mask[:, lo:hi])
+            strips.append(refined[:, :, start - lo : stop - lo])
+        return torch.cat(strips, dim=2)
+
+    def _refine(self, logits: Tensor, xyz: Tensor, mask: Tensor) -> Tensor:
         pad = (self.kernel_size[0] // 2, self.kernel_size[1] // 2)
         dtype = logits.dtype
         valid = mask.unsqueeze(1).to(dtype)  # (B, 1, H, W)

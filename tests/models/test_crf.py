@@ -187,3 +187,34 @@ class TestRecurrentCRF:
             crf(torch.randn(1, 4, 4, 8), torch.randn(1, 3, 4, 8), mask[:, :2])
         with pytest.raises(ValueError, match="one value per class"):
             RecurrentCRF(num_classes=3)
+
+
+@pytest.mark.parametrize(("height", "width", "rows"), [(64, 512, 32), (37, 64, 8), (5, 16, 2)])
+def test_strips_equal_the_whole_map(height: int, width: int, rows: int) -> None:
+    from unittest import mock
+
+    from fuseseg.models.crf import CRF_STRIP_ROWS
+
+    torch.manual_seed(0)
+    crf = RecurrentCRF()
+    assert crf.strip_rows == CRF_STRIP_ROWS
+    with torch.no_grad():  # strong messages, so that a wrong neighbour anywhere in the halo would show
+        crf.angular_compatibility.copy_(torch.rand(4, 4))
+        crf.bilateral_compatibility.copy_(torch.rand(4, 4))
+    logits = torch.randn(2, 4, height, width) * 3
+    xyz = torch.randn(2, 3, height, width) * 0.02  # within the bilateral bandwidth: neighbours exchange messages
+    mask = torch.rand(2, height, width) > 0.2
+    crf.strip_rows = rows
+    spy = mock.patch.object(RecurrentCRF, "_refine", autospec=True, side_effect=RecurrentCRF._refine)
+    with spy as refine, torch.no_grad():
+        strips = crf(logits, xyz, mask)
+    assert refine.call_count == -(-height // rows)  # one refinement per strip
+    crf.strip_rows = 0
+    with torch.no_grad():
+        whole = crf(logits, xyz, mask)
+    assert not torch.allclose(whole, logits, atol=1e-3)  # the messages do change the logits
+    torch.testing.assert_close(strips, whole, rtol=1e-5, atol=1e-5)
+    crf.strip_rows = rows  # with gradients: the whole map, as in training
+    with spy as refine:
+        crf(logits, xyz, mask)
+    assert refine.call_count == 1
