@@ -5,8 +5,11 @@ as the data pipeline gives them. The variants are timed round-robin (one call of
 machine's load falls on all of them alike): SqueezeSeg; FuseSeg without and with the crop (the default margin,
 64 pixels); the crop with margin 0 (tighter than the features' documented bound allows, to show what the margin
 costs); and FuseSeg with and without the crop with MobileNetV2's layers run on the whole map instead of in row
-strips (``row_strips=()``, see :class:`fuseseg.models.MobileNetV2`). ``extra_info`` holds each variant's median and
-minimum (ms), its ratio to SqueezeSeg (medians), the same from the thread's CPU time, and the crop boxes.
+strips (``row_strips=()``, see :class:`fuseseg.models.MobileNetV2`). SqueezeSeg and FuseSeg's range branch run
+their own row strips in every variant (the decoder's full-resolution tail and the CRF, see
+:mod:`fuseseg.models.row_strips`), so that both models are timed at their best. ``extra_info`` holds each
+variant's median and minimum (ms), its ratio to SqueezeSeg (medians), the same from the thread's CPU time, and the
+crop boxes.
 
     FUSESEG_BENCH_THREADS=1 .venv/bin/python -m pytest benchmarks/test_bench_rgb_crop.py \\
         --benchmark-enable --benchmark-only -q
