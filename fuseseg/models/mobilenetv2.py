@@ -278,7 +278,8 @@ class MobileNetV2(nn.Module):
     residuals: the expansion, the depthwise convolution and the projection of one strip stay in cache). Only the
     halo rows of each strip's receptive field are computed twice. The result is the same function, and in
     practice the same floats (every output pixel is the same sum); gradients flow through it as usual. The layers
-    of a strip chain run through their parameters, not as modules (forward hooks on them see no call).
+    of a strip chain run through their parameters, not as modules: a forward hook on any of them (or a global one)
+    turns the strips off for the call, so that the hook sees the whole-map layers.
 
     Shape:
         - Input: ``(B, 3, H, W)`` RGB in [0, 1], ``H, W >= 32`` with the default strides
@@ -478,7 +479,9 @@ class MobileNetV2(nn.Module):
         # Strips pay on the CPU (the wide maps stay in cache), in eval mode only (the caller's check: BatchNorm's
         # batch statistics need the whole map); a compiled or exported graph gets the plain layers (the same
         # function, without a loop).
-        return bool(self.row_strips) and strips_apply(x)
+        return bool(self.row_strips) and strips_apply(
+            x, *(self.features[first:stop] for first, stop, _ in self.row_strips)
+        )
 
     @staticmethod
     def _forward_strips(

@@ -66,11 +66,19 @@ def conv_rows(conv: nn.Conv2d, weights: tuple[Tensor, Tensor | None], x: Tensor,
     return y if first is None or y.shape[-2] == rows else y[:, :, first : first + rows]
 
 
-def strips_apply(x: Tensor) -> bool:
+def strips_apply(x: Tensor, *modules: nn.Module) -> bool:
     """Whether strips pay for ``x``: on the CPU, outside a compiled or exported graph (which gets the whole-map
-    layers: the same function, without a Python loop)."""
+    layers: the same function, without a Python loop), and while no forward hook watches ``modules`` (strips run
+    their layers through the parameters, so a hook would see no call: a hooked call takes the whole-map layers)."""
     compiling = torch.compiler.is_compiling() or torch.jit.is_tracing()
-    return x.device.type == "cpu" and not compiling
+    return x.device.type == "cpu" and not compiling and not _hooked(modules)
+
+
+def _hooked(modules: tuple[nn.Module, ...]) -> bool:
+    # torch keeps hooks in these private dicts (stable since torch 1.x); reading them costs microseconds a call.
+    if nn.modules.module._global_forward_hooks or nn.modules.module._global_forward_pre_hooks:
+        return True
+    return any(m._forward_hooks or m._forward_pre_hooks for root in modules for m in root.modules())
 
 
 def _pair(value: int | tuple[int, ...]) -> tuple[int, ...]:

@@ -101,8 +101,8 @@ class SqueezeSeg(RangeSegmenter):
 
     In eval mode on the CPU the full-resolution tail runs in strips of :data:`TAIL_ROWS` rows (``tail_rows``):
     the same values, without the 64-channel full-resolution maps in memory whole. ``fire_deconv13``,
-    ``conv1_skip`` and ``conv14`` then run through their parameters, not as modules (forward hooks on them see no
-    call); ``tail_rows = 0`` runs them whole.
+    ``conv1_skip`` and ``conv14`` then run through their parameters, not as modules; a forward hook on any of them
+    (or a global one) makes the call run them whole, as ``tail_rows = 0`` always does.
 
     Example:
         >>> model = SqueezeSeg().eval()
@@ -208,7 +208,8 @@ class SqueezeSeg(RangeSegmenter):
         d10 = self.fire_deconv10(f9) + f5  # (B, 256, H, W/8)
         d11 = self.fire_deconv11(d10) + f3  # (B, 128, H, W/4)
         d12 = self.fire_deconv12(d11) + c1  # (B, 64, H, W/2)
-        if self.tail_rows and not self.dropout.training and strips_apply(x):
+        tail = (self.fire_deconv13, self.conv1_skip, self.conv14)
+        if self.tail_rows and not self.dropout.training and strips_apply(x, *tail):
             logits = self._tail_strips(d12, x, self.tail_rows)
         else:
             skip = F.relu(self.conv1_skip(x))  # (B, 64, H, W)

@@ -234,6 +234,21 @@ class TestMobileNetV2:
         grads = [torch.autograd.grad(sum((f * f).sum() for f in out), image)[0] for out in (strips, whole)]
         torch.testing.assert_close(grads[0], grads[1], rtol=1e-4, atol=1e-4 * float(grads[1].abs().max()))
 
+    def test_a_forward_hook_sees_its_layer_run(self, randomised_state: Path) -> None:
+        # A hooked layer inside a strip chain makes the call run whole, so the hook sees the whole map once.
+        net = MobileNetV2(weights=randomised_state).eval()
+        image = torch.rand(1, 3, 96, 160)
+        with torch.no_grad():
+            plain = net(image)
+        seen: list[tuple[int, ...]] = []
+        handle = net.features[2].register_forward_hook(lambda module, args, out: seen.append(tuple(out.shape)))
+        with torch.no_grad():
+            hooked = net(image)
+        handle.remove()
+        assert seen == [(1, 24, 24, 40)]
+        for a, b in zip(hooked, plain):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5 * float(b.abs().max()))
+
     def test_row_strips_only_in_eval_mode(self, randomised_state: Path) -> None:
         from unittest import mock
 

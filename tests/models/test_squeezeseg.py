@@ -151,6 +151,18 @@ class TestSqueezeSeg:
         with mock.patch.object(SqueezeSeg, "_tail_strips", side_effect=AssertionError("strips in training")):
             model(x, mask)
 
+    def test_a_forward_hook_on_the_tail_sees_it_run(self) -> None:
+        model = SqueezeSeg().eval()
+        x, mask = range_batch(1, 16, 64)
+        seen: list[tuple[int, ...]] = []
+        handle = model.conv14.register_forward_hook(lambda module, args, out: seen.append(tuple(out.shape)))
+        with torch.no_grad():
+            hooked = model(x, mask)
+        handle.remove()
+        assert seen == [(1, model.conv14.out_channels, 16, 64)]
+        with torch.no_grad():
+            torch.testing.assert_close(hooked, model(x, mask))
+
     def test_ignores_rgb_inputs(self) -> None:
         model = SqueezeSeg().eval()
         x, mask = range_batch(1)
