@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from fuseseg.models.row_strips import conv_rows, input_rows, output_height, strips_apply
+from fuseseg.models.row_strips import conv_rows, hooked, input_rows, output_height, strips_apply
 
 __all__ = [
     "IMAGENET_MEAN",
@@ -132,9 +132,10 @@ def fold_conv_bns(pairs: Sequence[tuple[nn.Conv2d, nn.BatchNorm2d]]) -> list[tup
 def conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d, x: Tensor) -> Tensor:
     """``bn(conv(x))``; one convolution with the folded weights (:func:`fold_conv_bn`) where ``bn`` uses its running
     statistics: on the CPU at batch 1 the separate BatchNorm pass over the NHWC map costs about as much as the
-    convolutions. The same function up to float rounding; in training it is ``bn(conv(x))``.
+    convolutions. The same function up to float rounding; in training, and while a forward hook watches either
+    module, it is ``bn(conv(x))``.
     """
-    folded = fold_conv_bn(conv, bn)
+    folded = None if hooked(conv, bn) else fold_conv_bn(conv, bn)
     if folded is None:
         return bn(conv(x))
     return F.conv2d(x, folded[0], folded[1], conv.stride, conv.padding, conv.dilation, conv.groups)
@@ -447,9 +448,10 @@ class MobileNetV2(nn.Module):
         wanted = set(self.return_layers)
         last = max(wanted)  # later layers would be computed for nothing
         layers = self.features[: last + 1]
-        # Eval mode: every Conv-BN pair as one convolution, folded once per call (None: BatchNorm in training).
+        # Eval mode: every Conv-BN pair as one convolution, folded once per call (None: BatchNorm in training, or
+        # a forward hook that must see the layers run as modules).
         pairs = [layer.conv_bn_pairs() for layer in layers]
-        flat = fold_conv_bns([p for group in pairs for p in group])
+        flat = None if hooked(layers) else fold_conv_bns([p for group in pairs for p in group])
         folded: list[list[tuple[Tensor, Tensor]] | None] = [None] * len(layers)
         if flat is not None:
             ends = [0, *itertools.accumulate(len(group) for group in pairs)]

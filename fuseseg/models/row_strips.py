@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["conv_rows", "input_rows", "output_height", "strips_apply"]
+__all__ = ["conv_rows", "hooked", "input_rows", "output_height", "strips_apply"]
 
 
 def input_rows(conv: nn.Conv2d | nn.MaxPool2d, start: int, stop: int, height: int) -> tuple[int, int, int, int]:
@@ -71,10 +71,12 @@ def strips_apply(x: Tensor, *modules: nn.Module) -> bool:
     layers: the same function, without a Python loop), and while no forward hook watches ``modules`` (strips run
     their layers through the parameters, so a hook would see no call: a hooked call takes the whole-map layers)."""
     compiling = torch.compiler.is_compiling() or torch.jit.is_tracing()
-    return x.device.type == "cpu" and not compiling and not _hooked(modules)
+    return x.device.type == "cpu" and not compiling and not hooked(*modules)
 
 
-def _hooked(modules: tuple[nn.Module, ...]) -> bool:
+def hooked(*modules: nn.Module) -> bool:
+    """Whether a forward hook (or pre-hook) watches any of ``modules`` or their submodules, or a global one is set:
+    code that runs layers through their parameters (strips, folded BatchNorm) then runs them as modules."""
     # torch keeps hooks in these private dicts (stable since torch 1.x); reading them costs microseconds a call.
     if nn.modules.module._global_forward_hooks or nn.modules.module._global_forward_pre_hooks:
         return True

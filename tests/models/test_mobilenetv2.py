@@ -248,6 +248,14 @@ class TestMobileNetV2:
         assert seen == [(1, 24, 24, 40)]
         for a, b in zip(hooked, plain):
             torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5 * float(b.abs().max()))
+        # a hook on a BatchNorm that eval mode folds into its convolution: the pair runs as modules
+        handle = net.features[15].conv[1][1].register_forward_hook(lambda m, args, out: seen.append(tuple(out.shape)))
+        with torch.no_grad():
+            hooked = net(image)
+        handle.remove()
+        assert seen[1:] == [(1, 960, 3, 5)]
+        for a, b in zip(hooked, plain):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4 * float(b.abs().max()))
 
     def test_row_strips_only_in_eval_mode(self, randomised_state: Path) -> None:
         from unittest import mock
