@@ -178,18 +178,22 @@ def _grid_farthest_point_sampling(coords: Tensor, k: int, valid: Tensor) -> tupl
     group_rows = groups - groups // (cells + 1)  # their table rows (a masked group's lands on the next sample's)
     real = groups % (cells + 1) < cells
     starts = (np.cumsum(counts) - counts)[groups]
-    columns, boxes = [], []  # (B C, P) per coordinate; (B, C) lower and upper bounds per grid coordinate
+    # Coordinates and boxes are stacked over the coordinate axis, so that a step handles all of them in one call
+    # per operation: the loop's cost is its number of numpy calls.
+    # (D, B C + 1, P) coordinates per slot; the extra row holds the trash slot and keeps the table contiguous
+    # (take() copies a non-contiguous array first)
+    columns = np.zeros((dims, trash + size), dtype=dtype)
+    low = np.full((grid_dims, rows), np.inf, dtype=dtype)  # (G, B C): bounding boxes, empty cells never reached
+    high = np.full((grid_dims, rows), -np.inf, dtype=dtype)
     for d, value in enumerate(values):
         ordered = value.reshape(-1)[order]
-        table = np.zeros(trash + 1, dtype=dtype)
-        table[slots] = ordered
-        columns.append(table[:trash].reshape(rows, size))
+        columns[d, slots] = ordered
         if d < grid_dims:
-            for reduce, empty in ((np.minimum, np.inf), (np.maximum, -np.inf)):
-                box = np.full(rows, empty, dtype=dtype)
-                box[group_rows[real]] = reduce.reduceat(ordered, starts)[real]
-                boxes.append(box.reshape(batch, cells))
-    points = [value.reshape(-1) for value in values]  # (B M,) per coordinate
+            low[d, group_rows[real]] = np.minimum.reduceat(ordered, starts)[real]
+            high[d, group_rows[real]] = np.maximum.reduceat(ordered, starts)[real]
+    table = columns.reshape(dims, rows + 1, size)
+    low, high = low.reshape(grid_dims, batch, cells), high.reshape(grid_dims, batch, cells)
+    points = np.stack([value.reshape(-1) for value in values])  # (D, B M)
     ids = np.full(trash + 1, num, dtype=np.int64)
     ids[slots] = order % num
     ids = ids[:trash]  # flat over the (B C, P) table
@@ -205,49 +209,48 @@ def _grid_farthest_point_sampling(coords: Tensor, k: int, valid: Tensor) -> tupl
     row_start = np.arange(rows) * size
     # The cell of each point within its sample, flat over (B, M) (masked points: cell 0, any of the sample's).
     cell_of_point = np.where(mask.reshape(-1), target // size - np.repeat(np.arange(batch) * cells, num), 0)
-    zero = dtype.type(0)
 
     # The loop gathers with ndarray.take: numpy's fancy indexing costs several microseconds more per call, and a
-    # step is some forty calls on small arrays.
+    # step is some thirty calls on small arrays.
     picks = np.empty((batch, k), dtype=np.int64)
     current = mask.argmax(1)  # first valid point (0 for all-masked samples)
     samples = np.arange(batch)
     base = samples * num
     stale = True
+    more_dims = range(1, dims)
     for step in range(k):
         picks[:, step] = current
         flat = base + current
-        pick = [point.take(flat) for point in points]  # (B,) per coordinate
-        state[target.take(flat)] = -1.0  # taken (the trash slot for masked picks)
-        bound = None
-        for d in range(grid_dims):
-            value = pick[d][:, None]
-            gap = np.maximum(boxes[2 * d] - value, value - boxes[2 * d + 1])
-            np.maximum(gap, zero, out=gap)
-            gap *= gap
-            bound = gap if bound is None else np.add(bound, gap, out=bound)  # rounded as the distances
+        pick = points.take(flat, axis=1)  # (D, B)
+        state.put(target.take(flat), -1.0)  # taken (the trash slot for masked picks)
+        # The squared gap between the pick and each box: clamping into the box and subtracting rounds as the
+        # distances' differences do (the clamped value is the box edge, or the pick itself for a gap of 0).
+        value = pick[:grid_dims, :, None]
+        gap = np.maximum(value, low)
+        np.minimum(gap, high, out=gap)
+        gap -= value
+        gap *= gap
+        bound = gap[0] if grid_dims == 1 else np.add(gap[0], gap[1], out=gap[0])  # rounded as the distances
         active = cell_max > bound
         if stale:  # a pick at distance 0 leaves its own cell's maximum stale unless the cell is updated
             active[samples, cell_of_point.take(flat)] = True
-        touched = np.flatnonzero(active)
-        owner = row_batch.take(touched)
-        dist = None
-        for column, value in zip(columns, pick):
-            diff = column.take(touched, axis=0)
-            diff -= value.take(owner)[:, None]
-            diff *= diff
-            dist = diff if dist is None else np.add(dist, diff, out=dist)
-        assert dist is not None
+        touched = active.reshape(-1).nonzero()[0]
+        diff = table.take(touched, axis=1)  # (D, T, P)
+        diff -= pick.take(row_batch.take(touched), axis=1)[:, :, None]
+        diff *= diff
+        dist = diff[0]
+        for d in more_dims:
+            dist += diff[d]
         np.minimum(dist, table_state.take(touched, axis=0), out=dist)
         table_state[touched] = dist
         slot = dist.argmax(1)  # the first of equal maxima: the lowest index in the cell
-        flat_max[touched] = dist.reshape(-1).take(row_start[: touched.size] + slot)
-        flat_first[touched] = ids.take(row_start.take(touched) + slot)
-        top = cell_max.max(1)
-        current = np.where(cell_max == top[:, None], cell_first, num).min(1)
+        flat_max.put(touched, dist.max(1))
+        flat_first.put(touched, ids.take(row_start.take(touched) + slot))
+        top = cell_max.max(1, keepdims=True)
+        current = np.where(cell_max == top, cell_first, num).min(1)
         stale = bool(top.min() <= 0)
         if stale:
-            current = np.where(top >= 0, current, 0)  # exhausted (all -1) or empty: 0, as the dense loop
+            current = np.where(top[:, 0] >= 0, current, 0)  # exhausted (all -1) or empty: 0, as the dense loop
     final = np.where(mask, state[target].reshape(batch, num), dtype.type(-1.0))
     return torch.from_numpy(picks), torch.from_numpy(final)
 
