@@ -14,6 +14,7 @@ Convention:
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -186,6 +187,9 @@ class SensorSpec:
             fit_heights: fit each beam's height; False gives zero heights and the median elevation as the
                 inclination, for sensors whose beams share one origin or sweeps where a beam sees little else than
                 flat ground at one distance (nuScenes' lower beams), which leaves height and inclination unresolved.
+                Where the fitted heights order the beams otherwise than their median elevations do (such an
+                unresolved beam; the order a range image's rows are checked against), the table is fitted without
+                heights instead, with a warning naming the beams.
 
         Raises:
             ValueError: ids outside ``[0, num_beams)``, a beam with fewer than 2 finite points, or two beams with
@@ -203,14 +207,15 @@ class SensorSpec:
             raise ValueError(f"beam_ids must lie in [0, {num_beams}), got values {int(ids.min())}..{int(ids.max())}")
         rho = np.hypot(xyz[:, 0], xyz[:, 1])
         finite = np.isfinite(xyz).all(1) & (rho > 0)
-        incl, heights = [], []
+        incl, heights, medians = [], [], []
         for b in range(num_beams):
             sel = finite & (ids == b)
             if sel.sum() < 2:
                 raise ValueError(f"beam {b} has {int(sel.sum())} finite points; at least 2 are needed to fit it")
+            medians.append(float(np.degrees(np.median(np.arctan2(xyz[sel, 2], rho[sel])))))
             if not fit_heights:
                 heights.append(0.0)
-                incl.append(float(np.degrees(np.median(np.arctan2(xyz[sel, 2], rho[sel])))))
+                incl.append(medians[-1])
                 continue
             design = np.stack([np.ones(sel.sum()), rho[sel]], 1)
             coef = np.linalg.lstsq(design, xyz[sel, 2], rcond=None)[0]
@@ -221,6 +226,17 @@ class SensorSpec:
             heights.append(float(coef[0]))
             incl.append(float(np.degrees(np.arctan(coef[1]))))
         order = np.argsort(-np.asarray(incl), kind="stable")  # rows top to bottom
+        by_median = np.argsort(-np.asarray(medians), kind="stable")
+        if fit_heights and not np.array_equal(order, by_median):
+            moved = sorted(int(b) for b, m in zip(order, by_median) if b != m)
+            warnings.warn(
+                f"SensorSpec.fit: the fitted heights order beams {moved} otherwise than their median elevations "
+                "(a beam that sees little else than flat ground leaves its height and inclination unresolved); "
+                "the table is fitted without heights",
+                UserWarning,
+                stacklevel=2,
+            )
+            incl, heights, order = medians, [0.0] * num_beams, by_median
         return cls(
             name,
             tuple(incl[i] for i in order),

@@ -340,6 +340,25 @@ def test_the_data_sets_rig_is_the_infos(dataset) -> None:
     assert mine.image_sizes == reference.image_sizes == [(900, 1600)] * 6
 
 
+def test_sensor_fit_on_the_bundled_frame() -> None:
+    # The fitted heights of the lower rings are unresolved on this sweep (flat ground), so the fit falls back to
+    # a table without heights, and says so: its range image is the one of that table.
+    from fuseseg.config import load_config
+    from fuseseg.data import nuscenes
+
+    (frame,) = nuscenes.nuscenes_frames(INFO, index=0)
+    data = load_config(overrides=["data.source=nuscenes_info", "data.sensor=fit", "data.range_width=256"]).data
+    with pytest.warns(UserWarning, match="fitted without heights"):
+        sample = frame.read_sample(data)
+    points, ring = nuscenes.read_ring_sweep(frame.velodyne)
+    table = SensorSpec.fit(points, ring, fit_heights=False)
+    expected = nuscenes.NuScenesInfoDataset(
+        INFO, frames=[0], sensor=table, range_width=256, fov_deg=tuple(data.fov_deg),
+        image_scale=data.image_scale, azimuth_origin_deg=nuscenes.NUSCENES_AZIMUTH_ORIGIN_DEG,
+    )[0]  # fmt: skip
+    assert torch.equal(sample["range_image"], expected["range_image"])
+
+
 def test_an_infer_frame_reads_its_info_once_and_its_sweep_once(monkeypatch: pytest.MonkeyPatch) -> None:
     from fuseseg.config import load_config
     from fuseseg.data import nuscenes
@@ -348,8 +367,8 @@ def test_an_infer_frame_reads_its_info_once_and_its_sweep_once(monkeypatch: pyte
     real_info, real_sweep = nuscenes.read_nuscenes_info, nuscenes.read_ring_sweep
     monkeypatch.setattr(nuscenes, "read_nuscenes_info", lambda path: reads.append("info") or real_info(path))
     monkeypatch.setattr(nuscenes, "read_ring_sweep", lambda path: reads.append("sweep") or real_sweep(path))
-    # data.sensor=fit fits a table to the sweep first; this short sweep's lower rings leave a fitted table
-    # unresolved, so the fit returns the preset here: what is counted is how often the files are read.
+    # data.sensor=fit fits a table to the sweep first; the fit returns the preset here: what is counted is how
+    # often the files are read.
     fitted: list[int] = []
     monkeypatch.setattr(
         nuscenes.SensorSpec, "fit", lambda points, ring, name: fitted.append(len(points)) or SensorSpec.nuscenes()

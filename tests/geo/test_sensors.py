@@ -1,3 +1,5 @@
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -122,6 +124,21 @@ class TestRings:
         elevation = np.degrees(np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1])))
         medians = np.array([np.median(elevation[cloud["ring"] == r]) for r in table.rings])
         assert np.all(np.diff(medians) < 0)  # the rows' rings go top to bottom
+
+    def test_fit_with_heights_falls_back_where_they_reorder_the_beams(self, nuscenes, opencalib):
+        # nuScenes' rings 11-13 see flat ground at 5-9 m: their fitted heights (-0.46 / -0.37 m) swap their order
+        # against the median elevations, so the table is fitted without heights, and says so.
+        with pytest.warns(UserWarning, match=r"beams \[11, 12, 13\]"):
+            fitted = SensorSpec.fit(nuscenes.points, nuscenes.ring, name="nuscenes")
+        shared = SensorSpec.fit(nuscenes.points, nuscenes.ring, name="nuscenes", fit_heights=False)
+        assert fitted == shared and fitted.rings == tuple(range(31, -1, -1))
+        # the OpenCalib sensor's heights keep the median order: they are kept
+        cloud = opencalib.cloud
+        points = np.stack([cloud["x"], cloud["y"], cloud["z"]], 1)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            table = SensorSpec.fit(points, cloud["ring"].astype(np.int64))
+        assert any(h != 0.0 for h in table.heights_m)
 
     def test_invalid_rings(self):
         with pytest.raises(ValueError, match="permutation"):
