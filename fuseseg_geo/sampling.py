@@ -194,21 +194,20 @@ def _grid_farthest_point_sampling(coords: Tensor, k: int, valid: Tensor) -> tupl
     table = columns.reshape(dims, rows + 1, size)
     low, high = low.reshape(grid_dims, batch, cells), high.reshape(grid_dims, batch, cells)
     points = np.stack([value.reshape(-1) for value in values])  # (D, B M)
-    ids = np.full(trash + 1, num, dtype=np.int64)
+    ids = np.full(trash + 1, num, dtype=np.int32 if num < 2**31 else np.int64)
     ids[slots] = order % num
     ids = ids[:trash]  # flat over the (B C, P) table
     state = np.full(trash + 1, -np.inf, dtype=dtype)
     state[slots] = np.inf
     table_state = state[:trash].reshape(rows, size)
-    target = np.empty(batch * num, dtype=np.int64)  # each point's slot, flat over (B, M)
+    target = np.empty(batch * num, dtype=np.int32 if trash < 2**31 else np.int64)  # each point's slot, flat (B, M)
     target[order] = slots
     cell_max = table_state.max(1).reshape(batch, cells)
     cell_first = ids.reshape(rows, size)[:, 0].reshape(batch, cells).copy()  # filled cells start at inf: slot 0
     flat_max, flat_first = cell_max.reshape(-1), cell_first.reshape(-1)
     row_batch = np.repeat(np.arange(batch), cells)
     row_start = np.arange(rows) * size
-    # The cell of each point within its sample, flat over (B, M) (masked points: cell 0, any of the sample's).
-    cell_of_point = np.where(mask.reshape(-1), target // size - np.repeat(np.arange(batch) * cells, num), 0)
+    flat_mask = mask.reshape(-1)
 
     # The loop gathers with ndarray.take: numpy's fancy indexing costs several microseconds more per call, and a
     # step is some thirty calls on small arrays.
@@ -233,7 +232,9 @@ def _grid_farthest_point_sampling(coords: Tensor, k: int, valid: Tensor) -> tupl
         bound = gap[0] if grid_dims == 1 else np.add(gap[0], gap[1], out=gap[0])  # rounded as the distances
         active = cell_max > bound
         if stale:  # a pick at distance 0 leaves its own cell's maximum stale unless the cell is updated
-            active[samples, cell_of_point.take(flat)] = True
+            # the picks' cells within their samples (a masked pick: cell 0, any of its sample's)
+            own = np.where(flat_mask.take(flat), target.take(flat) // size - samples * cells, 0)
+            active[samples, own] = True
         touched = active.reshape(-1).nonzero()[0]
         diff = table.take(touched, axis=1)  # (D, T, P)
         diff -= pick.take(row_batch.take(touched), axis=1)[:, :, None]
@@ -292,19 +293,29 @@ def _cell_layout(
             side = extent[:, 0] / wanted
     side = np.where(side > 0, side, 1.0)  # coincident points: one cell
     per_axis = (np.minimum(np.floor(extent / side[:, None]), num) + 1).astype(np.int64)  # (B, G) cells per axis
-    cell = np.zeros((batch, num), dtype=np.int64)
+    # The (B, M) index arrays are the set-up's cost (each a fresh allocation, page faults included): few and
+    # narrow, int32 where the counts allow.
+    cells = int(per_axis.prod(1).max())
+    narrow = batch * (cells + 1) < 2**31
+    index_type = np.int32 if narrow else np.int64
+    cell = None
     stride = np.ones(batch, dtype=np.int64)
     for d, g in enumerate(grid):
-        scaled = (g - low[:, d : d + 1].astype(g.dtype)) * (1.0 / side[:, None]).astype(g.dtype)
-        index = scaled.astype(np.int64)  # truncation: floor for the valid points, which are >= low
+        scaled = g - low[:, d : d + 1].astype(g.dtype)
+        scaled *= (1.0 / side[:, None]).astype(g.dtype)
+        index = scaled.astype(index_type)  # truncation: floor for the valid points, which are >= low
         np.clip(index, 0, per_axis[:, d : d + 1] - 1, out=index)
-        index *= stride[:, None]
-        cell += index
+        if d:
+            index *= stride[:, None].astype(index_type)
+            cell += index
+        else:
+            cell = index
         stride = stride * per_axis[:, d]
-    cells = int(stride.max())
+    assert cell is not None
     if not everywhere:
         cell = np.where(mask, cell, cells)  # masked points go after the sample's cells
-    key = (cell + (np.arange(batch) * (cells + 1))[:, None]).reshape(-1)
+    cell += (np.arange(batch) * (cells + 1))[:, None].astype(index_type)  # the (sample, cell) group
+    key = cell.reshape(-1)
     if batch * (cells + 1) < 2**15:  # numpy sorts 16-bit keys by radix: a third of the time of int64
         key = key.astype(np.int16)
     order = np.argsort(key, kind="stable")  # by sample, cell, then index
@@ -312,10 +323,16 @@ def _cell_layout(
     size = int(per_cell.reshape(batch, cells + 1)[:, :cells].max()) if cells else 0
     if size == 0 or batch * cells * size > _GRID_MAX_PADDING * max(int(count.sum()), 1) + 1024:
         return None
-    sorted_key = key[order].astype(np.int64)
-    start = np.cumsum(per_cell) - per_cell
-    rank = np.arange(batch * num) - start[sorted_key]
-    sample = sorted_key // (cells + 1)
-    slots = (sorted_key - sample) * size + rank  # row b C + c of the table
-    slots = np.where(sorted_key - sample * (cells + 1) < cells, slots, batch * cells * size)
+    # A point's slot is its group's first slot plus its rank in the group (its sorted position minus the group's
+    # start): one per-group offset, gathered, plus the sorted positions. Masked groups map past the table, then
+    # onto the trash slot.
+    trash = batch * cells * size
+    group = np.arange(batch * (cells + 1))
+    sample, in_sample = np.divmod(group, cells + 1)
+    offset = (group - sample) * size - (np.cumsum(per_cell) - per_cell)
+    offset[in_sample == cells] = trash
+    slots = offset.take(key.take(order))
+    slots += np.arange(batch * num)
+    if not everywhere:
+        np.minimum(slots, trash, out=slots)
     return cells, size, order, slots, per_cell
