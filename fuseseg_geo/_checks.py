@@ -149,6 +149,13 @@ def check_finite(tensor: Tensor, name: str, mask: Tensor | None = None) -> None:
     :func:`checks_enabled` is false."""
     if not checks_enabled():
         return
+    if tensor.is_floating_point():
+        # One pass in the common case: a finite sum proves every entry finite (NaN and inf propagate); an
+        # overflowing sum or masked-out NaN padding falls through to the entry-wise test.
+        with torch.no_grad():
+            total = tensor.sum(dtype=torch.float64 if tensor.dtype == torch.float64 else torch.float32)
+        if bool(torch.isfinite(total)):
+            return
     bad = ~torch.isfinite(tensor)
     if mask is not None:
         bad = bad & mask.reshape(mask.shape + (1,) * (bad.ndim - mask.ndim))

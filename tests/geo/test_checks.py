@@ -63,3 +63,22 @@ def test_value_checks_switch():
         env = {"FUSESEG_GEO_CHECKS": value, "PATH": ""}
         out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
         assert out.stdout.strip() == expected
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32, torch.float64])
+def test_check_finite(dtype):
+    from fuseseg_geo._checks import check_finite
+
+    big = torch.finfo(dtype).max
+    check_finite(torch.full((4, 3), big, dtype=dtype), "x")  # finite entries whose sum overflows
+    padded = torch.tensor([[1.0, float("nan")], [2.0, 3.0]], dtype=dtype)
+    check_finite(padded, "x", torch.tensor([[True, False], [True, True]]))  # NaN where masked out
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        values = torch.ones(5, 2, dtype=dtype)
+        values[3, 1] = bad
+        with pytest.raises(ValueError, match="x holds 1 non-finite values"):
+            check_finite(values, "x")
+        with pytest.raises(ValueError, match="x holds 1 non-finite values"):
+            check_finite(values, "x", torch.ones(5, dtype=torch.bool))
+    check_finite(values, "x", torch.tensor([True, True, True, False, True]))
+    check_finite(torch.arange(6), "x")  # integers are finite
