@@ -22,9 +22,10 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 import torch
+from hybrid_loops import level_positions_loops
 
 from fuseseg_geo import HybridField, PolyharmonicSpline, SplineWarp, feature_pixel_centres
-from fuseseg_geo.hybrid import FILL_KERNEL, FILL_TRUST
+from fuseseg_geo.hybrid import FILL_KERNEL
 
 FRAME = (8, 12)  # (H, W) of the target frame
 HALF = (torch.float16, torch.bfloat16)
@@ -61,8 +62,6 @@ def _reference(
 ) -> np.ndarray:
     """Level positions ``(B, h * w, 2)`` from the raw correspondences (module docstring), float64."""
     (h, w), (height, width) = level, frame
-    kernel = np.array(FILL_KERNEL)
-    kh, kw = kernel.shape
     centres = feature_pixel_centres(level, frame, dtype=field.dtype)[None].expand(target.shape[0], -1, -1)
     splines = field.spline(centres).detach().double().numpy().reshape(-1, h, w, 2)
     out = []
@@ -75,26 +74,7 @@ def _reference(
                 counts[math.floor(y), math.floor(x)] += 1
         exact = sums / np.maximum(counts, 1)[..., None]
         cover = (counts > 0).astype(float)
-        share, own = np.zeros((h, w)), np.zeros((h, w, 2))
-        for i in range(h):
-            r0, r1 = math.floor(i * height / h), math.ceil((i + 1) * height / h)
-            for j in range(w):
-                c0, c1 = math.floor(j * width / w), math.ceil((j + 1) * width / w)
-                share[i, j] = cover[r0:r1, c0:c1].mean()
-                own[i, j] = exact[r0:r1, c0:c1].reshape(-1, 2).mean(0) - share[i, j] * splines[b, i, j]
-        positions = np.zeros((h, w, 2))
-        for i in range(h):
-            for j in range(w):
-                num, den = np.zeros(2), 0.0
-                for di in range(kh):
-                    for dj in range(kw):
-                        y, x = i + di - kh // 2, j + dj - kw // 2
-                        if 0 <= y < h and 0 <= x < w:
-                            num += kernel[di, dj] * own[y, x]
-                            den += kernel[di, dj] * share[y, x]
-                trust = min(1.0, den / (FILL_TRUST * kernel.sum()))
-                neighbours = num / den if den > 0 else np.zeros(2)
-                positions[i, j] = splines[b, i, j] + own[i, j] + (1 - share[i, j]) * trust * neighbours
+        positions = level_positions_loops(exact, cover, splines[b])
         out.append(positions.reshape(-1, 2) * bool(field.valid[b]))
     return np.stack(out)
 

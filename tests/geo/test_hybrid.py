@@ -4,15 +4,14 @@ the spline far from data, a seamless fade, the cross-validation targets on a rea
 from __future__ import annotations
 
 import doctest
-import math
 
 import numpy as np
 import pytest
 import torch
+from hybrid_loops import level_positions_loops
 
 import fuseseg_geo.hybrid
 from fuseseg_geo import HybridField, PolyharmonicSpline, SplineWarp, depth_discontinuities, feature_pixel_centres
-from fuseseg_geo.hybrid import FILL_KERNEL, FILL_TRUST
 
 DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA"))]
 
@@ -29,40 +28,17 @@ def wavy(frame=(8, 12), fill=0.7, seed=0, dtype=torch.float32):
 
 
 def reference_level(field: HybridField, level, frame) -> np.ndarray:
-    """The module docstring's algorithm with loops, float64: (h * w, 2)."""
+    """The module docstring's algorithm with loops, float64, on the field's own binning: (h * w, 2)."""
     h, w = level
     H, W = frame
-    exact = np.zeros((2, H, W))
+    exact = np.zeros((H, W, 2))
     cover = np.zeros((H, W))
     gh, gw = field.exact.shape[-2:]
-    exact[:, : min(H, gh), : min(W, gw)] = field.exact[0, :, :H, :W].double().numpy()
+    exact[: min(H, gh), : min(W, gw)] = field.exact[0, :, :H, :W].double().numpy().transpose(1, 2, 0)
     cover[: min(H, gh), : min(W, gw)] = field.coverage[0, 0, :H, :W].double().numpy()
-    share, own_sum = np.zeros((h, w)), np.zeros((2, h, w))
-    for i in range(h):
-        r0, r1 = math.floor(i * H / h), math.ceil((i + 1) * H / h)
-        for j in range(w):
-            c0, c1 = math.floor(j * W / w), math.ceil((j + 1) * W / w)
-            share[i, j] = cover[r0:r1, c0:c1].mean()
-            own_sum[:, i, j] = (exact[:, r0:r1, c0:c1]).mean((1, 2))
     centres = feature_pixel_centres(level, frame, dtype=field.weights.dtype)[None]
-    spline = field.spline(centres)[0].double().numpy().T.reshape(2, h, w)
-    own = own_sum - share * spline
-    kernel = np.array(FILL_KERNEL)
-    kh, kw = kernel.shape
-    out = np.zeros((2, h, w))
-    for i in range(h):
-        for j in range(w):
-            num, den = np.zeros(2), 0.0
-            for di in range(kh):
-                for dj in range(kw):
-                    y, x = i + di - kh // 2, j + dj - kw // 2
-                    if 0 <= y < h and 0 <= x < w:
-                        num += kernel[di, dj] * own[:, y, x]
-                        den += kernel[di, dj] * share[y, x]
-            trust = min(1.0, den / (FILL_TRUST * kernel.sum()))
-            neighbours = num / den if den > 0 else np.zeros(2)
-            out[:, i, j] = spline[:, i, j] + own[:, i, j] + (1 - share[i, j]) * trust * neighbours
-    return out.reshape(2, -1).T
+    spline = field.spline(centres)[0].double().numpy().reshape(h, w, 2)
+    return level_positions_loops(exact, cover, spline).reshape(-1, 2)
 
 
 class TestAlgorithm:
