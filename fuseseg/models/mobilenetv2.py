@@ -78,6 +78,11 @@ class WeightsMismatchError(ValueError):
     """A weights file does not hold a torchvision ``mobilenet_v2`` state dict."""
 
 
+def _batch_statistics(bn: nn.BatchNorm2d) -> bool:
+    """Whether ``bn`` normalises by the batch's statistics (training, or no running statistics): it cannot fold."""
+    return bn.training or bn.running_mean is None or bn.running_var is None
+
+
 def fold_conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> tuple[Tensor, Tensor] | None:
     """``(weight, bias)`` of the one convolution that computes ``bn(conv(x))``, or ``None`` where ``bn`` normalises
     by the batch (training, or ``track_running_stats=False``).
@@ -88,7 +93,7 @@ def fold_conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> tuple[Tensor, Tensor] |
     ops on the parameters, differentiable; nothing is cached that a weight update or ``load_state_dict`` could
     leave stale.
     """
-    if bn.training or bn.running_mean is None or bn.running_var is None:
+    if _batch_statistics(bn):
         return None
     scale = torch.rsqrt(bn.running_var.float() + bn.eps)
     if bn.weight is not None:
@@ -108,7 +113,7 @@ def fold_conv_bns(pairs: Sequence[tuple[nn.Conv2d, nn.BatchNorm2d]]) -> list[tup
     same arithmetic in the same order: one at a time they are ~400 tiny ops for MobileNetV2's 52 pairs, whose call
     overhead alone costs ~5 % of the branch at batch 1 on the CPU.
     """
-    if any(bn.training or bn.running_mean is None or bn.running_var is None for _, bn in pairs):
+    if any(_batch_statistics(bn) for _, bn in pairs):
         return None
     convs, bns = [c for c, _ in pairs], [b for _, b in pairs]
     fast = (
@@ -456,7 +461,9 @@ class MobileNetV2(nn.Module):
         if flat is not None:
             ends = [0, *itertools.accumulate(len(group) for group in pairs)]
             folded = [flat[a:b] for a, b in itertools.pairwise(ends)]
-        use_strips = flat is not None and self._strips_apply(image)
+        # Strips run on the folded weights (so: eval mode, no hook on the layers), on the CPU and outside a compiled
+        # or exported graph (strips_apply), where the wide maps staying in cache pays.
+        use_strips = flat is not None and bool(self.row_strips) and strips_apply(image)
         strips = {first: (stop, rows) for first, stop, rows in self.row_strips} if use_strips else {}
         found: dict[int, Tensor] = {}
         x, i = image, 0
@@ -476,14 +483,6 @@ class MobileNetV2(nn.Module):
     def _prepare(self, image: Tensor) -> Tensor:
         # NHWC lets oneDNN pick its faster depthwise kernels (docs/models.md, "Latency"); same values.
         return self.normalize(image).contiguous(memory_format=torch.channels_last)
-
-    def _strips_apply(self, x: Tensor) -> bool:
-        # Strips pay on the CPU (the wide maps stay in cache), in eval mode only (the caller's check: BatchNorm's
-        # batch statistics need the whole map); a compiled or exported graph gets the plain layers (the same
-        # function, without a loop).
-        return bool(self.row_strips) and strips_apply(
-            x, *(self.features[first:stop] for first, stop, _ in self.row_strips)
-        )
 
     @staticmethod
     def _forward_strips(
