@@ -31,6 +31,7 @@ __all__ = [
     "check_size",
     "checks_enabled",
     "numpy_xyz",
+    "on_host",
     "opaque_ops",
     "set_checks_enabled",
 ]
@@ -50,6 +51,13 @@ def opaque_ops() -> bool:
     opaque custom ops (farthest point sampling, ``grid_sample``, the level positions, the occlusion test), which
     run faster than inductor's versions of them; an exported graph keeps the plain ops, so it runs without them."""
     return torch.compiler.is_compiling() and not torch.compiler.is_exporting()
+
+
+def on_host(tensor: Tensor) -> bool:
+    """Whether passes over ``tensor`` run in numpy on its views: on the CPU, where numpy's comparisons, nonzero,
+    scans and small reductions cost a quarter to a fifth of torch's per-call and per-pass cost on one thread;
+    accelerators keep torch."""
+    return tensor.device.type == "cpu"
 
 
 @contextmanager

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from fuseseg_geo._checks import numpy_xyz
+from fuseseg_geo._checks import numpy_xyz, on_host
 
 __all__ = ["beam_ids_from_scan_order", "median_beam_elevations", "scan_order_beam_ids", "scan_order_ids_from_xy"]
 
@@ -80,19 +80,13 @@ def scan_order_ids_from_xy(x: Tensor, y: Tensor, sweep_starts: Tensor | None = N
     Returns:
         ``(N,)`` int64 beam ids, counted from 0 in each sweep, on ``x``'s device.
     """
-    if _on_host(x):  # numpy has no half types: those are widened (exactly) to float32
+    if on_host(x):  # numpy has no half types: those are widened (exactly) to float32
         xs, ys = (_host_floats(v) for v in (x, y))
         starts = None if sweep_starts is None else sweep_starts.numpy()
         with np.errstate(all="ignore"):  # |x| + |y| of absurd coordinates overflows to inf silently, as in torch
             sides = _sides(xs, ys, np)
         return torch.from_numpy(_scan_order_ids_host(*sides, starts))
     return _scan_order_ids(*_sides(x, y, torch), sweep_starts)
-
-
-def _on_host(tensor: Tensor) -> bool:
-    """Whether the rule runs in numpy: on the CPU, where its comparisons and scans of a 120k-point sweep cost a
-    quarter to a fifth of torch's on one thread (the arrays are views of the tensors)."""
-    return tensor.device.type == "cpu"
 
 
 def _host_floats(values: Tensor) -> np.ndarray:

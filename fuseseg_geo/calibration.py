@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from fuseseg_geo._checks import as_tensor, check_size
+from fuseseg_geo._checks import as_tensor, check_size, on_host
 from fuseseg_geo.camera import Camera, Correspondences, range_image_correspondences
 from fuseseg_geo.range_image import RangeImage
 
@@ -114,8 +114,8 @@ class LidarCameraCalibration:
             if tuple(matrix.shape) != shape:
                 raise ValueError(f"Invalid shape for {name}, expected {shape}. Got {tuple(matrix.shape)}")
             # numpy on the host (a view): a dozen numbers, where a torch reduction costs its dispatch many times over
-            host = matrix.device.type == "cpu"
-            if not (np.isfinite(matrix.detach().numpy()).all() if host else bool(torch.isfinite(matrix).all())):
+            finite = np.isfinite(matrix.detach().numpy()).all() if on_host(matrix) else torch.isfinite(matrix).all()
+            if not bool(finite):
                 raise ValueError(f"{name} holds non-finite values")
 
     def __repr__(self) -> str:

@@ -29,7 +29,7 @@ from kornia.geometry.camera import PinholeCamera
 from kornia.geometry.linalg import transform_points
 from torch import Tensor
 
-from fuseseg_geo._checks import as_tensor, check_size
+from fuseseg_geo._checks import as_tensor, check_size, on_host
 from fuseseg_geo.range_image import RangeImage
 
 if TYPE_CHECKING:
@@ -80,7 +80,7 @@ def range_image_correspondences(
     # On the CPU the index and position arithmetic runs in numpy, a third to a fifth of torch's per-pass cost
     # (the arrays are views); the points themselves are gathered and projected in torch, differentiably.
     range_width = int(range_image.mask.shape[1])
-    host = range_image.mask.device.type == "cpu"
+    host = on_host(range_image.mask)
     rows, cols = np.nonzero(range_image.mask.numpy()) if host else torch.nonzero(range_image.mask).unbind(1)
     pixels = rows * range_width + cols
     if host:

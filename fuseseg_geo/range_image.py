@@ -38,7 +38,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from fuseseg_geo._checks import as_tensor
+from fuseseg_geo._checks import as_tensor, on_host
 from fuseseg_geo.beams import scan_order_ids_from_xy
 from fuseseg_geo.sensors import SensorSpec
 
@@ -401,7 +401,7 @@ class RangeProjector:
         torch.index_select(local, 0, winner, out=index.view(-1))
         if candidates is None:
             pixel.copy_(torch.stack([row, col_id], 1).masked_fill_(~inside[:, None], -1))
-        elif _on_host(pixel):  # numpy's two column scatters cost a third less than torch's index_copy_ of the pairs
+        elif on_host(pixel):  # numpy's two column scatters cost a third less than torch's index_copy_ of the pairs
             out_pixel, outside = pixel.numpy(), ~inside.numpy()
             out_pixel.fill(-1)
             for axis, value in enumerate((row.numpy(), col_id.numpy())):
@@ -423,7 +423,7 @@ class RangeProjector:
         low, high = (math.radians(v) for v in self.fov_deg)
         half = (high - low) / 2 + 1e-3
         mid = (low + high) / 2 + math.radians(self.azimuth_origin_deg)
-        if _on_host(xy):
+        if on_host(xy):
             with np.errstate(all="ignore"):  # inf and NaN coordinates fail the test silently, as in torch
                 return torch.from_numpy(np.flatnonzero(_in_view(*xy.numpy(), mid, half)))
         return torch.nonzero(_in_view(*xy.unbind(0), mid, half)).squeeze(1)
@@ -485,7 +485,7 @@ class RangeProjector:
         batch, height = len(spans), self.height
         # Scan-order ids never decrease within a sweep: a sweep's beam count is its last id + 1.
         ends = [max(stop - 1, 0) for _, stop in spans]
-        last = ids.numpy()[ends].tolist() if _on_host(ids) else ids[torch.tensor(ends, device=ids.device)].tolist()
+        last = ids.numpy()[ends].tolist() if on_host(ids) else ids[torch.tensor(ends, device=ids.device)].tolist()
         for b, ((start, stop), top) in enumerate(zip(spans, last)):
             beams = top + 1
             if stop > start and beams != height:
@@ -510,7 +510,7 @@ class RangeProjector:
         for b, (start, stop) in enumerate(spans[1:], 1):
             group[start:stop] += b * height
         group = group[::_CHECK_STRIDE]
-        if _on_host(xyz):
+        if on_host(xyz):
             table = _run_table_host(xyz.detach().numpy(), group.numpy(), batch * height)
         else:
             x, y, z = xyz.unbind(1)
@@ -542,12 +542,6 @@ def _in_view(x: Any, y: Any, mid: float, half: float) -> Any:
     return (forward >= 0) & (abs(across) <= forward * math.tan(half))
 
 
-def _on_host(tensor: Tensor) -> bool:
-    """Whether the whole-sweep integer and boolean passes of a projection run in numpy: on the CPU, where numpy's
-    comparisons, nonzero and scans cost a quarter to a fifth of torch's on one thread (the arrays are views)."""
-    return tensor.device.type == "cpu"
-
-
 def _run_table_host(xyz: np.ndarray, group: np.ndarray, groups: int) -> Tensor:
     """The scan-order check's ``(groups, longest run)`` table of ``z |z| / (x^2 + y^2)`` on the host, NaN-padded:
     row g holds the run of points whose non-decreasing ``group`` is g. numpy computes the slopes on contiguous
@@ -574,7 +568,7 @@ def _xy_planes(pts: Tensor) -> Tensor:
     xy = pts[:, :2].detach()
     if xy.dtype not in (torch.float32, torch.float64):
         xy = xy.float()
-    if _on_host(xy):
+    if on_host(xy):
         return torch.from_numpy(np.ascontiguousarray(xy.numpy().T))
     return xy.T.contiguous()
 
