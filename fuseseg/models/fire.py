@@ -16,6 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from fuseseg.models.row_strips import conv_rows, input_rows
+
 __all__ = ["Fire", "FireDeconv", "bilinear_upsampling_kernel"]
 
 
@@ -135,3 +137,17 @@ class FireDeconv(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         s = F.relu(self.deconv(F.relu(self.squeeze(x))))
         return torch.cat([F.relu(self.expand1x1(s)), F.relu(self.expand3x3(s))], dim=1)
+
+    def input_rows(self, start: int, stop: int, height: int) -> tuple[int, int, int, int]:
+        """Input rows ``[lo, hi)`` and zero padding rows ``(top, bottom)`` that output rows ``[start, stop)`` read
+        (:mod:`fuseseg.models.row_strips`): those of the 3x3 expansion, the other layers being row-wise."""
+        return input_rows(self.expand3x3, start, stop, height)
+
+    def forward_rows(self, x: Tensor, rows: tuple[int, int, int, int], start: int) -> Tensor:
+        """The module's output rows ``[start, ...)`` from the strip ``x`` of input rows ``rows`` (see
+        :meth:`input_rows`), through the parameters: the same values as those rows of :meth:`forward`."""
+        s = F.relu(self.deconv(F.relu(self.squeeze(x))))
+        e3 = F.relu(conv_rows(self.expand3x3, (self.expand3x3.weight, self.expand3x3.bias), s, rows[2:]))
+        skip = start - rows[0]  # the 1x1 expansion reads only the output rows themselves
+        e1 = F.relu(self.expand1x1(s[:, :, skip : skip + e3.shape[-2]]))
+        return torch.cat([e1, e3], dim=1)

@@ -226,14 +226,11 @@ class SqueezeSeg(RangeSegmenter):
         up, height = self.fire_deconv13, int(x.shape[-2])
         strips = []
         for start in range(0, height, rows):
-            # conv14 reads d13 rows [lo, hi); their 3x3 expansion reads the squeezed rows [lo3, hi3) (the squeeze,
-            # the 1 x 4 deconvolution and the 1x1 expansion are row-wise).
+            # conv14 reads d13 rows [lo, hi), which read d12 rows up.input_rows(lo, hi)
             lo, hi, *pad14 = input_rows(self.conv14, start, min(start + rows, height), height)
-            lo3, hi3, *pad3 = input_rows(up.expand3x3, lo, hi, height)
-            s = F.relu(up.deconv(F.relu(up.squeeze(d12[:, :, lo3:hi3]))))
-            e1 = F.relu(up.expand1x1(s[:, :, lo - lo3 : hi - lo3]))
-            e3 = F.relu(conv_rows(up.expand3x3, (up.expand3x3.weight, up.expand3x3.bias), s, tuple(pad3)))
-            d13 = torch.cat([e1, e3], dim=1).add_(F.relu(self.conv1_skip(x[:, :, lo:hi])))
+            needed = up.input_rows(lo, hi, height)
+            d13 = up.forward_rows(d12[:, :, needed[0] : needed[1]], needed, lo)
+            d13.add_(F.relu(self.conv1_skip(x[:, :, lo:hi])))
             strips.append(conv_rows(self.conv14, (self.conv14.weight, self.conv14.bias), d13, tuple(pad14)))
         return torch.cat(strips, dim=2) if len(strips) > 1 else strips[0]
 

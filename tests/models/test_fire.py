@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 import torch.nn.functional as F
 
@@ -57,3 +58,16 @@ class TestFireDeconv:
         up = FireDeconv(4, 2, 3, 3).double()
         x = torch.rand(1, 4, 2, 4, dtype=torch.float64, requires_grad=True)
         assert torch.autograd.gradcheck(up, (x,), fast_mode=True)
+
+    @pytest.mark.parametrize(("start", "stop"), [(0, 3), (2, 5), (4, 7), (0, 7)])
+    def test_forward_rows_are_the_rows_of_forward(self, start: int, stop: int) -> None:
+        # a strip at the top border, one inside, one at the bottom border and the whole map, each from the input
+        # rows input_rows names (with their zero padding rows)
+        up = FireDeconv(6, 3, 4, 5).double()
+        with torch.no_grad():
+            up.deconv.weight.normal_()  # not the symmetric bilinear start: a row mix-up would show
+        x = torch.randn(1, 6, 7, 5, dtype=torch.float64)
+        rows = up.input_rows(start, stop, 7)
+        assert rows == (max(start - 1, 0), min(stop + 1, 7), int(start == 0), int(stop == 7))
+        got = up.forward_rows(x[:, :, rows[0] : rows[1]], rows, start)
+        torch.testing.assert_close(got, up(x)[:, :, start:stop], rtol=0, atol=1e-12)
