@@ -204,7 +204,9 @@ class ModelConfig:
     rgb_crop: bool = _field(
         False,
         "FuseSeg: run the RGB branch only on the image rows and columns the warp reads (plus a margin, aligned to "
-        "the stride 32; beyond the paper). Off by default: the segmentation tables have not been rerun with it.",
+        "the stride 32; beyond the paper). Off by default: no accuracy loss in the miniature "
+        "(experiments/rgb_crop.md), but it saves only 2-3 % of the CPU latency on KITTI and reads its box on the "
+        "host in every forward pass.",
     )
     crf: bool = _field(True, "Apply SqueezeSeg's recurrent CRF after conv14.")
     crf_iterations: int = _field(3, "Mean-field iterations of the CRF (paper: 3).")

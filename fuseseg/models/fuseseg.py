@@ -57,11 +57,13 @@ holds the features to 1 % and 20 %). A tighter ``rgb_crop_margin`` keeps fewer r
 edge). A batch with nothing visible, or whose positions reach the whole image, runs uncropped; so does the export
 graph (its shapes are static: an exported ``rgb_crop=True`` model computes what the uncropped one does).
 
-The switch is off by default. In the miniature (``experiments/rgb_crop.md``: 3 paired seeds, a 100-step schedule,
-a crop tighter than the default: margin 0 on the half-scale image) switching the crop on at test time only changes
-the mean IoU by -0.02 ± 0.03 points, and training with it by -1.1 ± 3.9 (within the seeds' spread of 3.9), but the
-cyclist IoU is lower in every seed (-5.1 ± 2.9); and at the default margin the crop keeps 91 % of KITTI's image
-rows, so it saves only a few percent of FuseSeg's CPU latency (``benchmarks/test_bench_rgb_crop.py``).
+The switch is off by default. In the miniature (``experiments/rgb_crop.md``: 3 paired seeds at the preset's 250
+steps, with a crop tighter than the default: margin 0 on the half-scale image) training with the crop changes the
+mean IoU by +1.7 ± 2.7 points (per seed -0.1, +0.4, +4.8) and no class loses beyond seed noise; switching it on at
+test time only changes it by -0.01 ± 0.05. It stays off because it buys little and is no longer the paper's model:
+at the default margin it keeps 91 % of KITTI's image rows and saves 2-3 % of FuseSeg's CPU latency
+(``benchmarks/test_bench_rgb_crop.py``), and its box is a host read that an accelerator waits for in every forward
+pass before the RGB branch can be queued (not measured on one).
 
 Warp options beyond the paper (``warp_sampler``, ``warp_occlusion``, ``warp_mode``; defaults the paper's, see
 :class:`fuseseg_geo.SplineWarp`): what they need beyond the correspondences (``corr_range`` for ``edge_aware``,
