@@ -7,8 +7,10 @@ solve) and the three FuseSeg levels (64 x 128 / 64 / 32 from MobileNetV2 maps of
 ``eager`` runs it as is, ``compiled`` through ``torch.compile(fullgraph=True)`` with the correspondence count
 marked dynamic (``torch._dynamo.mark_dynamic`` on ``M``: one graph for any ``M``, as ``dynamic=True`` gives, while the
 feature maps keep static shapes). The compilation happens in the warm-up round and is not timed. The ratio
-compiled / eager is written to the compiled entries' ``extra_info["ratio_to_eager"]`` (eager runs first);
-``compiled_dynamic`` compiles with ``dynamic=True`` (every size symbolic, the feature maps' too).
+compiled / eager is written to the compiled entries' ``extra_info["ratio_to_eager"]`` (eager runs first), and
+``extra_info["ratio_to_eager_interleaved"]`` holds the same ratio from eager and compiled calls alternated after
+the timed rounds (medians of :data:`INTERLEAVED_ROUNDS` each), which a shared machine's drift between the entries
+does not move; ``compiled_dynamic`` compiles with ``dynamic=True`` (every size symbolic, the feature maps' too).
 ``grid_sample`` (80 % of the time, with the output mask multiplied in the same op), the level positions (the
 spline on the level's pixel grid, separable squared distances) and farthest point sampling run as opaque ops in the
 graph that call the eager kernels (ATen's ``grid_sample``, the tiled grid evaluation, the grid-accelerated numpy
@@ -18,6 +20,9 @@ so on CPU the compiled function runs at eager speed (the rest of the graph is sm
 """
 
 from __future__ import annotations
+
+import statistics
+import time
 
 import numpy as np
 import pytest
@@ -29,6 +34,7 @@ BATCH = 8
 LEVELS = ((64, 128), (64, 64), (64, 32))
 RGB_MAPS = ((32, (47, 156)), (96, (24, 78)), (1280, (12, 39)))
 _MEDIANS: dict[str, float] = {}
+INTERLEAVED_ROUNDS = 10
 
 
 def _inputs() -> tuple[torch.Tensor, ...]:
@@ -72,6 +78,22 @@ def test_compiled_against_eager(benchmark, entry):
     with torch.no_grad():
         out = benchmark.pedantic(run, args=inputs, rounds=10, warmup_rounds=1)
     assert [o.shape[-2:] for o in out] == list(LEVELS)
+    if benchmark.stats is None:  # --benchmark-disable: the body ran once, untimed
+        return
     _MEDIANS[entry] = benchmark.stats.stats.median
     if entry != "eager" and "eager" in _MEDIANS:
         benchmark.extra_info["ratio_to_eager"] = round(_MEDIANS[entry] / _MEDIANS["eager"], 3)
+    if entry != "eager":
+        benchmark.extra_info["ratio_to_eager_interleaved"] = round(_interleaved_ratio(run, inputs), 3)
+
+
+def _interleaved_ratio(compiled, inputs) -> float:
+    """Median compiled / median eager over :data:`INTERLEAVED_ROUNDS` alternated calls of each."""
+    times: dict[str, list[float]] = {"eager": [], "compiled": []}
+    with torch.no_grad():
+        for _ in range(INTERLEAVED_ROUNDS):
+            for name, run, args in (("eager", fit_and_warp, INPUTS), ("compiled", compiled, inputs)):
+                start = time.perf_counter()
+                run(*args)
+                times[name].append(time.perf_counter() - start)
+    return statistics.median(times["compiled"]) / statistics.median(times["eager"])

@@ -192,6 +192,8 @@ def test_interleaved_ratios(benchmark) -> None:
             times[name].append(time.perf_counter() - start)
 
     run(benchmark, one_round)
+    if benchmark.stats is None:  # --benchmark-disable: one untimed round, nothing to report
+        return
     times = {name: t[WARMUP:] for name, t in times.items()}  # drop the warm-up rounds
     best = {name: min(t) for name, t in times.items()}
     for name, t in times.items():

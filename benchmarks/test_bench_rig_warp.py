@@ -67,6 +67,8 @@ def test_rig_against_single_cameras(benchmark, entry):
     benchmark.group = "rig warp: 6 nuScenes cameras, N = 48, 3 levels"
     out = benchmark.pedantic(_rig if entry == "rig" else _single_calls, rounds=20, warmup_rounds=2)
     assert len(out) == (3 if entry == "rig" else 6)
+    if benchmark.stats is None:  # --benchmark-disable: the body ran once, untimed
+        return
     _MEDIANS[entry] = benchmark.stats.stats.median
     if entry == "rig" and "six single-camera calls" in _MEDIANS:
         ratio = _MEDIANS["rig"] / _MEDIANS["six single-camera calls"]
