@@ -8,7 +8,8 @@ Input: the real KITTI object frame 000000 (bundled), its ~19k correspondences re
 
 - ``fit+positions B=8``: the fit (control points + spline solve) and the source positions of the three levels
   (64 x 128, 64 x 64, 64 x 32) for N = 4, 24, 48, 96, 192, 384. Each entry's ``extra_info["ratio_to_n48"]`` is its
-  median over the N = 48 median of the same run.
+  median over the N = 48 median of the same run, ``ratio_to_n48_interleaved`` the same from ten calls of each
+  alternated after the timed rounds (a shared machine's drift between the entries does not move it).
 - ``fps B=8 N=...``: ``farthest_point_sampling`` as the library runs it (``auto``: the grid form on CPU from
   k = 40) beside the dense loop (``dense``: k full passes) on the same input; the auto entry's
   ``extra_info["ratio_to_dense"]`` is the ratio of the medians.
@@ -17,6 +18,9 @@ Run the parameters in file order (the default): the ratios read the medians meas
 """
 
 from __future__ import annotations
+
+import statistics
+import time
 
 import numpy as np
 import pytest
@@ -57,15 +61,29 @@ def _record(benchmark, key: tuple[str, int], baseline: tuple[str, int], name: st
 @pytest.mark.parametrize("num", CONTROL_POINTS)
 def test_fit_and_positions(benchmark, num):
     benchmark.group = f"fit+positions B={BATCH}"
-    warp = SplineWarp(num)
-
-    def run():
-        field = warp.fit(TARGET, SOURCE)
-        return [warp.feature_positions(field, level, (64, 512)) for level in LEVELS]
-
-    out = benchmark.pedantic(run, rounds=10, warmup_rounds=1)
+    out = benchmark.pedantic(_fit_and_positions, args=(num,), rounds=10, warmup_rounds=1)
     assert [o.shape for o in out] == [(BATCH, h * w, 2) for h, w in LEVELS]
     _record(benchmark, ("fit", num), ("fit", 48), "ratio_to_n48")
+    if benchmark.stats is not None and num != 48:
+        benchmark.extra_info["ratio_to_n48_interleaved"] = round(_interleaved_ratio(num), 3)
+
+
+def _fit_and_positions(num: int) -> list[torch.Tensor]:
+    warp = SplineWarp(num)
+    field = warp.fit(TARGET, SOURCE)
+    return [warp.feature_positions(field, level, (64, 512)) for level in LEVELS]
+
+
+def _interleaved_ratio(num: int, rounds: int = 10) -> float:
+    """Median of ``num`` over median of N = 48 from alternated calls: immune to the machine's drift between the
+    parametrised entries, which the medians of ``ratio_to_n48`` come from."""
+    times: dict[int, list[float]] = {num: [], 48: []}
+    for _ in range(rounds):
+        for count in (48, num):
+            start = time.perf_counter()
+            _fit_and_positions(count)
+            times[count].append(time.perf_counter() - start)
+    return statistics.median(times[num]) / statistics.median(times[48])
 
 
 @pytest.mark.parametrize("num", CONTROL_POINTS)
