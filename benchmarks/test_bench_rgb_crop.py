@@ -90,10 +90,11 @@ def test_fuseseg_with_and_without_the_crop(benchmark, frame: str) -> None:
     inputs = FRAME_INPUTS[frame]
     times: dict[str, list[float]] = {k: [] for k in MODELS}
     cpu: dict[str, list[float]] = {k: [] for k in MODELS}
+    rounds = 1 if benchmark.disabled else ROUNDS  # --benchmark-disable: one untimed pass of every variant
     with torch.inference_mode():
         for call in MODELS.values():  # warm-up
             call(inputs)
-        for _ in range(ROUNDS):
+        for _ in range(rounds):
             for key, call in MODELS.items():
                 start, start_cpu = time.perf_counter(), time.thread_time()
                 call(inputs)
@@ -121,4 +122,4 @@ def test_fuseseg_with_and_without_the_crop(benchmark, frame: str) -> None:
         with torch.inference_mode():
             MODELS["fuseseg_crop"](inputs)
 
-    benchmark.pedantic(crop, rounds=ROUNDS, warmup_rounds=1, iterations=1)
+    benchmark.pedantic(crop, rounds=rounds, warmup_rounds=1, iterations=1)
