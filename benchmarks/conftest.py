@@ -3,13 +3,27 @@
 from __future__ import annotations
 
 import gc
-from collections.abc import Callable
+import statistics
+import time
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import pytest
 import torch
 
 from fuseseg.engine.bench import cpu_name
+
+
+def alternated_medians(calls: Mapping[str, Callable[[], object]], rounds: int = 10) -> dict[str, float]:
+    """Median seconds of each call over ``rounds`` rounds that make every call once, in turn: a shared machine's
+    drift falls on all of them alike, where separately timed entries can drift apart."""
+    times: dict[str, list[float]] = {name: [] for name in calls}
+    for _ in range(rounds):
+        for name, call in calls.items():
+            start = time.perf_counter()
+            call()
+            times[name].append(time.perf_counter() - start)
+    return {name: statistics.median(t) for name, t in times.items()}
 
 
 def _status_kib(key: str) -> int:

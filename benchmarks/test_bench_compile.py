@@ -21,13 +21,11 @@ so on CPU the compiled function runs at eager speed (the rest of the graph is sm
 
 from __future__ import annotations
 
-import statistics
-import time
-
 import numpy as np
 import pytest
 import torch
 
+from conftest import alternated_medians
 from fuseseg_geo import LidarCameraCalibration, RangeProjector, SplineWarp, samples
 
 BATCH = 8
@@ -89,11 +87,8 @@ def test_compiled_against_eager(benchmark, entry):
 
 def _interleaved_ratio(compiled, inputs) -> float:
     """Median compiled / median eager over :data:`INTERLEAVED_ROUNDS` alternated calls of each."""
-    times: dict[str, list[float]] = {"eager": [], "compiled": []}
     with torch.no_grad():
-        for _ in range(INTERLEAVED_ROUNDS):
-            for name, run, args in (("eager", fit_and_warp, INPUTS), ("compiled", compiled, inputs)):
-                start = time.perf_counter()
-                run(*args)
-                times[name].append(time.perf_counter() - start)
-    return statistics.median(times["compiled"]) / statistics.median(times["eager"])
+        medians = alternated_medians(
+            {"eager": lambda: fit_and_warp(*INPUTS), "compiled": lambda: compiled(*inputs)}, INTERLEAVED_ROUNDS
+        )
+    return medians["compiled"] / medians["eager"]

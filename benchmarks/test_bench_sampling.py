@@ -19,13 +19,11 @@ Run the parameters in file order (the default): the ratios read the medians meas
 
 from __future__ import annotations
 
-import statistics
-import time
-
 import numpy as np
 import pytest
 import torch
 
+from conftest import alternated_medians
 from fuseseg_geo import LidarCameraCalibration, RangeProjector, SplineWarp, samples
 from fuseseg_geo.sampling import _farthest_point_sampling
 
@@ -74,16 +72,11 @@ def _fit_and_positions(num: int) -> list[torch.Tensor]:
     return [warp.feature_positions(field, level, (64, 512)) for level in LEVELS]
 
 
-def _interleaved_ratio(num: int, rounds: int = 10) -> float:
+def _interleaved_ratio(num: int) -> float:
     """Median of ``num`` over median of N = 48 from alternated calls: immune to the machine's drift between the
     parametrised entries, which the medians of ``ratio_to_n48`` come from."""
-    times: dict[int, list[float]] = {num: [], 48: []}
-    for _ in range(rounds):
-        for count in (48, num):
-            start = time.perf_counter()
-            _fit_and_positions(count)
-            times[count].append(time.perf_counter() - start)
-    return statistics.median(times[num]) / statistics.median(times[48])
+    medians = alternated_medians({"n48": lambda: _fit_and_positions(48), "n": lambda: _fit_and_positions(num)})
+    return medians["n"] / medians["n48"]
 
 
 @pytest.mark.parametrize("num", CONTROL_POINTS)
