@@ -164,7 +164,7 @@ def _grid_farthest_point_sampling(coords: Tensor, k: int, valid: Tensor) -> tupl
     layout = _cell_layout(values, mask)
     if layout is None:
         return None
-    cells, size, order, slots, counts = layout
+    cells, size, order, local, slots, counts = layout
     rows = batch * cells
     trash = rows * size  # one spare slot at the end: the masked points' "slot"
     dtype = values[0].dtype
@@ -186,7 +186,7 @@ def _grid_farthest_point_sampling(coords: Tensor, k: int, valid: Tensor) -> tupl
     low = np.full((grid_dims, rows), np.inf, dtype=dtype)  # (G, B C): bounding boxes, empty cells never reached
     high = np.full((grid_dims, rows), -np.inf, dtype=dtype)
     for d, value in enumerate(values):
-        ordered = value.reshape(-1)[order]
+        ordered = value.reshape(-1).take(order)
         columns[d, slots] = ordered
         if d < grid_dims:
             low[d, group_rows[real]] = np.minimum.reduceat(ordered, starts)[real]
@@ -195,7 +195,7 @@ def _grid_farthest_point_sampling(coords: Tensor, k: int, valid: Tensor) -> tupl
     low, high = low.reshape(grid_dims, batch, cells), high.reshape(grid_dims, batch, cells)
     points = np.stack([value.reshape(-1) for value in values])  # (D, B M)
     ids = np.full(trash + 1, num, dtype=np.int32 if num < 2**31 else np.int64)
-    ids[slots] = order % num
+    ids[slots] = local.astype(ids.dtype)  # a cast first: numpy's casting assignment through an index is slow
     ids = ids[:trash]  # flat over the (B C, P) table
     state = np.full(trash + 1, -np.inf, dtype=dtype)
     state[slots] = np.inf
@@ -252,7 +252,8 @@ def _grid_farthest_point_sampling(coords: Tensor, k: int, valid: Tensor) -> tupl
         stale = bool(top.min() <= 0)
         if stale:
             current = np.where(top[:, 0] >= 0, current, 0)  # exhausted (all -1) or empty: 0, as the dense loop
-    final = np.where(mask, state[target].reshape(batch, num), dtype.type(-1.0))
+    state[trash] = -1.0  # the masked points' slot: their final state
+    final = state.take(target).reshape(batch, num)
     return torch.from_numpy(picks), torch.from_numpy(final)
 
 
@@ -261,7 +262,7 @@ _NUMPY_FLOATS = (torch.float16, torch.float32, torch.float64)
 
 def _cell_layout(
     values: list[np.ndarray], mask: np.ndarray
-) -> tuple[int, int, np.ndarray, np.ndarray, np.ndarray] | None:
+) -> tuple[int, int, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
     """Bucket each sample's valid points into square cells of about :data:`_CELL_POINTS` points.
 
     Args:
@@ -271,13 +272,14 @@ def _cell_layout(
     Returns:
         the cells per sample ``C``, the slots per cell ``P``, the flat point indices ``(B M,)`` in cell order
         (cells row-major per sample, points in index order within a cell, a sample's masked points after its
-        cells), their flat slots in a ``(B C, P)`` table (masked points: the trash slot ``B C P``) and the number
-        of points per (sample, cell) group ``(B (C + 1),)``, the last of each sample holding its masked points;
-        None where the padding would exceed :data:`_GRID_MAX_PADDING` slots per point.
+        cells), the same as indices within their samples, their flat slots in a ``(B C, P)`` table (masked
+        points: the trash slot ``B C P``) and the number of points per (sample, cell) group ``(B (C + 1),)``, the
+        last of each sample holding its masked points; None where the padding would exceed
+        :data:`_GRID_MAX_PADDING` slots per point.
     """
     batch, num = mask.shape
     # The cells only choose buckets, exactness is not at stake: float32 arithmetic (float64 stays float64).
-    grid = [v if v.dtype == np.float64 else v.astype(np.float32) for v in values[:2]]
+    grid = [v if v.dtype == np.float64 else v.astype(np.float32, copy=False) for v in values[:2]]
     count = mask.sum(1)
     some = count > 0
     everywhere = bool(mask.all())
@@ -303,8 +305,8 @@ def _cell_layout(
     for d, g in enumerate(grid):
         scaled = g - low[:, d : d + 1].astype(g.dtype)
         scaled *= (1.0 / side[:, None]).astype(g.dtype)
-        index = scaled.astype(index_type)  # truncation: floor for the valid points, which are >= low
-        np.clip(index, 0, per_axis[:, d : d + 1] - 1, out=index)
+        index = scaled.astype(index_type)  # truncation: floor for the valid points, which are >= low (so >= 0)
+        np.minimum(index, per_axis[:, d : d + 1] - 1, out=index)  # masked points may go below 0: replaced below
         if d:
             index *= stride[:, None].astype(index_type)
             cell += index
@@ -314,25 +316,26 @@ def _cell_layout(
     assert cell is not None
     if not everywhere:
         cell = np.where(mask, cell, cells)  # masked points go after the sample's cells
+    # Each sample's points sorted by cell, stably (then by index): numpy sorts 16-bit keys by radix, and a row at
+    # a time stays in cache (B = 8, M = 19k: 0.7 ms, against 2.5 ms for one flat 16-bit sort and 7 ms for int32).
+    local = np.argsort(cell.astype(np.uint16) if cells < 2**16 else cell, axis=1, kind="stable")
+    order = local + (np.arange(batch) * num)[:, None]
+    order, local = order.reshape(-1), local.reshape(-1)
     cell += (np.arange(batch) * (cells + 1))[:, None].astype(index_type)  # the (sample, cell) group
-    key = cell.reshape(-1)
-    if batch * (cells + 1) < 2**15:  # numpy sorts 16-bit keys by radix: a third of the time of int64
-        key = key.astype(np.int16)
-    order = np.argsort(key, kind="stable")  # by sample, cell, then index
-    per_cell = np.bincount(key, minlength=batch * (cells + 1))
+    per_cell = np.bincount(cell.reshape(-1), minlength=batch * (cells + 1))
     size = int(per_cell.reshape(batch, cells + 1)[:, :cells].max()) if cells else 0
     if size == 0 or batch * cells * size > _GRID_MAX_PADDING * max(int(count.sum()), 1) + 1024:
         return None
     # A point's slot is its group's first slot plus its rank in the group (its sorted position minus the group's
-    # start): one per-group offset, gathered, plus the sorted positions. Masked groups map past the table, then
-    # onto the trash slot.
+    # start): the groups' offsets, repeated over their sorted points, plus the sorted positions. Masked groups map
+    # past the table, then onto the trash slot.
     trash = batch * cells * size
     group = np.arange(batch * (cells + 1))
     sample, in_sample = np.divmod(group, cells + 1)
     offset = (group - sample) * size - (np.cumsum(per_cell) - per_cell)
     offset[in_sample == cells] = trash
-    slots = offset.take(key.take(order))
+    slots = np.repeat(offset, per_cell)
     slots += np.arange(batch * num)
     if not everywhere:
         np.minimum(slots, trash, out=slots)
-    return cells, size, order, slots, per_cell
+    return cells, size, order, local, slots, per_cell

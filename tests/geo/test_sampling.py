@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from fuseseg_geo import farthest_point_sampling
+from fuseseg_geo import farthest_point_sampling, sampling
 from fuseseg_geo.sampling import _farthest_point_sampling
 
 
@@ -143,6 +143,24 @@ class TestGridFarthestPointSampling:
         assert public[0, :30].unique().numel() == 30 and bool((public[0, 30:] == public[0, 0]).all())
         assert bool((public[2] == 0).all())
         assert public[1].unique().numel() == 1200  # the duplicates are distinct indices
+
+    def test_more_cells_than_16_bit_keys(self, monkeypatch):
+        # About one point per cell: past 65535 cells per sample the cells are sorted by wider keys. The skip is
+        # exact whatever the cells hold (their boxes are their points'), so the picks cannot show a wrong sort:
+        # the table's rows can. The cells are row-major and hold one lattice point each here, so the points in
+        # table order climb the lattice's rows.
+        monkeypatch.setattr(sampling, "_CELL_POINTS", 1)
+        ys, xs = torch.meshgrid(torch.arange(250.0), torch.arange(300.0), indexing="ij")
+        lattice = torch.stack([xs, ys], -1).reshape(-1, 2) + 0.5
+        points = lattice[torch.randperm(len(lattice), generator=torch.Generator().manual_seed(7))][None]
+        columns = [np.ascontiguousarray(c.numpy()) for c in points.unbind(-1)]
+        layout = sampling._cell_layout(columns, np.ones((1, len(lattice)), dtype=bool))
+        assert layout is not None
+        cells, size, order = layout[:3]
+        assert cells >= 2**16 and size == 1
+        assert bool((np.diff(columns[1].reshape(-1).take(order)) >= 0).all())
+        (dense, dense_state), (grid, grid_state) = self._both(points, 60)
+        assert torch.equal(dense, grid) and torch.equal(dense_state, grid_state)
 
     def test_uneven_spread_falls_back_to_dense(self):
         points = torch.zeros(1, 4000, 2)
