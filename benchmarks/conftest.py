@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import os
 import statistics
 import time
 from collections.abc import Callable, Mapping
@@ -11,7 +12,12 @@ from pathlib import Path
 import pytest
 import torch
 
+from fuseseg.engine.allocator import retain_freed_memory
 from fuseseg.engine.bench import cpu_name
+
+# FUSESEG_BENCH_RETAIN_MEMORY=1 times the suites with freed memory kept in the process, as the command line runs
+# (fuseseg.engine.allocator); unset, with glibc's defaults, as a user's own script runs.
+RETAIN_MEMORY = os.environ.get("FUSESEG_BENCH_RETAIN_MEMORY", "") == "1" and retain_freed_memory()
 
 
 def alternated_medians(calls: Mapping[str, Callable[[], object]], rounds: int = 10) -> dict[str, float]:
@@ -55,3 +61,4 @@ def one_thread():
 def _machine_info(benchmark) -> None:
     benchmark.extra_info["cpu"] = cpu_name()
     benchmark.extra_info["threads"] = torch.get_num_threads()
+    benchmark.extra_info["retain_memory"] = RETAIN_MEMORY

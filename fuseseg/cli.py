@@ -70,6 +70,16 @@ def _add_config_options(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_memory_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--retain-memory",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="keep freed memory in the process (glibc): CPU forward passes without page faults, the resident "
+        "size staying at its peak (fuseseg.engine.allocator)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every subcommand."""
     parser = argparse.ArgumentParser(
@@ -134,6 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     p.add_argument("--batch-size", type=int, default=None, help="frames per forward pass (default: eval.batch_size)")
     p.add_argument("--name", default=None, help="method name in the table (default: the variant)")
+    _add_memory_option(p)
 
     p = sub.add_parser(
         "infer",
@@ -177,6 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="data settings over the model's configuration, e.g. data.sensor=nuscenes (repeatable)",
     )
     p.add_argument("--out", type=Path, default=None, help="output folder (default: next to each sweep)")
+    _add_memory_option(p)
     p.add_argument("--checkpoint", type=Path, default=None, help="trained checkpoint")
     p.add_argument(
         "--variant",
@@ -225,6 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--out", type=Path, default=None, help="folder for bench.md / bench.json")
+    _add_memory_option(p)
 
     p = sub.add_parser(
         "rgb-lookup",
@@ -545,6 +558,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     parser = build_parser()
     args = parser.parse_args(argv)
+    if getattr(args, "retain_memory", False):
+        from fuseseg.engine.allocator import retain_freed_memory
+
+        retain_freed_memory()
     try:
         return _COMMANDS[args.command](args)
     except (ConfigError, CheckpointError, FileNotFoundError, TrainingError, ValueError, OutputError) as e:

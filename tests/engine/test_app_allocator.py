@@ -1,0 +1,85 @@
+"""``retain_freed_memory``: glibc keeps freed memory, so repeated forward passes stop faulting pages in.
+
+Page faults are counted (``getrusage``), not timed: the count is a property of the allocator, the same on any
+machine, where a latency would depend on it.
+"""
+
+from __future__ import annotations
+
+import platform
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from fuseseg.engine import allocator
+from fuseseg.engine.allocator import retain_freed_memory
+
+glibc = pytest.mark.skipif(
+    not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc",
+    reason="mallopt is glibc's",
+)
+
+# A real batch-1 SqueezeSeg forward pass (the bundled KITTI frame), three times after two warm-up passes; prints
+# the minor page faults per pass.
+_FAULTS = textwrap.dedent(
+    """
+    import resource, sys, warnings
+    import torch
+    from fuseseg.engine.allocator import retain_freed_memory
+    if sys.argv[1] == "retain":
+        assert retain_freed_memory()
+    torch.set_num_threads(1)
+    warnings.simplefilter("ignore")
+    from fuseseg.engine.bench import bench_input
+    from fuseseg.models import build_model
+    batch = bench_input()
+    model = build_model("sqseg").eval()
+    inputs = {k: batch[k] for k in ("range_image", "mask")}
+    with torch.inference_mode():
+        for _ in range(2):
+            model(**inputs)
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        for _ in range(3):
+            model(**inputs)
+    print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) // 3)
+    """
+)
+
+
+def _faults_per_pass(mode: str) -> int:
+    out = subprocess.run(
+        [sys.executable, "-c", _FAULTS, mode], capture_output=True, text=True, timeout=300, check=True
+    ).stdout
+    return int(out.split()[-1])
+
+
+@glibc
+def test_forward_passes_stop_faulting():
+    system, retained = _faults_per_pass("system"), _faults_per_pass("retain")
+    # glibc's defaults: thousands of fresh pages per pass (8-15 thousand measured); retained: almost none.
+    assert system > 1000
+    assert retained < system / 20
+
+
+@glibc
+def test_idempotent_in_process():
+    # The pytest process keeps its memory afterwards: harmless, and what the command line does.
+    assert retain_freed_memory() and retain_freed_memory()
+
+
+def test_nothing_to_set_off_glibc(monkeypatch):
+    monkeypatch.setattr(allocator.sys, "platform", "darwin")
+    assert retain_freed_memory() is False
+
+
+def test_command_line_applies_it_unless_told_not_to(monkeypatch):
+    from fuseseg import cli
+
+    calls = []
+    monkeypatch.setattr(allocator, "retain_freed_memory", lambda: calls.append(True) or True)
+    monkeypatch.setitem(cli._COMMANDS, "bench", lambda args: 0)
+    assert cli.main(["bench"]) == 0 and calls == [True]
+    assert cli.main(["bench", "--no-retain-memory"]) == 0 and calls == [True]
+    assert not hasattr(cli.build_parser().parse_args(["export", "--checkpoint", "x", "--out", "y"]), "retain_memory")
