@@ -122,6 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
         "checkpoint's; every change is applied and recorded in OUT_DIR/changes.jsonl",
     )
     p.add_argument("--print-config", action="store_true", help="print the resolved, commented configuration and exit")
+    _add_memory_option(p)
 
     p = sub.add_parser(
         "evaluate",

@@ -5,12 +5,13 @@ A forward pass allocates and frees tensors of megabytes each. glibc hands alloca
 freed, and it trims the top of its heap once enough of it is free. Either way the next forward pass touches fresh
 pages, and each first touch of a page is a page fault that zeroes it. On a 2-core AMD EPYC, one thread, batch 1
 (KITTI, 64 x 512), SqueezeSeg takes 8-15 thousand page faults per forward pass under glibc's defaults, about a
-quarter of its latency; with :func:`retain_freed_memory` it takes almost none (``benchmarks/README.md``).
+quarter of its latency; with :func:`retain_freed_memory` it takes almost none (``benchmarks/README.md``). A CPU
+training step (forward and backward, batch 2) takes 15 % less for FuseSeg, 6 % less for SqueezeSeg.
 
 The cost: the process keeps the memory it freed, so its resident size stays at its peak. That is what an
 inference or benchmark process wants, and what replacing ``malloc`` (jemalloc, tcmalloc through ``LD_PRELOAD``,
-as PyTorch's CPU tuning guide suggests) achieves as well. ``fuseseg bench``, ``infer`` and ``evaluate`` call it
-unless ``--no-retain-memory`` is given; a library never changes its host process's allocator by itself.
+as PyTorch's CPU tuning guide suggests) achieves as well. ``fuseseg train``, ``evaluate``, ``infer`` and ``bench``
+call it unless ``--no-retain-memory`` is given; the libraries never change their host process's allocator.
 """
 
 from __future__ import annotations
