@@ -281,8 +281,9 @@ class MobileNetV2(nn.Module):
     Row strips: in eval mode on the CPU, the layers of each :data:`ROW_STRIPS` entry (attribute ``row_strips``;
     ``()`` runs every layer on the whole map) run a strip of output rows at a time, each strip on the input rows it
     reads, so that the 6x expanded maps of the first blocks are never materialised whole (standard for inverted
-    residuals: the expansion, the depthwise convolution and the projection of one strip stay in cache). Only the
-    halo rows of each strip's receptive field are computed twice. The result is the same function, and in
+    residuals: the expansion, the depthwise convolution and the projection of one strip stay in cache; on the
+    machine measured most of the gain is the page faults that whole maps cost, see :mod:`fuseseg.models.row_strips`).
+    Only the halo rows of each strip's receptive field are computed twice. The result is the same function, and in
     practice the same floats (every output pixel is the same sum); gradients flow through it as usual. The layers
     of a strip chain run through their parameters, not as modules: a forward hook on any of them (or a global one)
     turns the strips off for the call, so that the hook sees the whole-map layers.

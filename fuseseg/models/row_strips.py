@@ -7,6 +7,13 @@ receptive field), keeps each layer's strip in cache; only the halo rows are comp
 strip takes the zero padding rows of the map's border explicitly (:func:`conv_rows`), the strip's other rows
 being real neighbours, so every output pixel is the same sum of the same terms as on the whole map.
 
+Measured on a 2-vCPU AMD EPYC (512 KiB L2 per core, 32 MiB L3), what strips save there is the allocator's cost
+more than the caches': a whole map of tens of MB is, under glibc's default ``malloc``, a fresh mapping that every
+forward pass faults in page by page, where a strip's few MB are reused from the heap. With freed memory kept in
+the process (:func:`fuseseg.engine.allocator.retain_freed_memory`, which the command line applies) whole maps and
+strips ran alike: MobileNetV2 on a KITTI crop 113 against 113 ms (117 against 143 without it), SqueezeSeg 132
+against 134 ms (148 against 176). The strips stay for the processes that keep glibc's defaults: a user's script.
+
 Example:
     >>> conv = torch.nn.Conv2d(2, 3, 3, padding=1)
     >>> x = torch.rand(1, 2, 10, 7)
