@@ -205,7 +205,7 @@ class ModelConfig:
         False,
         "FuseSeg: run the RGB branch only on the image rows and columns the warp reads (plus a margin, aligned to "
         "the stride 32; beyond the paper). Off by default: no accuracy loss in the miniature "
-        "(experiments/rgb_crop.md), but it saves only 2-3 % of the CPU latency on KITTI and reads its box on the "
+        "(experiments/rgb_crop.md), but it saves only 2-5 % of the CPU latency on KITTI and reads its box on the "
         "host in every forward pass.",
     )
     crf: bool = _field(True, "Apply SqueezeSeg's recurrent CRF after conv14.")

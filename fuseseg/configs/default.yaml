@@ -90,7 +90,7 @@ model:
   fused_layers: [fire2, fire4, fire7]
   # FuseSeg: run the RGB branch only on the image rows and columns the warp reads (plus a margin, aligned to the
   # stride 32; beyond the paper). Off by default: no accuracy loss in the miniature (experiments/rgb_crop.md),
-  # but it saves only 2-3 % of the CPU latency on KITTI and reads its box on the host in every forward pass.
+  # but it saves only 2-5 % of the CPU latency on KITTI and reads its box on the host in every forward pass.
   rgb_crop: false
   # Apply SqueezeSeg's recurrent CRF after conv14.
   crf: true

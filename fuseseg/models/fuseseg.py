@@ -61,7 +61,7 @@ The switch is off by default. In the miniature (``experiments/rgb_crop.md``: 3 p
 steps, with a crop tighter than the default: margin 0 on the half-scale image) training with the crop changes the
 mean IoU by +1.7 ± 2.7 points (per seed -0.1, +0.4, +4.8) and no class loses beyond seed noise; switching it on at
 test time only changes it by -0.01 ± 0.05. It stays off because it buys little and is no longer the paper's model:
-at the default margin it keeps 91 % of KITTI's image rows and saves 2-3 % of FuseSeg's CPU latency
+at the default margin it keeps 91 % of KITTI's image rows and saves 2-5 % of FuseSeg's CPU latency
 (``benchmarks/test_bench_rgb_crop.py``), and its box is a host read that an accelerator waits for in every forward
 pass before the RGB branch can be queued (not measured on one).
 
