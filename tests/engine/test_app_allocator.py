@@ -21,8 +21,8 @@ glibc = pytest.mark.skipif(
     reason="mallopt is glibc's",
 )
 
-# A real batch-1 SqueezeSeg forward pass (the bundled KITTI frame), three times after two warm-up passes; prints
-# the minor page faults per pass.
+# A real batch-1 SqueezeSeg forward pass (the bundled KITTI frame), five times after two warm-up passes; prints
+# the median of the minor page faults per pass (a pass in which the kept heap still grows to its peak faults once).
 _FAULTS = textwrap.dedent(
     """
     import resource, sys, warnings
@@ -37,13 +37,15 @@ _FAULTS = textwrap.dedent(
     batch = bench_input()
     model = build_model("sqseg").eval()
     inputs = {k: batch[k] for k in ("range_image", "mask")}
+    faults = []
     with torch.inference_mode():
         for _ in range(2):
             model(**inputs)
-        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-        for _ in range(3):
+        for _ in range(5):
+            before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
             model(**inputs)
-    print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) // 3)
+            faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+    print(sorted(faults)[2])
     """
 )
 
