@@ -189,7 +189,6 @@ def build_parser() -> argparse.ArgumentParser:
         help="data settings over the model's configuration, e.g. data.sensor=nuscenes (repeatable)",
     )
     p.add_argument("--out", type=Path, default=None, help="output folder (default: next to each sweep)")
-    _add_memory_option(p)
     p.add_argument("--checkpoint", type=Path, default=None, help="trained checkpoint")
     p.add_argument(
         "--variant",
@@ -199,6 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     p.add_argument("--no-pictures", action="store_true", help="write only the .label.npy files")
+    _add_memory_option(p)
 
     p = sub.add_parser(
         "export",

@@ -38,7 +38,7 @@ def retain_freed_memory() -> bool:
 
     Returns:
         ``True`` when glibc took both settings; ``False`` where there is nothing to set (not Linux / glibc, e.g.
-        macOS, Windows, musl), with the allocator left as it was.
+        macOS, Windows, musl: the allocator is left as it was) or where glibc refused a setting.
     """
     if not sys.platform.startswith("linux"):
         return False
