@@ -464,7 +464,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         crf=not args.no_crf,
         amp=amp_dtype(args.amp, device),
     )
-    table = format_bench(rows, device_name(device))
+    where = device_name(device) + (", freed memory kept in the process" if args.retain_memory else "")
+    table = format_bench(rows, where)
     print(table, end="")
     if args.out:
         from fuseseg.engine.atomic import write_text
@@ -562,7 +563,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if getattr(args, "retain_memory", False):
         from fuseseg.engine.allocator import retain_freed_memory
 
-        retain_freed_memory()
+        args.retain_memory = retain_freed_memory()  # what took effect (False off glibc), as bench.json records it
     try:
         return _COMMANDS[args.command](args)
     except (ConfigError, CheckpointError, FileNotFoundError, TrainingError, ValueError, OutputError) as e:

@@ -85,3 +85,14 @@ def test_command_line_applies_it_unless_told_not_to(monkeypatch):
     assert cli.main(["bench"]) == 0 and calls == [True]
     assert cli.main(["bench", "--no-retain-memory"]) == 0 and calls == [True]
     assert not hasattr(cli.build_parser().parse_args(["export", "--checkpoint", "x", "--out", "y"]), "retain_memory")
+
+
+@glibc
+@pytest.mark.parametrize("flag", [[], ["--no-retain-memory"]])
+def test_bench_table_says_whether_memory_was_kept(capsys, flag):
+    from fuseseg import cli
+
+    args = ["bench", "--variants", "sqseg", "--control-points", "", "--repeats", "1", "--warmup", "0", *flag]
+    assert cli.main(args) == 0
+    header = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("Latency per forward pass"))
+    assert ("freed memory kept in the process" in header) == (not flag)
