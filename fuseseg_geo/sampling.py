@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from fuseseg_geo._checks import check_finite, check_floating, check_mask, check_shape
+from fuseseg_geo._checks import check_finite, check_floating, check_mask, check_shape, on_host
 
 __all__ = ["farthest_point_sampling"]
 
@@ -107,7 +107,7 @@ def _farthest_point_sampling(points: Tensor, k: int, valid: Tensor, method: str 
     coords = coords.to(work)
     if method == "auto":
         large = k >= _GRID_MIN_K and num >= _GRID_MIN_POINTS
-        method = "grid" if points.device.type == "cpu" and large else "dense"
+        method = "grid" if on_host(points) and large else "dense"
     if method == "grid" and dims > 0 and num > 0:
         result = _grid_farthest_point_sampling(coords, k, valid)
         if result is not None:
@@ -156,7 +156,7 @@ def _grid_farthest_point_sampling(coords: Tensor, k: int, valid: Tensor) -> tupl
     per-call overhead (3-15 us) would cost more than the arithmetic; numpy's elementwise operations round the
     same (IEEE, one operation at a time).
     """
-    if coords.device.type != "cpu" or coords.dtype not in _NUMPY_FLOATS:
+    if not on_host(coords) or coords.dtype not in _NUMPY_FLOATS:
         return None
     batch, num, dims = coords.shape
     mask = valid.numpy()
