@@ -221,7 +221,8 @@ def _grid_farthest_point_sampling(coords: Tensor, k: int, valid: Tensor) -> tupl
         picks[:, step] = current
         flat = base + current
         pick = points.take(flat, axis=1)  # (D, B)
-        state.put(target.take(flat), -1.0)  # taken (the trash slot for masked picks)
+        pick_slots = target.take(flat)
+        state.put(pick_slots, -1.0)  # taken (the trash slot for masked picks)
         # The squared gap between the pick and each box: clamping into the box and subtracting rounds as the
         # distances' differences do (the clamped value is the box edge, or the pick itself for a gap of 0).
         value = pick[:grid_dims, :, None]
@@ -233,7 +234,7 @@ def _grid_farthest_point_sampling(coords: Tensor, k: int, valid: Tensor) -> tupl
         active = cell_max > bound
         if stale:  # a pick at distance 0 leaves its own cell's maximum stale unless the cell is updated
             # the picks' cells within their samples (a masked pick: cell 0, any of its sample's)
-            own = np.where(flat_mask.take(flat), target.take(flat) // size - samples * cells, 0)
+            own = np.where(flat_mask.take(flat), pick_slots // size - samples * cells, 0)
             active[samples, own] = True
         touched = active.reshape(-1).nonzero()[0]
         diff = table.take(touched, axis=1)  # (D, T, P)
